@@ -1,0 +1,8 @@
+//! stabilizer: learn a stabilizing feedback for an unknown, unstable
+//! stochastic linear plant with the randomized SF and SP algorithms, offline
+//! (Monte Carlo sweep) or live (a three-process iceoryx2 control loop).
+//!
+//! See ARCHITECTURE.md for the module map and its invariants.
+
+pub mod math;
+pub mod system;

@@ -1,0 +1,230 @@
+//! Online least squares `min_D sum_t ||y_t - D x_t||^2` by Givens QR
+//! updates: each row costs O(n (n + m)) flops and the normal equations are
+//! never formed, so the conditioning is that of the data, not its square.
+//!
+//! Rows may be given with a power-of-two scale (`row = 2^exp [x, y]`, see
+//! [`super::scaled`]). All rows are kept at one common scale `2^scale_exp`;
+//! when a larger row arrives the accumulated factor is rescaled exactly by a
+//! power of two. Unweighted least squares is invariant under a common scale,
+//! so the estimate is the plain one, whatever the magnitude of the data.
+
+use nalgebra::DMatrix;
+
+use super::scaled::scale_pow2;
+
+/// Why a least-squares solve failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LsError {
+    #[error(
+        "only {rows} usable rows for {unknowns} unknowns per output; collect more samples (a longer episode) before fitting"
+    )]
+    TooFewRows { rows: usize, unknowns: usize },
+    #[error(
+        "the regressors do not span all {unknowns} directions (condition number {condition:.3e}); the data cannot identify the matrix: excite the system more (more noise or a longer episode)"
+    )]
+    RankDeficient { unknowns: usize, condition: f64 },
+    #[error("row has {got} entries, expected {expected}")]
+    Dimension { expected: usize, got: usize },
+    #[error("row holds a non-finite number; it was not added")]
+    NonFinite,
+}
+
+/// An online QR factorisation of `[X | Y]`: `R` (n x n upper triangular) and
+/// `Z = Q' Y` (n x m), both row-major, plus the residual sum of squares.
+#[derive(Debug, Clone)]
+pub struct OnlineLs {
+    n: usize,
+    m: usize,
+    r: Vec<f64>,
+    z: Vec<f64>,
+    rss: f64,
+    scale_exp: i32,
+    rows: usize,
+    work: Vec<f64>,
+}
+
+/// Singular values below this fraction of the largest make the fit rank deficient.
+const RANK_TOL: f64 = 1e-13;
+
+impl OnlineLs {
+    /// For `n` regressors and `m` outputs.
+    pub fn new(n: usize, m: usize) -> Self {
+        OnlineLs {
+            n,
+            m,
+            r: vec![0.0; n * n],
+            z: vec![0.0; n * m],
+            rss: 0.0,
+            scale_exp: i32::MIN,
+            rows: 0,
+            work: vec![0.0; n + m],
+        }
+    }
+
+    /// Number of rows added.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Adds the row `2^exp [x, y]` (regressor `x`, target `y`).
+    pub fn add_row(&mut self, x: &[f64], y: &[f64], exp: i32) -> Result<(), LsError> {
+        let (n, m) = (self.n, self.m);
+        if x.len() != n {
+            return Err(LsError::Dimension {
+                expected: n,
+                got: x.len(),
+            });
+        }
+        if y.len() != m {
+            return Err(LsError::Dimension {
+                expected: m,
+                got: y.len(),
+            });
+        }
+        if !x.iter().chain(y).all(|v| v.is_finite()) {
+            return Err(LsError::NonFinite);
+        }
+        if exp > self.scale_exp {
+            if self.rows > 0 {
+                let shift = self.scale_exp - exp;
+                for v in self.r.iter_mut().chain(self.z.iter_mut()) {
+                    *v = scale_pow2(*v, shift);
+                }
+                self.rss = scale_pow2(self.rss, 2 * shift);
+            }
+            self.scale_exp = exp;
+        }
+        let row_shift = exp - self.scale_exp;
+        let w = &mut self.work;
+        for (dst, src) in w.iter_mut().zip(x.iter().chain(y)) {
+            *dst = scale_pow2(*src, row_shift);
+        }
+        let width = n + m;
+        for i in 0..n {
+            let b = w[i];
+            if b == 0.0 {
+                continue;
+            }
+            let a = self.r[i * n + i];
+            let h = a.hypot(b);
+            let (c, s) = (a / h, b / h);
+            self.r[i * n + i] = h;
+            w[i] = 0.0;
+            for j in (i + 1)..n {
+                let rij = self.r[i * n + j];
+                let xj = w[j];
+                self.r[i * n + j] = c * rij + s * xj;
+                w[j] = c * xj - s * rij;
+            }
+            for j in 0..m {
+                let zij = self.z[i * m + j];
+                let yj = w[n + j];
+                self.z[i * m + j] = c * zij + s * yj;
+                w[n + j] = c * yj - s * zij;
+            }
+        }
+        self.rss += w[n..width].iter().map(|v| v * v).sum::<f64>();
+        self.rows += 1;
+        Ok(())
+    }
+
+    /// The least-squares estimate `D` (m x n) with `y ~ D x`.
+    pub fn solve(&self) -> Result<DMatrix<f64>, LsError> {
+        let (n, m) = (self.n, self.m);
+        if self.rows < n {
+            return Err(LsError::TooFewRows {
+                rows: self.rows,
+                unknowns: n,
+            });
+        }
+        let r = DMatrix::from_row_slice(n, n, &self.r);
+        let sv = super::singular_values(&r).ok_or(LsError::NonFinite)?;
+        let (smax, smin) = (sv[0], sv[n - 1]);
+        if !(smin > smax * RANK_TOL) {
+            return Err(LsError::RankDeficient {
+                unknowns: n,
+                condition: if smin > 0.0 { smax / smin } else { f64::INFINITY },
+            });
+        }
+        // Back substitution R W = Z, W = D' (n x m).
+        let mut wmat = DMatrix::zeros(n, m);
+        for col in 0..m {
+            for i in (0..n).rev() {
+                let mut s = self.z[i * m + col];
+                for j in (i + 1)..n {
+                    s -= self.r[i * n + j] * wmat[(j, col)];
+                }
+                wmat[(i, col)] = s / self.r[i * n + i];
+            }
+        }
+        Ok(wmat.transpose())
+    }
+
+    /// Residual variance per output, `rss / (m (rows - n))`, in the units of
+    /// the data (`None` when it does not fit in f64 or there are no
+    /// degrees of freedom).
+    pub fn residual_variance(&self) -> Option<f64> {
+        if self.rows <= self.n {
+            return None;
+        }
+        let v = scale_pow2(self.rss, 2 * self.scale_exp) / (self.m * (self.rows - self.n)) as f64;
+        v.is_finite().then_some(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exact_data_is_recovered() {
+        let d = DMatrix::from_row_slice(2, 3, &[1.0, 2.0, -1.0, 0.5, 0.0, 3.0]);
+        let mut ls = OnlineLs::new(3, 2);
+        let xs = [[1.0, 0.0, 2.0], [0.0, 1.0, 1.0], [3.0, -1.0, 0.0], [1.0, 1.0, 1.0]];
+        for x in xs {
+            let y = &d * nalgebra::DVector::from_row_slice(&x);
+            ls.add_row(&x, y.as_slice(), 0).unwrap();
+        }
+        let est = ls.solve().unwrap();
+        assert!((est - d).amax() < 1e-12);
+    }
+
+    #[test]
+    fn common_scale_does_not_change_the_estimate() {
+        // The same rows at scale 2^0 and with huge exponents give one answer.
+        let rows = [([1.0, 2.0], [3.0]), ([2.0, -1.0], [0.5]), ([0.3, 0.7], [1.1])];
+        let mut plain = OnlineLs::new(2, 1);
+        let mut scaled = OnlineLs::new(2, 1);
+        for (i, (x, y)) in rows.iter().enumerate() {
+            plain.add_row(x, y, 0).unwrap();
+            // Rows at 2^(2000 + i): far beyond f64's range as plain numbers;
+            // scale the mantissa back so the true rows differ by 2^i only.
+            let xs: Vec<f64> = x.iter().map(|v| v / f64::powi(2.0, i as i32)).collect();
+            let ys: Vec<f64> = y.iter().map(|v| v / f64::powi(2.0, i as i32)).collect();
+            scaled.add_row(&xs, &ys, 2000 + i as i32).unwrap();
+        }
+        let a = plain.solve().unwrap();
+        let b = scaled.solve().unwrap();
+        assert!((a - b).amax() < 1e-12);
+    }
+
+    #[test]
+    fn rank_deficiency_is_reported() {
+        let mut ls = OnlineLs::new(2, 1);
+        for t in 0..5 {
+            let x = [t as f64, 2.0 * t as f64];
+            ls.add_row(&x, &[1.0], 0).unwrap();
+        }
+        assert!(matches!(ls.solve(), Err(LsError::RankDeficient { .. })));
+        let mut few = OnlineLs::new(3, 1);
+        few.add_row(&[1.0, 0.0, 0.0], &[1.0], 0).unwrap();
+        assert!(matches!(few.solve(), Err(LsError::TooFewRows { rows: 1, .. })));
+    }
+
+    #[test]
+    fn non_finite_rows_are_refused() {
+        let mut ls = OnlineLs::new(1, 1);
+        assert_eq!(ls.add_row(&[f64::NAN], &[1.0], 0), Err(LsError::NonFinite));
+        assert_eq!(ls.rows(), 0);
+    }
+}
