@@ -4,5 +4,7 @@
 //!
 //! See ARCHITECTURE.md for the module map and its invariants.
 
+pub mod algorithm;
 pub mod math;
+pub mod sim;
 pub mod system;

@@ -43,8 +43,9 @@ pub struct OnlineLs {
     work: Vec<f64>,
 }
 
-/// Singular values below this fraction of the largest make the fit rank deficient.
-const RANK_TOL: f64 = 1e-13;
+/// Singular values below this fraction of the largest (times the number of
+/// unknowns) make the fit rank deficient: the usual numerical-rank cut.
+const RANK_TOL: f64 = 8.0 * f64::EPSILON;
 
 impl OnlineLs {
     /// For `n` regressors and `m` outputs.
@@ -140,7 +141,7 @@ impl OnlineLs {
         let r = DMatrix::from_row_slice(n, n, &self.r);
         let sv = super::singular_values(&r).ok_or(LsError::NonFinite)?;
         let (smax, smin) = (sv[0], sv[n - 1]);
-        if !(smin > smax * RANK_TOL) {
+        if !(smin > smax * RANK_TOL * n as f64) {
             return Err(LsError::RankDeficient {
                 unknowns: n,
                 condition: if smin > 0.0 { smax / smin } else { f64::INFINITY },
