@@ -1,1 +1,148 @@
-fn main(){}
+//! The `stabilizer` command-line tool: `lqr`, `sweep` and `run`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use stabilizer::algorithm::Method;
+use stabilizer::math::dare::solve_dare;
+use stabilizer::system::System;
+use stabilizer::{plots, report, sweep};
+
+#[derive(Parser)]
+#[command(name = "stabilizer", version, about = "Learn to stabilize an unknown, unstable stochastic linear plant (SF / SP randomized algorithms)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Solve the Riccati equation of the system and print K, L and rho(A + B L).
+    Lqr {
+        /// System file (TOML); the paper's system when omitted.
+        #[arg(long)]
+        system: Option<PathBuf>,
+        /// Print one JSON object {k, l, spectral_radius}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Monte Carlo study of SF and SP (the paper's section IV): CSVs, summary and figures.
+    Sweep {
+        /// System file (TOML); the paper's system when omitted.
+        #[arg(long)]
+        system: Option<PathBuf>,
+        /// Methods, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "sf,sp")]
+        methods: Vec<Method>,
+        /// Numbers of episodes k, comma separated.
+        #[arg(long = "k", value_delimiter = ',', default_value = "2,3,4,5")]
+        ks: Vec<usize>,
+        /// Standard deviations of the random gains / parameters, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "0.01,1,100")]
+        sigma: Vec<f64>,
+        /// Horizons T, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "10,20,30,50,75,100,150,200,300,500,750,1000")]
+        horizons: Vec<usize>,
+        /// Replications per combination.
+        #[arg(long, default_value_t = 100)]
+        reps: usize,
+        /// Seed of the whole study (results do not depend on the thread count).
+        #[arg(long, default_value_t = 2019)]
+        seed: u64,
+        /// Output directory for replications.csv, summary.csv and the figures.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Skip the figures.
+        #[arg(long)]
+        no_plots: bool,
+    },
+}
+
+fn main() {
+    if let Err(e) = real_main() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn real_main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Lqr { system, json } => lqr(system, json),
+        Command::Sweep {
+            system,
+            methods,
+            ks,
+            sigma,
+            horizons,
+            reps,
+            seed,
+            out,
+            no_plots,
+        } => {
+            let cfg = sweep::SweepConfig {
+                methods,
+                ks,
+                sigmas: sigma,
+                horizons,
+                reps,
+                seed,
+            };
+            run_sweep(system, cfg, out, !no_plots)
+        }
+    }
+}
+
+fn load_system(path: Option<PathBuf>) -> Result<System> {
+    let shown = path.as_ref().map(|p| p.display().to_string());
+    System::load_or_paper(path.as_deref())
+        .with_context(|| format!("loading system {}", shown.unwrap_or_else(|| "(built-in paper system)".into())))
+}
+
+fn lqr(system: Option<PathBuf>, json: bool) -> Result<()> {
+    let sys = load_system(system)?;
+    let sol = solve_dare(&sys.a, &sys.b, &sys.q, &sys.r).context("solving the Riccati equation")?;
+    if json {
+        println!("{}", report::lqr_json(&sol));
+    } else {
+        print!("{}", report::lqr_text(&sol));
+    }
+    Ok(())
+}
+
+fn run_sweep(system: Option<PathBuf>, cfg: sweep::SweepConfig, out: PathBuf, plots_on: bool) -> Result<()> {
+    let sys = load_system(system)?;
+    cfg.validate(&sys)?;
+    let total = cfg.total() as u64;
+    eprintln!(
+        "sweep: {} combinations x {} replications = {total} runs on {} threads",
+        cfg.combos().len(),
+        cfg.reps,
+        rayon::current_num_threads()
+    );
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} replications  {per_sec}  eta {eta}")
+            .context("progress bar template")?,
+    );
+    let start = Instant::now();
+    let result = sweep::run_sweep(&sys, &cfg, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    result.write_csv(&out)?;
+    let figures = if plots_on { plots::write_figures(&result, &out)? } else { Vec::new() };
+    println!("{}", result.render_summary());
+    println!(
+        "{total} replications in {secs:.2} s ({:.0} per second)",
+        total as f64 / secs.max(1e-9)
+    );
+    println!("wrote {}/replications.csv and {}/summary.csv", out.display(), out.display());
+    for f in figures {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}

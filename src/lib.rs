@@ -6,5 +6,8 @@
 
 pub mod algorithm;
 pub mod math;
+pub mod plots;
+pub mod report;
 pub mod sim;
+pub mod sweep;
 pub mod system;

@@ -1,0 +1,336 @@
+//! Figures (PNG, plotters): the paper's Figures 1-5 from a sweep, drawn with
+//! a bundled font so no system font library is needed.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::algorithm::Method;
+use crate::sweep::{SweepError, SweepResult};
+
+static FONT: Once = Once::new();
+
+/// Registers the bundled DejaVu Sans as plotters' "sans-serif".
+pub fn ensure_font() {
+    FONT.call_once(|| {
+        // The bytes are a valid TrueType font shipped with the crate.
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            include_bytes!("../assets/DejaVuSans.ttf"),
+        );
+    });
+}
+
+/// Colours of the paper's figures: k = 2 blue, 3 red, 4 green, 5 black.
+pub fn k_color(k: usize) -> RGBColor {
+    match k {
+        2 => RGBColor(31, 90, 220),
+        3 => RGBColor(220, 30, 30),
+        4 => RGBColor(20, 150, 40),
+        5 => BLACK,
+        other => {
+            let (r, g, b) = Palette99::pick(other).to_rgba().rgb();
+            RGBColor(r, g, b)
+        }
+    }
+}
+
+fn plot_err<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> SweepError + '_ {
+    move |e| SweepError::Plot {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes the five figures into `dir`; returns their paths.
+pub fn write_figures(result: &SweepResult, dir: &Path) -> Result<Vec<PathBuf>, SweepError> {
+    ensure_font();
+    std::fs::create_dir_all(dir).map_err(|source| SweepError::Io {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    let mut out = Vec::new();
+    let p = dir.join("fig1_rho_vs_error.png");
+    fig1(result, &p)?;
+    out.push(p);
+    let figs = [
+        (Method::Sf, "fig2_sf_error.png", "fig3_sf_stabilized.png"),
+        (Method::Sp, "fig4_sp_error.png", "fig5_sp_stabilized.png"),
+    ];
+    for (method, err_name, stab_name) in figs {
+        if !result.config.methods.contains(&method) {
+            continue;
+        }
+        let p = dir.join(err_name);
+        error_vs_t(result, method, &p)?;
+        out.push(p);
+        let p = dir.join(stab_name);
+        stabilized_vs_t(result, method, &p)?;
+        out.push(p);
+    }
+    Ok(out)
+}
+
+fn panels<'a>(root: &DrawingArea<BitMapBackend<'a>, Shift>, n: usize) -> Vec<DrawingArea<BitMapBackend<'a>, Shift>> {
+    root.split_evenly((1, n.max(1)))
+}
+
+/// Tick labels for log axes: plain numbers in [0.01, 1e4), otherwise `1e-5`.
+fn log_label(v: &f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if (0.01..1e4).contains(&a) {
+        let s = format!("{v:.2}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        let e = a.log10().round() as i32;
+        let m = v / 10f64.powi(e);
+        if (m.abs() - 1.0).abs() < 1e-6 { format!("1e{e}") } else { format!("{m:.1}e{e}") }
+    }
+}
+
+fn horizon_range(result: &SweepResult) -> (f64, f64) {
+    let lo = *result.config.horizons.iter().min().unwrap_or(&1) as f64;
+    let hi = *result.config.horizons.iter().max().unwrap_or(&10) as f64;
+    (lo.max(1.0) * 0.9, hi.max(lo + 1.0) * 1.1)
+}
+
+/// Fig. 1: rho(A0 + B0 L(theta_hat)) against ||theta_hat - theta0||_2.
+fn fig1(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let root = BitMapBackend::new(path, (900, 650)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    let pts: Vec<(f64, f64, Method)> = result
+        .records
+        .iter()
+        .filter(|r| r.outcome.error.is_finite() && r.outcome.spectral_radius.is_finite() && r.outcome.error > 0.0)
+        .map(|r| (r.outcome.error, r.outcome.spectral_radius, r.combo.method))
+        .collect();
+    let (xmin, xmax) = pts
+        .iter()
+        .fold((f64::INFINITY, 0.0_f64), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (xmin, xmax) = if pts.is_empty() { (1e-3, 10.0) } else { (xmin * 0.8, xmax * 1.25) };
+    let ymax = pts.iter().fold(1.2_f64, |a, p| a.max(p.1)).min(1e6) * 1.1;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Fig. 1: spectral radius vs estimation error", ("sans-serif", 24))
+        .margin(15)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d((xmin..xmax).log_scale(), (0.01..ymax).log_scale())
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc("||theta_hat - theta0||_2")
+        .x_label_formatter(&log_label)
+        .y_label_formatter(&log_label)
+        .y_desc("rho(A0 + B0 L(theta_hat))")
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(&err)?;
+    for (method, color) in [(Method::Sf, RGBColor(31, 90, 220)), (Method::Sp, RGBColor(220, 120, 20))] {
+        let series: Vec<(f64, f64)> = pts.iter().filter(|p| p.2 == method).map(|p| (p.0, p.1)).collect();
+        if series.is_empty() {
+            continue;
+        }
+        chart
+            .draw_series(series.iter().map(|&(x, y)| Circle::new((x, y), 2, color.mix(0.45).filled())))
+            .map_err(&err)?
+            .label(method.name().to_uppercase())
+            .legend(move |(x, y)| Circle::new((x, y), 4, color.filled()));
+    }
+    chart
+        .draw_series(LineSeries::new(vec![(xmin, 1.0), (xmax, 1.0)], RED.stroke_width(2)))
+        .map_err(&err)?
+        .label("rho = 1 (stability boundary)")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(&err)?;
+    root.present().map_err(&err)?;
+    Ok(())
+}
+
+/// Figs. 2 and 4: median error vs T for k = 3, 4, 5 (with the interquartile
+/// band), one panel per sigma.
+fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let sigmas = &result.config.sigmas;
+    let root = BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    let (tmin, tmax) = horizon_range(result);
+    let ks: Vec<usize> = {
+        let big: Vec<usize> = result.config.ks.iter().copied().filter(|&k| k >= 3).collect();
+        if big.is_empty() { result.config.ks.clone() } else { big }
+    };
+    let fig = if method == Method::Sf { 2 } else { 4 };
+    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
+        let vals: Vec<f64> = result
+            .summaries
+            .iter()
+            .filter(|s| s.combo.method == method && s.combo.sigma == sigma && ks.contains(&s.combo.k))
+            .flat_map(|s| [s.error_q1, s.error_median, s.error_q3])
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let ymin = vals.iter().copied().fold(f64::INFINITY, f64::min).min(1e3);
+        let ymax = vals.iter().copied().fold(0.0_f64, f64::max).max(ymin * 10.0);
+        let (ymin, ymax) = if vals.is_empty() { (1e-3, 10.0) } else { (ymin * 0.7, ymax * 1.4) };
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                format!("Fig. {fig}: {} error vs T, sigma = {sigma}", method.name().to_uppercase()),
+                ("sans-serif", 18),
+            )
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(65)
+            .build_cartesian_2d((tmin..tmax).log_scale(), (ymin..ymax).log_scale())
+            .map_err(&err)?;
+        chart
+            .configure_mesh()
+            .x_desc("T")
+            .y_desc("||theta_hat - theta0||_2 (median, IQR)")
+            .x_label_formatter(&log_label)
+            .y_label_formatter(&log_label)
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(&err)?;
+        for &k in &ks {
+            let color = k_color(k);
+            let mut rows: Vec<_> = result
+                .summaries
+                .iter()
+                .filter(|s| s.combo.method == method && s.combo.sigma == sigma && s.combo.k == k)
+                .collect();
+            rows.sort_by_key(|s| s.combo.horizon);
+            let band: Vec<(f64, f64)> = rows
+                .iter()
+                .filter(|s| s.error_q1.is_finite() && s.error_q3.is_finite())
+                .map(|s| (s.combo.horizon as f64, s.error_q3))
+                .chain(
+                    rows.iter()
+                        .rev()
+                        .filter(|s| s.error_q1.is_finite() && s.error_q3.is_finite())
+                        .map(|s| (s.combo.horizon as f64, s.error_q1.max(ymin))),
+                )
+                .collect();
+            if band.len() >= 3 {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(band, color.mix(0.12).filled())))
+                    .map_err(&err)?;
+            }
+            let line: Vec<(f64, f64)> = rows
+                .iter()
+                .filter(|s| s.error_median.is_finite())
+                .map(|s| (s.combo.horizon as f64, s.error_median))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(line.clone(), color.stroke_width(2)))
+                .map_err(&err)?
+                .label(format!("k = {k}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            chart
+                .draw_series(line.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+                .map_err(&err)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(&err)?;
+    }
+    root.present().map_err(&err)?;
+    Ok(())
+}
+
+/// Figs. 3 and 5: percentage stabilized vs T for every k (solid), and the
+/// percentage whose state left f64's range during exploration (dashed),
+/// one panel per sigma.
+fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let sigmas = &result.config.sigmas;
+    let root = BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    let (tmin, tmax) = horizon_range(result);
+    let fig = if method == Method::Sf { 3 } else { 5 };
+    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                format!("Fig. {fig}: {} % stabilized, sigma = {sigma}", method.name().to_uppercase()),
+                ("sans-serif", 18),
+            )
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(55)
+            .build_cartesian_2d((tmin..tmax).log_scale(), -2.0..102.0)
+            .map_err(&err)?;
+        chart
+            .configure_mesh()
+            .x_desc("T")
+            .y_desc("% of replications")
+            .x_label_formatter(&log_label)
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(&err)?;
+        let mut any_exploded = false;
+        for &k in &result.config.ks {
+            let color = k_color(k);
+            let mut rows: Vec<_> = result
+                .summaries
+                .iter()
+                .filter(|s| s.combo.method == method && s.combo.sigma == sigma && s.combo.k == k)
+                .collect();
+            rows.sort_by_key(|s| s.combo.horizon);
+            let stab: Vec<(f64, f64)> = rows
+                .iter()
+                .map(|s| (s.combo.horizon as f64, 100.0 * s.frac_stabilized))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(stab.clone(), color.stroke_width(2)))
+                .map_err(&err)?
+                .label(format!("k = {k}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            chart
+                .draw_series(stab.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+                .map_err(&err)?;
+            if rows.iter().any(|s| s.frac_exploded > 0.0) {
+                any_exploded = true;
+                let expl: Vec<(f64, f64)> = rows
+                    .iter()
+                    .map(|s| (s.combo.horizon as f64, 100.0 * s.frac_exploded))
+                    .collect();
+                chart
+                    .draw_series(DashedLineSeries::new(expl, 6, 4, color.stroke_width(1)))
+                    .map_err(&err)?;
+            }
+        }
+        if any_exploded {
+            chart
+                .draw_series(std::iter::once(PathElement::new(vec![(tmin, -10.0), (tmin, -10.0)], BLACK)))
+                .map_err(&err)?
+                .label("dashed: % state left f64 range")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(&err)?;
+    }
+    root.present().map_err(&err)?;
+    Ok(())
+}

@@ -1,0 +1,375 @@
+//! The Monte Carlo study of the paper's section IV: every combination of
+//! method, k, sigma and horizon T, `reps` replications each, in parallel.
+//!
+//! Each replication draws from its own generator, seeded from the sweep seed
+//! and the replication's coordinates, so results are identical for a given
+//! seed whatever the number of threads or the order of execution.
+
+use std::io::Write;
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::algorithm::{AlgorithmError, LearnerConfig, Method, min_episodes};
+use crate::sim::{Replication, run_replication};
+use crate::system::System;
+
+/// What to sweep over.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepConfig {
+    pub methods: Vec<Method>,
+    pub ks: Vec<usize>,
+    pub sigmas: Vec<f64>,
+    pub horizons: Vec<usize>,
+    pub reps: usize,
+    pub seed: u64,
+}
+
+impl Default for SweepConfig {
+    /// The paper's study: both methods, k = 2..5, a too-small, a moderate
+    /// and a too-large sigma, T from 10 to 1000, 100 replications.
+    fn default() -> Self {
+        SweepConfig {
+            methods: vec![Method::Sf, Method::Sp],
+            ks: vec![2, 3, 4, 5],
+            sigmas: vec![0.01, 1.0, 100.0],
+            horizons: vec![10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 750, 1000],
+            reps: 100,
+            seed: 2019,
+        }
+    }
+}
+
+/// Errors of the sweep as a whole.
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    #[error("{0}")]
+    Config(String),
+    #[error(transparent)]
+    Algorithm(#[from] AlgorithmError),
+    #[error("cannot write {path}: {source}; check that the output directory is writable")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot draw {path}: {message}")]
+    Plot { path: String, message: String },
+}
+
+/// One combination of parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Combo {
+    pub method: Method,
+    pub k: usize,
+    pub sigma: f64,
+    pub horizon: usize,
+}
+
+/// One replication's coordinates and outcome.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Record {
+    pub combo: Combo,
+    pub rep: usize,
+    pub outcome: Replication,
+}
+
+/// Per-combination statistics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    pub combo: Combo,
+    pub reps: usize,
+    pub frac_stabilized: f64,
+    pub frac_exploded: f64,
+    /// Quartiles of the error (failed fits count as infinite error).
+    pub error_q1: f64,
+    pub error_median: f64,
+    pub error_q3: f64,
+}
+
+/// All records and summaries of one sweep.
+#[derive(Debug, Clone)]
+pub struct SweepResult {
+    pub config: SweepConfig,
+    pub records: Vec<Record>,
+    pub summaries: Vec<Summary>,
+}
+
+impl SweepConfig {
+    /// Every combination, in a fixed order.
+    pub fn combos(&self) -> Vec<Combo> {
+        let mut out = Vec::new();
+        for &method in &self.methods {
+            for &k in &self.ks {
+                for &sigma in &self.sigmas {
+                    for &horizon in &self.horizons {
+                        out.push(Combo {
+                            method,
+                            k,
+                            sigma,
+                            horizon,
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Total replications.
+    pub fn total(&self) -> usize {
+        self.combos().len() * self.reps
+    }
+
+    /// Checks the lists before any work starts.
+    pub fn validate(&self, system: &System) -> Result<(), SweepError> {
+        let empty = |name: &str| SweepError::Config(format!("--{name} is empty; give at least one value"));
+        if self.methods.is_empty() {
+            return Err(empty("methods"));
+        }
+        if self.ks.is_empty() {
+            return Err(empty("k"));
+        }
+        if self.sigmas.is_empty() {
+            return Err(empty("sigma"));
+        }
+        if self.horizons.is_empty() {
+            return Err(empty("horizons"));
+        }
+        if self.reps == 0 {
+            return Err(SweepError::Config("--reps is 0; give at least 1 replication".into()));
+        }
+        let (p, r) = (system.p(), system.r_dim());
+        let min_k = min_episodes(p, r);
+        if let Some(&k) = self.ks.iter().find(|&&k| k < min_k) {
+            return Err(AlgorithmError::TooFewEpisodes { k, p, r, min_k }.into());
+        }
+        if let Some(&s) = self.sigmas.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+            return Err(AlgorithmError::BadSigma(s).into());
+        }
+        let kmax = self.ks.iter().copied().max().unwrap_or(1);
+        if let Some(&t) = self.horizons.iter().find(|&&t| t < kmax) {
+            return Err(AlgorithmError::HorizonTooShort { horizon: t, k: kmax }.into());
+        }
+        Ok(())
+    }
+}
+
+/// The generator seed of one replication, from the sweep seed and its
+/// coordinates (SplitMix64 finalizer over the mixed words).
+pub fn replication_seed(seed: u64, combo: &Combo, rep: usize) -> u64 {
+    let words = [
+        seed,
+        combo.method as u64,
+        combo.k as u64,
+        combo.sigma.to_bits(),
+        combo.horizon as u64,
+        rep as u64,
+    ];
+    words.iter().fold(0x9e37_79b9_7f4a_7c15_u64, |h, &w| splitmix(h ^ splitmix(w)))
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Runs the sweep in parallel on rayon's pool; `progress` is called once
+/// per finished replication (from any thread).
+pub fn run_sweep(
+    system: &System,
+    config: &SweepConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<SweepResult, SweepError> {
+    config.validate(system)?;
+    let combos = config.combos();
+    let tasks: Vec<(usize, usize)> = (0..combos.len())
+        .flat_map(|c| (0..config.reps).map(move |rep| (c, rep)))
+        .collect();
+    let records: Result<Vec<Record>, AlgorithmError> = tasks
+        .par_iter()
+        .map(|&(c, rep)| {
+            let combo = combos[c];
+            let mut rng = ChaCha8Rng::seed_from_u64(replication_seed(config.seed, &combo, rep));
+            let cfg = LearnerConfig {
+                method: combo.method,
+                episodes: combo.k,
+                sigma: combo.sigma,
+                horizon: combo.horizon,
+                noise_floor: system.noise_std,
+            };
+            let outcome = run_replication(system, cfg, &mut rng)?;
+            progress();
+            Ok(Record { combo, rep, outcome })
+        })
+        .collect();
+    let records = records?;
+    let summaries = combos
+        .iter()
+        .enumerate()
+        .map(|(c, combo)| summarize(*combo, &records[c * config.reps..(c + 1) * config.reps]))
+        .collect();
+    Ok(SweepResult {
+        config: config.clone(),
+        records,
+        summaries,
+    })
+}
+
+fn summarize(combo: Combo, records: &[Record]) -> Summary {
+    let n = records.len();
+    let mut errors: Vec<f64> = records.iter().map(|r| r.outcome.error).collect();
+    errors.sort_by(f64::total_cmp);
+    let stabilized = records.iter().filter(|r| r.outcome.stabilized).count();
+    let exploded = records.iter().filter(|r| r.outcome.exploded).count();
+    Summary {
+        combo,
+        reps: n,
+        frac_stabilized: stabilized as f64 / n as f64,
+        frac_exploded: exploded as f64 / n as f64,
+        error_q1: quantile(&errors, 0.25),
+        error_median: quantile(&errors, 0.5),
+        error_q3: quantile(&errors, 0.75),
+    }
+}
+
+/// Linear-interpolated quantile of sorted data (infinite values allowed).
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    if lo == hi || sorted[lo] == sorted[hi] {
+        return sorted[lo];
+    }
+    let w = pos - lo as f64;
+    sorted[lo] * (1.0 - w) + sorted[hi] * w
+}
+
+impl SweepResult {
+    /// The summary of one combination.
+    pub fn summary(&self, method: Method, k: usize, sigma: f64, horizon: usize) -> Option<&Summary> {
+        self.summaries.iter().find(|s| {
+            s.combo.method == method && s.combo.k == k && s.combo.sigma == sigma && s.combo.horizon == horizon
+        })
+    }
+
+    /// Writes `replications.csv` and `summary.csv` into `dir` (created if needed).
+    pub fn write_csv(&self, dir: &Path) -> Result<(), SweepError> {
+        let io = |path: &Path| {
+            let path = path.display().to_string();
+            move |source| SweepError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join("replications.csv");
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).map_err(io(&path))?);
+        let mut text = String::from(
+            "method,k,sigma,T,rep,error,spectral_radius,stabilized,exploded,dropped_rows,skipped_episodes,redraws,failure\n",
+        );
+        for r in &self.records {
+            let o = &r.outcome;
+            text.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                r.combo.method,
+                r.combo.k,
+                r.combo.sigma,
+                r.combo.horizon,
+                r.rep,
+                num(o.error),
+                num(o.spectral_radius),
+                o.stabilized,
+                o.exploded,
+                o.dropped_rows,
+                o.skipped_episodes,
+                o.redraws,
+                o.failure.unwrap_or("")
+            ));
+        }
+        f.write_all(text.as_bytes()).and_then(|_| f.flush()).map_err(io(&path))?;
+        let path = dir.join("summary.csv");
+        let mut text = String::from(
+            "method,k,sigma,T,reps,frac_stabilized,frac_exploded,error_q1,error_median,error_q3\n",
+        );
+        for s in &self.summaries {
+            text.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{}\n",
+                s.combo.method,
+                s.combo.k,
+                s.combo.sigma,
+                s.combo.horizon,
+                s.reps,
+                s.frac_stabilized,
+                s.frac_exploded,
+                num(s.error_q1),
+                num(s.error_median),
+                num(s.error_q3)
+            ));
+        }
+        std::fs::write(&path, text).map_err(io(&path))?;
+        Ok(())
+    }
+
+    /// A table a person can read at a glance: per method, k and sigma, the
+    /// stabilized percentage and median error at each horizon.
+    pub fn render_summary(&self) -> String {
+        let cfg = &self.config;
+        let mut out = String::new();
+        out.push_str(&format!(
+            "{} replications ({} per combination), seed {}\n",
+            self.records.len(),
+            cfg.reps,
+            cfg.seed
+        ));
+        out.push_str("cells: % stabilized / median ||theta_hat - theta0||_2  (! = some states left f64 range)\n");
+        let mut header = format!("{:<4} {:>2} {:>8} |", "", "k", "sigma");
+        for t in &cfg.horizons {
+            header.push_str(&format!(" {:>12}", format!("T={t}")));
+        }
+        out.push_str(&header);
+        out.push('\n');
+        for &m in &cfg.methods {
+            for &k in &cfg.ks {
+                for &sigma in &cfg.sigmas {
+                    let mut line = format!("{:<4} {:>2} {:>8} |", m.name().to_uppercase(), k, sigma);
+                    for &t in &cfg.horizons {
+                        let cell = match self.summary(m, k, sigma, t) {
+                            Some(s) => format!(
+                                "{}{:>3.0}%/{}",
+                                if s.frac_exploded > 0.0 { "!" } else { " " },
+                                100.0 * s.frac_stabilized,
+                                short(s.error_median)
+                            ),
+                            None => "-".into(),
+                        };
+                        line.push_str(&format!(" {cell:>12}"));
+                    }
+                    out.push_str(&line);
+                    out.push('\n');
+                }
+            }
+        }
+        out
+    }
+}
+
+fn num(x: f64) -> String {
+    if x.is_finite() { format!("{x}") } else { "inf".into() }
+}
+
+fn short(x: f64) -> String {
+    if !x.is_finite() {
+        "inf".into()
+    } else if x >= 100.0 {
+        format!("{x:.0}")
+    } else if x >= 0.01 {
+        format!("{x:.3}")
+    } else {
+        format!("{x:.1e}")
+    }
+}
