@@ -5,9 +5,15 @@
 //! See ARCHITECTURE.md for the module map and its invariants.
 
 pub mod algorithm;
+pub mod cli;
+pub mod clock;
+pub mod config;
 pub mod math;
 pub mod plots;
+pub mod protocol;
 pub mod report;
+pub mod roles;
 pub mod sim;
 pub mod sweep;
+pub mod transport;
 pub mod system;

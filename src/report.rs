@@ -45,3 +45,117 @@ pub fn lqr_text(sol: &DareSolution) -> String {
         sol.iterations
     )
 }
+
+/// Percentiles of a latency histogram, in nanoseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LatencySummary {
+    pub p50: u64,
+    pub p90: u64,
+    pub p99: u64,
+    pub p999: u64,
+    pub max: u64,
+    pub mean: f64,
+    pub count: u64,
+}
+
+/// A latency histogram in nanoseconds, 1 ns to 10 s, 3 significant digits.
+pub struct LatencyHistogram {
+    hist: hdrhistogram::Histogram<u64>,
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LatencyHistogram {
+    pub fn new() -> Self {
+        // 1 ns .. 10 s at 3 significant digits: bounds are valid constants.
+        let hist = hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3)
+            .expect("constant histogram bounds are valid");
+        LatencyHistogram { hist }
+    }
+
+    /// Records one value (clamped into the histogram's range).
+    pub fn record(&mut self, ns: u64) {
+        self.hist.saturating_record(ns.max(1));
+    }
+
+    pub fn len(&self) -> u64 {
+        self.hist.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.hist.is_empty()
+    }
+
+    pub fn summary(&self) -> LatencySummary {
+        if self.hist.is_empty() {
+            return LatencySummary::default();
+        }
+        let h = &self.hist;
+        LatencySummary {
+            p50: h.value_at_quantile(0.50),
+            p90: h.value_at_quantile(0.90),
+            p99: h.value_at_quantile(0.99),
+            p999: h.value_at_quantile(0.999),
+            max: h.max(),
+            mean: h.mean(),
+            count: h.len(),
+        }
+    }
+
+    /// (value_ns, cumulative fraction) points for a CDF plot.
+    pub fn cdf(&self) -> Vec<(u64, f64)> {
+        let mut out = Vec::new();
+        if self.hist.is_empty() {
+            return out;
+        }
+        let n = self.hist.len() as f64;
+        let mut acc = 0u64;
+        for v in self.hist.iter_recorded() {
+            acc += v.count_at_value();
+            out.push((v.value_iterated_to(), acc as f64 / n));
+        }
+        out
+    }
+}
+
+impl LatencySummary {
+    /// `p50 1.4 us  p90 ...` for people.
+    pub fn render(&self) -> String {
+        format!(
+            "p50 {}  p90 {}  p99 {}  p99.9 {}  max {}  ({} samples)",
+            fmt_ns(self.p50),
+            fmt_ns(self.p90),
+            fmt_ns(self.p99),
+            fmt_ns(self.p999),
+            fmt_ns(self.max),
+            self.count
+        )
+    }
+}
+
+/// Nanoseconds as `850 ns`, `1.42 us`, `3.1 ms`, `2.0 s`.
+pub fn fmt_ns(ns: u64) -> String {
+    let v = ns as f64;
+    if ns < 1_000 {
+        format!("{ns} ns")
+    } else if ns < 1_000_000 {
+        format!("{:.2} us", v / 1e3)
+    } else if ns < 1_000_000_000 {
+        format!("{:.2} ms", v / 1e6)
+    } else {
+        format!("{:.2} s", v / 1e9)
+    }
+}
+
+/// Writes `value` as pretty JSON to `path` atomically (temp file + rename),
+/// so a reader never sees half a report, even if this process dies.
+pub fn write_json_atomic<T: serde::Serialize>(path: &std::path::Path, value: &T) -> std::io::Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}

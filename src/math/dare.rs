@@ -9,10 +9,18 @@
 //! the stabilizing solution when one exists. Every result is verified before
 //! it is returned (finite, residual small, closed loop strictly stable), so a
 //! failure is always a typed error, never a wrong answer.
+//!
+//! For `p <= 4` the p x p iterates and the closed loop whose eigenvalues are
+//! checked are fixed-size (stack) matrices; the loop is the same generic code
+//! with the same operations for both, and allocates nothing per step.
 
-use nalgebra::DMatrix;
+use nalgebra::allocator::Allocator;
+use nalgebra::linalg::{LU, Schur};
+use nalgebra::{
+    Const, DMatrix, DefaultAllocator, Dim, DimDiff, DimMin, DimSub, Matrix, OMatrix, StorageMut, U1,
+};
 
-use super::spectral_radius;
+use super::{MAX_ITER, spectral_radius};
 
 /// Why no stabilizing Riccati solution was returned.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -21,9 +29,7 @@ pub enum DareError {
     Dimension(String),
     #[error("{which} is not symmetric positive definite; the LQR cost needs Q > 0 and R > 0")]
     NotPositiveDefinite { which: &'static str },
-    #[error(
-        "input holds a non-finite number (NaN or infinity); check the system matrices"
-    )]
+    #[error("input holds a non-finite number (NaN or infinity); check the system matrices")]
     NonFiniteInput,
     #[error(
         "the doubling iteration broke down at step {iteration} (singular or non-finite iterate): the pair (A, B) is most likely not stabilizable"
@@ -117,6 +123,32 @@ pub fn solve_dare_with(
     r: &DMatrix<f64>,
     opts: DareOptions,
 ) -> Result<DareSolution, DareError> {
+    solve_impl(a, b, q, r, opts, Path::Auto)
+}
+
+/// Which implementation of the doubling loop and of the closed-loop
+/// eigenvalues runs. Both are the same algorithm with the same checks; the
+/// fixed-size one keeps every p x p matrix on the stack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Path {
+    /// Fixed-size for `p <= FIXED_MAX_P`, dynamic otherwise.
+    Auto,
+    /// Always the dynamic (`DMatrix`) implementation.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Dynamic,
+}
+
+/// Largest state dimension with a fixed-size (stack-allocated) path.
+const FIXED_MAX_P: usize = 4;
+
+fn solve_impl(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    opts: DareOptions,
+    path: Path,
+) -> Result<DareSolution, DareError> {
     let p = a.nrows();
     let m = b.ncols();
     if a.ncols() != p || b.nrows() != p || q.shape() != (p, p) || r.shape() != (m, m) {
@@ -143,56 +175,80 @@ pub fn solve_dare_with(
     let rinv_bt = r_chol.solve(&b.transpose());
     let mut g = b * rinv_bt;
     symmetrize(&mut g);
-    let mut h = q.clone();
-    let mut ak = a.clone();
-    let eye = DMatrix::<f64>::identity(p, p);
 
-    let mut iterations = 0;
-    let mut change = f64::INFINITY;
-    while iterations < opts.max_iter {
-        iterations += 1;
-        let w = &eye + &g * &h;
-        let lu = w.lu();
-        let wa = lu
-            .solve(&ak)
-            .ok_or(DareError::Breakdown { iteration: iterations })?;
-        let wg = lu
-            .solve(&g)
-            .ok_or(DareError::Breakdown { iteration: iterations })?;
-        let at = ak.transpose();
-        let h_next = &h + &at * &h * &wa;
-        let g_next = &g + &ak * &wg * &at;
-        let a_next = &ak * &wa;
-        let diff = (&h_next - &h).norm();
-        let scale = h_next.norm();
-        if !scale.is_finite() || !a_next.iter().all(|x| x.is_finite()) {
-            return Err(DareError::Breakdown { iteration: iterations });
-        }
-        h = h_next;
-        symmetrize(&mut h);
-        g = g_next;
-        symmetrize(&mut g);
-        ak = a_next;
-        change = diff / scale;
-        if change <= opts.tol {
-            break;
+    match (path, p) {
+        (Path::Auto, 1) => solve_fixed(Const::<1>, a, b, q, r, &g, opts),
+        (Path::Auto, 2) => solve_fixed(Const::<2>, a, b, q, r, &g, opts),
+        (Path::Auto, 3) => solve_fixed(Const::<3>, a, b, q, r, &g, opts),
+        (Path::Auto, 4) => solve_fixed(Const::<4>, a, b, q, r, &g, opts),
+        _ => {
+            let (k, iterations) = sda(a.clone(), g, q.clone(), opts)?;
+            let (l, residual) = gain_and_residual(a, b, q, r, &k)?;
+            let rho = spectral_radius(&(a + b * &l)).ok_or(DareError::NonFiniteInput)?;
+            verified(k, l, rho, residual, iterations, opts)
         }
     }
-    if change > opts.tol {
-        // Quadratic convergence stalls at rounding level; accept a change a
-        // little above tol only if the verification below passes.
-        if !(change <= 1e-10) {
-            return Err(DareError::NoConvergence { iterations, change });
-        }
-    }
-    let k = h;
+}
+
+/// The doubling loop and the closed-loop eigenvalues with the p x p
+/// matrices of dimension `d` (a `Const`: on the stack).
+fn solve_fixed<D>(
+    d: D,
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    g: &DMatrix<f64>,
+    opts: DareOptions,
+) -> Result<DareSolution, DareError>
+where
+    D: DimMin<D, Output = D> + DimSub<U1>,
+    DefaultAllocator:
+        Allocator<D, D> + Allocator<D> + Allocator<D, DimDiff<D, U1>> + Allocator<DimDiff<D, U1>>,
+{
+    let p = d.value();
+    debug_assert!(p <= FIXED_MAX_P && a.shape() == (p, p));
+    let fixed = |m: &DMatrix<f64>| OMatrix::<f64, D, D>::from_fn_generic(d, d, |i, j| m[(i, j)]);
+    let a_s = fixed(a);
+    let (k_s, iterations) = sda(a_s.clone(), fixed(g), fixed(q), opts)?;
+    let k = DMatrix::from_fn(p, p, |i, j| k_s[(i, j)]);
     let (l, residual) = gain_and_residual(a, b, q, r, &k)?;
-    let closed = a + b * &l;
-    let rho = spectral_radius(&closed).ok_or(DareError::NonFiniteInput)?;
-    if !(rho < 1.0 - 1e-10) {
+    // A + B L, then its eigenvalues by the same Schur iteration as
+    // `spectral_radius`.
+    let bl = b * &l;
+    let closed = OMatrix::<f64, D, D>::from_fn_generic(d, d, |i, j| a_s[(i, j)] + bl[(i, j)]);
+    let rho = if closed.iter().all(|x| x.is_finite()) {
+        Schur::try_new(closed, f64::EPSILON, MAX_ITER)
+            .map(|s| {
+                s.complex_eigenvalues()
+                    .iter()
+                    .map(|z| z.norm())
+                    .fold(0.0_f64, f64::max)
+            })
+            .filter(|rho| rho.is_finite())
+    } else {
+        None
+    };
+    let rho = rho.ok_or(DareError::NonFiniteInput)?;
+    verified(k, l, rho, residual, iterations, opts)
+}
+
+/// The verification every returned solution passes.
+fn verified(
+    k: DMatrix<f64>,
+    l: DMatrix<f64>,
+    rho: f64,
+    residual: f64,
+    iterations: usize,
+    opts: DareOptions,
+) -> Result<DareSolution, DareError> {
+    // Each check is written so that NaN fails it.
+    let stable = rho < 1.0 - 1e-10;
+    if !stable {
         return Err(DareError::NotStabilizing { rho });
     }
-    if !(residual <= opts.max_residual) {
+    let accurate = residual <= opts.max_residual;
+    if !accurate {
         return Err(DareError::Inaccurate { residual });
     }
     Ok(DareSolution {
@@ -204,6 +260,98 @@ pub fn solve_dare_with(
     })
 }
 
+/// SDA from `A_0 = a`, `G_0 = g`, `H_0 = h`: returns `H_j` at convergence
+/// and the number of doubling steps. Generic over the dimension so that the
+/// fixed-size and the dynamic paths run the very same code. Every buffer is
+/// allocated once, before the loop (except `W`, which the LU factorization
+/// consumes: a stack copy for fixed sizes), and every entry is computed by
+/// the same operations in the same order as the plain matrix expressions
+/// in the comments, so the results do not depend on the buffering.
+fn sda<D>(
+    a: OMatrix<f64, D, D>,
+    g: OMatrix<f64, D, D>,
+    h: OMatrix<f64, D, D>,
+    opts: DareOptions,
+) -> Result<(OMatrix<f64, D, D>, usize), DareError>
+where
+    D: DimMin<D, Output = D>,
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
+    let (mut ak, mut g, mut h) = (a, g, h);
+    let (rows, cols) = ak.shape_generic();
+    let eye = OMatrix::<f64, D, D>::identity_generic(rows, cols);
+    let mut at = ak.transpose();
+    let mut wa = ak.clone();
+    let mut wg = ak.clone();
+    let mut t1 = ak.clone();
+    let mut t2 = ak.clone();
+    let mut h_next = ak.clone();
+    let mut g_next = ak.clone();
+    let mut a_next = ak.clone();
+
+    let mut iterations = 0;
+    let mut change = f64::INFINITY;
+    while iterations < opts.max_iter {
+        iterations += 1;
+        let breakdown = DareError::Breakdown {
+            iteration: iterations,
+        };
+        // W = I + G H.
+        t1.gemm(1.0, &g, &h, 0.0);
+        let mut w = eye.clone();
+        w += &t1;
+        let lu = LU::new(w);
+        // W^-1 A, W^-1 G.
+        wa.copy_from(&ak);
+        if !lu.solve_mut(&mut wa) {
+            return Err(breakdown);
+        }
+        wg.copy_from(&g);
+        if !lu.solve_mut(&mut wg) {
+            return Err(breakdown);
+        }
+        ak.transpose_to(&mut at);
+        // H + (A' H) (W^-1 A).
+        t1.gemm(1.0, &at, &h, 0.0);
+        t2.gemm(1.0, &t1, &wa, 0.0);
+        h_next.copy_from(&h);
+        h_next += &t2;
+        // G + (A (W^-1 G)) A'.
+        t1.gemm(1.0, &ak, &wg, 0.0);
+        t2.gemm(1.0, &t1, &at, 0.0);
+        g_next.copy_from(&g);
+        g_next += &t2;
+        // A (W^-1 A).
+        a_next.gemm(1.0, &ak, &wa, 0.0);
+        // ||H_next - H||, ||H_next||.
+        t1.copy_from(&h_next);
+        t1 -= &h;
+        let diff = t1.norm();
+        let scale = h_next.norm();
+        if !scale.is_finite() || !a_next.iter().all(|x| x.is_finite()) {
+            return Err(breakdown);
+        }
+        std::mem::swap(&mut h, &mut h_next);
+        symmetrize(&mut h);
+        std::mem::swap(&mut g, &mut g_next);
+        symmetrize(&mut g);
+        std::mem::swap(&mut ak, &mut a_next);
+        change = diff / scale;
+        if change <= opts.tol {
+            break;
+        }
+    }
+    if change > opts.tol {
+        // Quadratic convergence stalls at rounding level; accept a change a
+        // little above tol only if the verification afterwards passes.
+        let nearly = change <= 1e-10;
+        if !nearly {
+            return Err(DareError::NoConvergence { iterations, change });
+        }
+    }
+    Ok((h, iterations))
+}
+
 /// `L = -(B'KB + R)^-1 B'KA` and the relative DARE residual of `K`.
 fn gain_and_residual(
     a: &DMatrix<f64>,
@@ -212,23 +360,37 @@ fn gain_and_residual(
     r: &DMatrix<f64>,
     k: &DMatrix<f64>,
 ) -> Result<(DMatrix<f64>, f64), DareError> {
+    // Explicit transposes: `*` goes through matrixmultiply for larger
+    // dynamic sizes, `tr_mul` does not.
+    let (at, bt) = (a.transpose(), b.transpose());
     let kb = k * b;
     let ka = k * a;
-    let mut s = b.transpose() * &kb + r;
+    // S = B'KB + R.
+    let mut s = &bt * &kb;
+    s += r;
     symmetrize(&mut s);
     let s_chol = s
         .cholesky()
         .ok_or(DareError::NotPositiveDefinite { which: "B'KB + R" })?;
-    let l = -s_chol.solve(&(b.transpose() * &ka));
-    // Res = Q + A'KA + A'KB L - K.
-    let res = q + a.transpose() * &ka + a.transpose() * &kb * &l - k;
+    let mut l = &bt * &ka;
+    s_chol.solve_mut(&mut l);
+    l.neg_mut();
+    // Res = ((Q + A'KA) + (A'KB) L) - K.
+    let mut res = &at * &ka;
+    res += q;
+    res += &(&at * &kb) * &l;
+    res -= k;
     let knorm = k.norm();
-    let residual = if knorm > 0.0 { res.norm() / knorm } else { f64::INFINITY };
+    let residual = if knorm > 0.0 {
+        res.norm() / knorm
+    } else {
+        f64::INFINITY
+    };
     Ok((l, residual))
 }
 
 /// `m <- (m + m') / 2`.
-fn symmetrize(m: &mut DMatrix<f64>) {
+fn symmetrize<D: Dim, S: StorageMut<f64, D, D>>(m: &mut Matrix<f64, D, D, S>) {
     let n = m.nrows();
     for i in 0..n {
         for j in (i + 1)..n {
@@ -265,7 +427,12 @@ mod tests {
         let r = DMatrix::identity(1, 1);
         let err = solve_dare(&a, &b, &q, &r).unwrap_err();
         assert!(
-            matches!(err, DareError::Breakdown { .. } | DareError::NoConvergence { .. } | DareError::NotStabilizing { .. }),
+            matches!(
+                err,
+                DareError::Breakdown { .. }
+                    | DareError::NoConvergence { .. }
+                    | DareError::NotStabilizing { .. }
+            ),
             "{err:?}"
         );
     }
@@ -280,9 +447,82 @@ mod tests {
     }
 
     #[test]
+    fn fixed_size_path_agrees_with_dynamic_path() {
+        use rand::SeedableRng;
+        use rand_chacha::ChaCha8Rng;
+        use rand_distr::{Distribution, StandardNormal};
+
+        let mut rng = ChaCha8Rng::seed_from_u64(2019);
+        let mut normal = |rows: usize, cols: usize, scale: f64| {
+            DMatrix::from_fn(rows, cols, |_, _| {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                scale * z
+            })
+        };
+        let opts = DareOptions::default();
+        let (mut solved, mut refused) = (0, 0);
+        for p in 1..=FIXED_MAX_P {
+            for r in 1..=5 {
+                for case in 0..40 {
+                    let scale = [0.01, 1.0, 3.0][case % 3];
+                    let mut a = normal(p, p, scale);
+                    let mut b = normal(p, r, scale);
+                    let mq = normal(p, p, 1.0);
+                    let q = &mq * mq.transpose() + DMatrix::identity(p, p) * 0.1;
+                    let mr = normal(r, r, 1.0);
+                    let rr = &mr * mr.transpose() + DMatrix::identity(r, r) * 0.1;
+                    if case % 4 == 3 {
+                        // Last state unstable and out of the input's reach.
+                        for j in 0..p {
+                            a[(p - 1, j)] = 0.0;
+                            a[(j, p - 1)] = 0.0;
+                        }
+                        a[(p - 1, p - 1)] = 1.5;
+                        b.row_mut(p - 1).fill(0.0);
+                    }
+                    let fixed = solve_impl(&a, &b, &q, &rr, opts, Path::Auto);
+                    let dynamic = solve_impl(&a, &b, &q, &rr, opts, Path::Dynamic);
+                    match (fixed, dynamic) {
+                        (Ok(f), Ok(d)) => {
+                            solved += 1;
+                            assert_eq!(f.iterations, d.iterations, "p={p} r={r} case {case}");
+                            assert!(
+                                (&f.k - &d.k).amax() <= 1e-12 * d.k.amax(),
+                                "p={p} r={r} case {case}"
+                            );
+                            assert!(
+                                (&f.l - &d.l).amax() <= 1e-12 * (1.0 + d.l.amax()),
+                                "p={p} r={r} case {case}"
+                            );
+                            assert!((f.closed_loop_rho - d.closed_loop_rho).abs() <= 1e-12);
+                            assert!(f.residual <= opts.max_residual && f.closed_loop_rho < 1.0);
+                        }
+                        (Err(f), Err(d)) => {
+                            refused += 1;
+                            assert_eq!(
+                                std::mem::discriminant(&f),
+                                std::mem::discriminant(&d),
+                                "p={p} r={r} case {case}: {f:?} vs {d:?}"
+                            );
+                        }
+                        (f, d) => panic!("p={p} r={r} case {case}: fixed {f:?}, dynamic {d:?}"),
+                    }
+                }
+            }
+        }
+        assert!(
+            solved >= 500 && refused >= 200,
+            "solved {solved}, refused {refused}"
+        );
+    }
+
+    #[test]
     fn non_finite_input_is_an_error() {
         let a = DMatrix::from_element(1, 1, f64::NAN);
         let one = DMatrix::from_element(1, 1, 1.0);
-        assert_eq!(solve_dare(&a, &one, &one, &one).unwrap_err(), DareError::NonFiniteInput);
+        assert_eq!(
+            solve_dare(&a, &one, &one, &one).unwrap_err(),
+            DareError::NonFiniteInput
+        );
     }
 }

@@ -1,0 +1,103 @@
+//! Command-line options shared by the launcher and the three processes
+//! (clap): a config file plus flags that override it.
+
+use std::path::PathBuf;
+
+use crate::algorithm::Method;
+use crate::config::{ConfigError, LoopConfig, MissPolicy, WaitStrategy};
+
+/// Options every loop process and the launcher understand.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct LoopArgs {
+    /// Loop name: the namespace of this loop's iceoryx2 services.
+    #[arg(long = "loop")]
+    pub loop_name: Option<String>,
+    /// Loop configuration file (TOML); flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// System file for the simulated plant (instead of [system] in the config).
+    #[arg(long)]
+    pub system: Option<PathBuf>,
+    /// Plant tick rate in Hz.
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// How processes wait for samples.
+    #[arg(long, value_enum)]
+    pub wait: Option<WaitStrategy>,
+    /// Input the plant applies when u(t) misses its deadline.
+    #[arg(long, value_enum)]
+    pub miss_policy: Option<MissPolicy>,
+    /// Steps to keep running after the learned gain is applied.
+    #[arg(long)]
+    pub settle_steps: Option<u64>,
+    /// Seed of the run (plant noise and exploration draws).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// SF or SP.
+    #[arg(long)]
+    pub method: Option<Method>,
+    /// Number of episodes k.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Standard deviation of the random gains (SF) or parameters (SP).
+    #[arg(long)]
+    pub sigma: Option<f64>,
+    /// Exploration horizon T (episodes of floor(T/k) steps).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// The plant stops ("diverged") when ||x|| exceeds this.
+    #[arg(long)]
+    pub safety_bound: Option<f64>,
+    /// Seconds to wait for peers.
+    #[arg(long)]
+    pub connect_timeout: Option<f64>,
+}
+
+impl LoopArgs {
+    /// The config file (or defaults) with every given flag applied, validated.
+    pub fn resolve(&self) -> Result<LoopConfig, ConfigError> {
+        let mut c = LoopConfig::load(self.config.as_deref())?;
+        if let Some(v) = &self.loop_name {
+            c.loop_name = v.clone();
+        }
+        if let Some(v) = &self.system {
+            c.system_file = Some(v.clone());
+            c.system = None;
+        }
+        if let Some(v) = self.rate_hz {
+            c.rate_hz = v;
+        }
+        if let Some(v) = self.wait {
+            c.wait = v;
+        }
+        if let Some(v) = self.miss_policy {
+            c.miss_policy = v;
+        }
+        if let Some(v) = self.settle_steps {
+            c.settle_steps = v;
+        }
+        if let Some(v) = self.seed {
+            c.seed = v;
+        }
+        if let Some(v) = self.method {
+            c.estimator.method = v;
+        }
+        if let Some(v) = self.episodes {
+            c.estimator.episodes = v;
+        }
+        if let Some(v) = self.sigma {
+            c.estimator.sigma = v;
+        }
+        if let Some(v) = self.horizon {
+            c.estimator.horizon = v;
+        }
+        if let Some(v) = self.safety_bound {
+            c.safety_bound = v;
+        }
+        if let Some(v) = self.connect_timeout {
+            c.connect_timeout_s = v;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}

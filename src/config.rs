@@ -1,0 +1,234 @@
+//! The live loop's configuration file (TOML), shared by the launcher and the
+//! three processes. Every key is optional; command-line flags override it.
+//!
+//! ```toml
+//! loop = "lab1"          # namespace of the loop's services
+//! rate_hz = 1000.0       # plant tick rate
+//! wait = "adaptive"      # spin | event | adaptive
+//! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
+//! settle_steps = 1000    # steps to keep running after the learned gain is applied
+//! seed = 1
+//! safety_bound = 1e100   # the plant stops ("diverged") when ||x|| exceeds it
+//!
+//! [estimator]
+//! method = "sf"          # sf | sp
+//! episodes = 4           # k
+//! sigma = 1.0
+//! horizon = 200          # T
+//!
+//! [system]               # the simulated plant; same keys as a system file
+//! a = [[...]]            # (or `system_file = "path.toml"` at top level)
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::algorithm::Method;
+use crate::system::{System, SystemError};
+
+/// How a process waits for its next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum WaitStrategy {
+    /// Busy-poll: lowest latency, one core per waiting process.
+    Spin,
+    /// Block on iceoryx2 events: no CPU while idle, a wake-up per hop.
+    Event,
+    /// Sleep until shortly before the sample is due, spin, then fall back to
+    /// an event wait if it is late.
+    Adaptive,
+}
+
+impl WaitStrategy {
+    pub fn name(self) -> &'static str {
+        match self {
+            WaitStrategy::Spin => "spin",
+            WaitStrategy::Event => "event",
+            WaitStrategy::Adaptive => "adaptive",
+        }
+    }
+}
+
+/// What the plant applies when `u(t)` misses its deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum MissPolicy {
+    /// Hold the last input received.
+    Hold,
+    /// Apply u = 0.
+    Zero,
+}
+
+/// `[estimator]` section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorSection {
+    pub method: Method,
+    pub episodes: usize,
+    pub sigma: f64,
+    pub horizon: usize,
+    /// Steps between the estimator's first sample and the first episode
+    /// (0: automatic, 20 ms worth of steps, at least 10).
+    pub lead_steps: u64,
+}
+
+impl Default for EstimatorSection {
+    fn default() -> Self {
+        EstimatorSection {
+            method: Method::Sf,
+            episodes: 4,
+            sigma: 1.0,
+            horizon: 200,
+            lead_steps: 0,
+        }
+    }
+}
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    #[serde(rename = "loop")]
+    pub loop_name: String,
+    pub rate_hz: f64,
+    pub wait: WaitStrategy,
+    pub miss_policy: MissPolicy,
+    pub settle_steps: u64,
+    pub seed: u64,
+    pub safety_bound: f64,
+    /// Seconds a process waits for its peers before giving up.
+    pub connect_timeout_s: f64,
+    pub system_file: Option<PathBuf>,
+    pub estimator: EstimatorSection,
+    /// Inline system (same keys as a system file).
+    pub system: Option<toml::Table>,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            loop_name: "default".into(),
+            rate_hz: 1000.0,
+            wait: WaitStrategy::Adaptive,
+            miss_policy: MissPolicy::Hold,
+            settle_steps: 1000,
+            seed: 1,
+            safety_bound: 1e100,
+            connect_timeout_s: 10.0,
+            system_file: None,
+            estimator: EstimatorSection::default(),
+            system: None,
+        }
+    }
+}
+
+/// Errors of the configuration file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config file {path} is not valid: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config: {0}")]
+    Invalid(String),
+    #[error("config: in the system: {0}")]
+    System(#[from] SystemError),
+}
+
+impl LoopConfig {
+    /// Loads `path`, or the defaults when `None`.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        let Some(path) = path else {
+            return Ok(LoopConfig::default());
+        };
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut cfg: LoopConfig = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        // A relative system_file is relative to the config file.
+        if let (Some(f), Some(dir)) = (&cfg.system_file, path.parent()) {
+            if f.is_relative() {
+                cfg.system_file = Some(dir.join(f));
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// Checks the values that do not need the system.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        crate::protocol::validate_loop_name(&self.loop_name).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= 1e6) {
+            return Err(ConfigError::Invalid(format!(
+                "rate_hz = {} must be in (0, 1e6]",
+                self.rate_hz
+            )));
+        }
+        if !(self.safety_bound.is_finite() && self.safety_bound > 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "safety_bound = {} must be a finite number > 0",
+                self.safety_bound
+            )));
+        }
+        if !(self.connect_timeout_s.is_finite() && self.connect_timeout_s > 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "connect_timeout_s = {} must be > 0",
+                self.connect_timeout_s
+            )));
+        }
+        if self.system.is_some() && self.system_file.is_some() {
+            return Err(ConfigError::Invalid(
+                "give either [system] or system_file, not both".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The plant's system: inline `[system]`, `system_file`, or the paper's.
+    pub fn system(&self) -> Result<System, ConfigError> {
+        if let Some(t) = &self.system {
+            let text = toml::to_string(t).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+            return Ok(System::from_toml_str(&text)?);
+        }
+        Ok(System::load_or_paper(self.system_file.as_deref())?)
+    }
+
+    /// Tick period in nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round().max(1.0) as u64
+    }
+
+    /// Serializes back to TOML (the launcher hands one file to all children).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_and_rejects_unknown_keys() {
+        let mut c = LoopConfig::default();
+        c.estimator.method = Method::Sp;
+        c.system = Some(toml::from_str(&System::paper().to_toml()).unwrap());
+        let back: LoopConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+        assert_eq!(back.system().unwrap(), System::paper());
+        assert!(toml::from_str::<LoopConfig>("bogus = 1").is_err());
+        let bad = LoopConfig {
+            rate_hz: -1.0,
+            ..LoopConfig::default()
+        };
+        assert!(bad.validate().is_err());
+    }
+}

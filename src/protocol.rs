@@ -1,0 +1,350 @@
+//! The wire protocol: `#[repr(C)]` payloads with explicit iceoryx2 type
+//! names, service names, and validation at the edge. docs/PROTOCOL.md is the
+//! normative description for other languages; this module is its Rust form.
+//!
+//! Knows nothing of iceoryx2 ports or nalgebra: plain arrays in, typed
+//! errors out.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of this protocol; a sample with another version is refused.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Largest state dimension p a loop carries.
+pub const MAX_STATES: usize = 16;
+/// Largest input dimension r a loop carries.
+pub const MAX_INPUTS: usize = 16;
+
+/// StateMsg flag: the plant's last sample; everyone stops after it.
+pub const STATE_FLAG_STOP: u32 = 1;
+/// InputMsg flag: the run is complete; the plant publishes one final state
+/// (with [`STATE_FLAG_STOP`]) and stops.
+pub const INPUT_FLAG_FINAL: u32 = 1;
+/// InputMsg flag: the controller had no gain for this step and sent u = 0.
+pub const INPUT_FLAG_NO_GAIN: u32 = 2;
+/// InputMsg flag: the gain applied is the learned gain.
+pub const INPUT_FLAG_LEARNED: u32 = 4;
+/// StateMsg flag: the input of the previous step missed its deadline (the
+/// plant applied its miss policy instead).
+pub const STATE_FLAG_MISSED_INPUT: u32 = 2;
+
+/// GainMsg kind: an exploration gain (episode `episode`).
+pub const GAIN_KIND_EXPLORATION: u32 = 0;
+/// GainMsg kind: the learned gain `L(theta_hat)`.
+pub const GAIN_KIND_LEARNED: u32 = 1;
+
+/// Common header of every sample (32 bytes).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerHeader")]
+pub struct Header {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// State dimension p (1..=MAX_STATES).
+    pub p: u32,
+    /// Input dimension r (1..=MAX_INPUTS).
+    pub r: u32,
+    /// Message-specific flags.
+    pub flags: u32,
+    /// Plant step this sample refers to (for a gain: the first step it applies to).
+    pub step: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the sample was published.
+    pub timestamp_ns: u64,
+}
+
+/// Plant -> controller, estimator: the state `x(step)`.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerState")]
+pub struct StateMsg {
+    pub header: Header,
+    /// The plant's tick period in nanoseconds (lets receivers predict the next sample).
+    pub period_ns: u64,
+    /// `gain_id` of the input applied in the step that produced this state
+    /// (`u(step - 1)`); 0 when that input was missing (deadline miss) or
+    /// carried no gain. The estimator fits only pairs whose input it scheduled.
+    pub applied_gain_id: u64,
+    /// `x[0..p]`; the rest is zero.
+    pub x: [f64; MAX_STATES],
+}
+
+/// Controller -> plant: the input `u(step)`.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerInput")]
+pub struct InputMsg {
+    pub header: Header,
+    /// `timestamp_ns` of the state this input answers.
+    pub state_timestamp_ns: u64,
+    /// `gain_id` of the gain applied (0: none).
+    pub gain_id: u64,
+    /// Exploration episode of that gain, or `u32::MAX` (learned gain / none).
+    pub episode: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// `u[0..r]`; the rest is zero.
+    pub u: [f64; MAX_INPUTS],
+}
+
+/// Estimator -> controller: a gain `L` (r x p, row-major) to apply from
+/// `header.step` on.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerGain")]
+pub struct GainMsg {
+    pub header: Header,
+    /// Unique, increasing id of this gain within the run (>= 1).
+    pub gain_id: u64,
+    /// [`GAIN_KIND_EXPLORATION`] or [`GAIN_KIND_LEARNED`].
+    pub kind: u32,
+    /// Exploration episode index (0-based); unused for the learned gain.
+    pub episode: u32,
+    /// Learned gain only: steps to keep running after it is applied.
+    pub settle_steps: u64,
+    /// `L[i][j]` at `l[i * p + j]`, i < r, j < p.
+    pub l: [f64; MAX_STATES * MAX_INPUTS],
+}
+
+/// Service names of one loop, all under `stabilizer/<loop>/`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    pub state: String,
+    pub input: String,
+    pub gain: String,
+    pub state_event: String,
+    pub input_event: String,
+}
+
+/// Why a sample or a name was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProtocolError {
+    #[error("protocol version {got} is not supported (this build speaks version {PROTOCOL_VERSION}); update the sender or this service")]
+    Version { got: u32 },
+    #[error("dimensions p = {p}, r = {r} are out of range (1..={MAX_STATES} states, 1..={MAX_INPUTS} inputs)")]
+    DimensionRange { p: u32, r: u32 },
+    #[error("dimensions changed: the loop runs with p = {want_p}, r = {want_r}, the sample says p = {p}, r = {r}")]
+    DimensionMismatch { want_p: u32, want_r: u32, p: u32, r: u32 },
+    #[error("{what}[{index}] is {value}, not a finite number")]
+    NonFinite { what: &'static str, index: usize, value: f64 },
+    #[error("gain kind {0} is unknown (0 = exploration, 1 = learned)")]
+    GainKind(u32),
+    #[error("loop name `{0}` is invalid: use 1 to 64 characters from A-Z, a-z, 0-9, '-' and '_'")]
+    LoopName(String),
+}
+
+impl ServiceNames {
+    /// The names of loop `name` (validated).
+    pub fn new(name: &str) -> Result<Self, ProtocolError> {
+        validate_loop_name(name)?;
+        let base = format!("stabilizer/{name}");
+        Ok(ServiceNames {
+            state: format!("{base}/state"),
+            input: format!("{base}/input"),
+            gain: format!("{base}/gain"),
+            state_event: format!("{base}/state.event"),
+            input_event: format!("{base}/input.event"),
+        })
+    }
+}
+
+/// 1 to 64 characters of `[A-Za-z0-9_-]`.
+pub fn validate_loop_name(name: &str) -> Result<(), ProtocolError> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    if ok { Ok(()) } else { Err(ProtocolError::LoopName(name.to_string())) }
+}
+
+impl Header {
+    pub fn new(p: usize, r: usize, step: u64, timestamp_ns: u64, flags: u32) -> Self {
+        Header {
+            version: PROTOCOL_VERSION,
+            p: p as u32,
+            r: r as u32,
+            flags,
+            step,
+            timestamp_ns,
+        }
+    }
+
+    /// Version and dimension range; with `expect = Some((p, r))` also equality.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<(usize, usize), ProtocolError> {
+        if self.version != PROTOCOL_VERSION {
+            return Err(ProtocolError::Version { got: self.version });
+        }
+        let (p, r) = (self.p as usize, self.r as usize);
+        if !(1..=MAX_STATES).contains(&p) || !(1..=MAX_INPUTS).contains(&r) {
+            return Err(ProtocolError::DimensionRange { p: self.p, r: self.r });
+        }
+        if let Some((wp, wr)) = expect {
+            if (wp, wr) != (p, r) {
+                return Err(ProtocolError::DimensionMismatch {
+                    want_p: wp as u32,
+                    want_r: wr as u32,
+                    p: self.p,
+                    r: self.r,
+                });
+            }
+        }
+        Ok((p, r))
+    }
+}
+
+fn check_finite(what: &'static str, v: &[f64]) -> Result<(), ProtocolError> {
+    match v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        Some((index, &value)) => Err(ProtocolError::NonFinite { what, index, value }),
+        None => Ok(()),
+    }
+}
+
+impl StateMsg {
+    pub fn new(header: Header, period_ns: u64, applied_gain_id: u64, x: &[f64]) -> Self {
+        let mut m = StateMsg {
+            header,
+            period_ns,
+            applied_gain_id,
+            x: [0.0; MAX_STATES],
+        };
+        m.x[..x.len()].copy_from_slice(x);
+        m
+    }
+
+    /// Validates the header and the state values; returns `x[0..p]`.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<&[f64], ProtocolError> {
+        let (p, _) = self.header.validate(expect)?;
+        let x = &self.x[..p];
+        check_finite("x", x)?;
+        Ok(x)
+    }
+}
+
+impl InputMsg {
+    pub fn new(header: Header, state_timestamp_ns: u64, gain_id: u64, episode: u32, u: &[f64]) -> Self {
+        let mut m = InputMsg {
+            header,
+            state_timestamp_ns,
+            gain_id,
+            episode,
+            reserved: 0,
+            u: [0.0; MAX_INPUTS],
+        };
+        m.u[..u.len()].copy_from_slice(u);
+        m
+    }
+
+    /// Validates the header and the input values; returns `u[0..r]`.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<&[f64], ProtocolError> {
+        let (_, r) = self.header.validate(expect)?;
+        let u = &self.u[..r];
+        check_finite("u", u)?;
+        Ok(u)
+    }
+}
+
+impl GainMsg {
+    /// `l` is r x p row-major.
+    pub fn new(header: Header, gain_id: u64, kind: u32, episode: u32, settle_steps: u64, l: &[f64]) -> Self {
+        let mut m = GainMsg {
+            header,
+            gain_id,
+            kind,
+            episode,
+            settle_steps,
+            l: [0.0; MAX_STATES * MAX_INPUTS],
+        };
+        m.l[..l.len()].copy_from_slice(l);
+        m
+    }
+
+    /// Validates; returns the r x p gain, row-major.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<&[f64], ProtocolError> {
+        let (p, r) = self.header.validate(expect)?;
+        if self.kind != GAIN_KIND_EXPLORATION && self.kind != GAIN_KIND_LEARNED {
+            return Err(ProtocolError::GainKind(self.kind));
+        }
+        let l = &self.l[..p * r];
+        check_finite("l", l)?;
+        Ok(l)
+    }
+}
+
+/// Decodes raw bytes as a payload (for fuzzing and foreign senders): `None`
+/// if the length is wrong. The result still has to be validated.
+pub fn state_from_bytes(bytes: &[u8]) -> Option<StateMsg> {
+    from_bytes(bytes)
+}
+
+/// See [`state_from_bytes`].
+pub fn input_from_bytes(bytes: &[u8]) -> Option<InputMsg> {
+    from_bytes(bytes)
+}
+
+/// See [`state_from_bytes`].
+pub fn gain_from_bytes(bytes: &[u8]) -> Option<GainMsg> {
+    from_bytes(bytes)
+}
+
+fn from_bytes<T: Copy>(bytes: &[u8]) -> Option<T> {
+    if bytes.len() != std::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: T is a repr(C) struct of integers and f64 only (every bit
+    // pattern is a valid value), the length matches, and read_unaligned
+    // needs no alignment.
+    Some(unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_is_what_protocol_md_documents() {
+        use std::mem::{align_of, size_of};
+        assert_eq!(size_of::<Header>(), 32);
+        assert_eq!(size_of::<StateMsg>(), 32 + 16 + 8 * MAX_STATES);
+        assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
+        assert_eq!(size_of::<GainMsg>(), 32 + 8 + 4 + 4 + 8 + 8 * MAX_STATES * MAX_INPUTS);
+        assert_eq!(align_of::<StateMsg>(), 8);
+        assert_eq!(std::mem::offset_of!(StateMsg, x), 48);
+        assert_eq!(std::mem::offset_of!(InputMsg, u), 56);
+        assert_eq!(std::mem::offset_of!(GainMsg, l), 56);
+    }
+
+    #[test]
+    fn validation_rejects_bad_samples() {
+        let h = Header::new(3, 2, 7, 1, 0);
+        let mut s = StateMsg::new(h, 1000, 0, &[1.0, 2.0, 3.0]);
+        assert_eq!(s.validate(Some((3, 2))).unwrap(), &[1.0, 2.0, 3.0]);
+        assert!(matches!(s.validate(Some((4, 2))), Err(ProtocolError::DimensionMismatch { .. })));
+        s.x[1] = f64::NAN;
+        assert!(matches!(s.validate(None), Err(ProtocolError::NonFinite { what: "x", index: 1, .. })));
+        let mut bad = StateMsg::new(h, 1000, 0, &[0.0; 3]);
+        bad.header.version = 9;
+        assert_eq!(bad.validate(None).unwrap_err(), ProtocolError::Version { got: 9 });
+        bad.header = Header::new(0, 2, 0, 0, 0);
+        assert!(matches!(bad.validate(None), Err(ProtocolError::DimensionRange { .. })));
+        let g = GainMsg::new(Header::new(3, 2, 0, 0, 0), 1, 7, 0, 0, &[0.0; 6]);
+        assert_eq!(g.validate(None).unwrap_err(), ProtocolError::GainKind(7));
+    }
+
+    #[test]
+    fn loop_names_are_checked() {
+        assert!(ServiceNames::new("lab-1_a").is_ok());
+        for bad in ["", "a/b", "with space", &"x".repeat(65)] {
+            assert!(ServiceNames::new(bad).is_err(), "{bad}");
+        }
+        assert_eq!(ServiceNames::new("x").unwrap().state, "stabilizer/x/state");
+    }
+
+    #[test]
+    fn bytes_round_trip() {
+        let s = StateMsg::new(Header::new(2, 1, 5, 9, 0), 10, 0, &[1.5, -2.0]);
+        let bytes: Vec<u8> = unsafe {
+            std::slice::from_raw_parts((&s as *const StateMsg).cast::<u8>(), std::mem::size_of::<StateMsg>())
+        }
+        .to_vec();
+        assert_eq!(state_from_bytes(&bytes), Some(s));
+        assert_eq!(state_from_bytes(&bytes[1..]), None);
+    }
+}

@@ -1,0 +1,416 @@
+//! The plant process: a fixed-rate clock (absolute deadlines: sleep to
+//! shortly before each tick, spin to the exact tick), publishes `x(t)`,
+//! waits for `u(t)` until the tick's deadline, steps the simulated plant,
+//! and measures the round trip of every step.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{RateLimitedLog, RoleError, log};
+use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
+use crate::config::{MissPolicy, WaitStrategy};
+use crate::protocol::{
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
+};
+use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
+use crate::sim::SimPlant;
+use crate::system::System;
+use crate::transport::{Role, Transport};
+
+/// How the plant runs.
+#[derive(Debug, Clone)]
+pub struct PlantOptions {
+    pub loop_name: String,
+    pub period_ns: u64,
+    pub wait: WaitStrategy,
+    pub miss_policy: MissPolicy,
+    /// Stop after this many steps even if no final input came.
+    pub max_steps: Option<u64>,
+    /// Subscribers (controller + estimator) to wait for before the first tick.
+    pub min_subscribers: usize,
+    pub connect_timeout: Duration,
+    pub seed: u64,
+    /// Stop with outcome "diverged" when ||x|| exceeds this.
+    pub safety_bound: f64,
+    /// Write every step to this CSV.
+    pub record: Option<PathBuf>,
+    /// Write the JSON report here at the end.
+    pub report: Option<PathBuf>,
+    /// Sleep until this long before each tick, then spin.
+    pub wake_margin_ns: u64,
+    /// Adaptive: spin this long for u(t) before falling back to an event wait.
+    pub spin_budget_ns: u64,
+}
+
+/// What the plant saw; written as JSON.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct PlantReport {
+    pub pid: u32,
+    /// finished | stopped | diverged | error
+    pub outcome: String,
+    pub error: Option<String>,
+    pub p: usize,
+    pub r: usize,
+    pub rate_hz: f64,
+    pub wait: String,
+    pub miss_policy: String,
+    pub steps: u64,
+    pub deadline_misses: u64,
+    /// Publication of x(t) to reception of u(t), every step that got its input.
+    pub latency_ns: LatencySummary,
+    /// Actual minus scheduled tick time.
+    pub tick_jitter_ns: LatencySummary,
+    /// Inputs for an earlier step, discarded.
+    pub stale_inputs: u64,
+    /// Inputs refused by validation (see `rejections`).
+    pub rejected_inputs: u64,
+    pub rejections: std::collections::BTreeMap<String, u64>,
+    /// First step whose input carried the learned gain.
+    pub switch_step: Option<u64>,
+    pub norm_at_switch: Option<f64>,
+    /// RMS of ||x|| over the second half of the steps after the switch.
+    pub settled_rms_norm: Option<f64>,
+    /// RMS of ||x|| over the exploration (before the switch).
+    pub exploration_rms_norm: Option<f64>,
+    /// Steps after the switch until ||x|| first fell below 3x the settled RMS.
+    pub steps_to_settle: Option<u64>,
+    pub peak_norm: f64,
+    pub final_norm: f64,
+    pub cpu_time_ns: u64,
+    pub wall_time_ns: u64,
+    /// Timestamp (CLOCK_MONOTONIC ns) of the first tick.
+    pub start_ns: u64,
+    pub cleaned_dead_nodes: u64,
+}
+
+/// Runs the plant until the final input, a signal, `max_steps`, or divergence.
+pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
+    set_timer_slack_ns(1);
+    let (p, r) = (system.p(), system.r_dim());
+    if p > crate::protocol::MAX_STATES || r > crate::protocol::MAX_INPUTS {
+        return Err(RoleError::Invalid(format!(
+            "the system has p = {p}, r = {r}; the wire protocol carries at most {} states and {} inputs",
+            crate::protocol::MAX_STATES,
+            crate::protocol::MAX_INPUTS
+        )));
+    }
+    let transport = Transport::open(&opts.loop_name, Role::Plant)?;
+    let state_pub = transport.state_publisher()?;
+    let input_sub = transport.input_subscriber()?;
+    let state_notifier = transport.state_notifier()?;
+    let input_listener = transport.input_listener()?;
+    let mut report = PlantReport {
+        pid: std::process::id(),
+        p,
+        r,
+        rate_hz: 1e9 / opts.period_ns as f64,
+        wait: opts.wait.name().into(),
+        miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
+        cleaned_dead_nodes: transport.cleaned_dead_nodes(),
+        ..PlantReport::default()
+    };
+    let mut recorder = match &opts.record {
+        Some(path) => {
+            let f = std::fs::File::create(path).map_err(|source| RoleError::Io {
+                path: path.clone(),
+                source,
+            })?;
+            let mut w = std::io::BufWriter::new(f);
+            let xs: Vec<String> = (0..p).map(|i| format!("x{i}")).collect();
+            let us: Vec<String> = (0..r).map(|i| format!("u{i}")).collect();
+            let _ = writeln!(w, "step,time_ns,{},{},gain_id,episode,latency_ns,missed", xs.join(","), us.join(","));
+            Some((w, path.clone()))
+        }
+        None => None,
+    };
+
+    // Wait for the controller (input publisher) and the subscribers.
+    log(
+        "plant",
+        &format!(
+            "loop `{}`: waiting up to {:.0} s for a controller and {} subscriber(s)",
+            opts.loop_name,
+            opts.connect_timeout.as_secs_f64(),
+            opts.min_subscribers
+        ),
+    );
+    let give_up = now_ns() + opts.connect_timeout.as_nanos() as u64;
+    while transport.input_publishers() < 1 || transport.state_subscribers() < opts.min_subscribers {
+        if now_ns() > give_up {
+            return Err(RoleError::Timeout(format!(
+                "no controller/estimator connected to loop `{}` within {:.0} s (input publishers: {}, state subscribers: {} of {}); start stabilizer-controller and stabilizer-estimator with --loop {}",
+                opts.loop_name,
+                opts.connect_timeout.as_secs_f64(),
+                transport.input_publishers(),
+                transport.state_subscribers(),
+                opts.min_subscribers,
+                opts.loop_name
+            )));
+        }
+        if !transport.sleep(Duration::from_millis(5)) {
+            report.outcome = "stopped".into();
+            return finish(report, opts);
+        }
+    }
+    log(
+        "plant",
+        &format!("peers connected; ticking at {:.0} Hz, wait strategy {}", report.rate_hz, opts.wait.name()),
+    );
+
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x706c_616e_74);
+    let mut plant = SimPlant::new(system);
+    let mut x = system.x0.as_slice().to_vec();
+    let mut u = vec![0.0; r];
+    let mut applied_gain_id = 0u64;
+    let mut missed_prev = false;
+    let mut latency = LatencyHistogram::new();
+    let mut jitter = LatencyHistogram::new();
+    let mut rejects = RateLimitedLog::default();
+    let mut norms: Vec<f64> = Vec::new();
+    let period = opts.period_ns;
+    let cpu0 = crate::clock::cpu_time_ns();
+    let t0 = now_ns() + 2 * period.max(1_000_000);
+    report.start_ns = t0;
+    let mut step: u64 = 0;
+    let mut final_input = false;
+    loop {
+        let tick = t0 + step * period;
+        sleep_then_spin_until_ns(tick, opts.wake_margin_ns);
+        let now = now_ns();
+        jitter.record(now - tick);
+        let mut flags = 0;
+        if missed_prev {
+            flags |= STATE_FLAG_MISSED_INPUT;
+        }
+        let pub_ts = now_ns();
+        let msg = StateMsg::new(Header::new(p, r, step, pub_ts, flags), period, applied_gain_id, &x);
+        state_pub.send(&msg)?;
+        if opts.wait == WaitStrategy::Event {
+            state_notifier.notify()?;
+        }
+        let deadline = tick + period - (period / 10).min(20_000);
+        let got = wait_input(
+            &input_sub,
+            &input_listener,
+            &state_notifier,
+            opts,
+            step,
+            pub_ts,
+            deadline,
+            (p, r),
+            &mut report,
+            &mut rejects,
+        )?;
+        let mut lat_ns = 0;
+        match got {
+            Some((recv_ts, input)) => {
+                lat_ns = recv_ts - pub_ts;
+                latency.record(lat_ns);
+                u.copy_from_slice(&input.u[..r]);
+                applied_gain_id = input.gain_id;
+                missed_prev = false;
+                if input.header.flags & INPUT_FLAG_LEARNED != 0 && report.switch_step.is_none() {
+                    report.switch_step = Some(step);
+                    report.norm_at_switch = Some(norm(&x));
+                    log("plant", &format!("learned gain applied from step {step}"));
+                }
+                if input.header.flags & INPUT_FLAG_FINAL != 0 {
+                    final_input = true;
+                }
+                if let Some((w, _)) = recorder.as_mut() {
+                    record_row(w, step, pub_ts - t0, &x, &u, input.gain_id, input.episode, lat_ns, false);
+                }
+            }
+            None => {
+                report.deadline_misses += 1;
+                if opts.miss_policy == MissPolicy::Zero {
+                    u.iter_mut().for_each(|v| *v = 0.0);
+                }
+                applied_gain_id = 0;
+                missed_prev = true;
+                if report.deadline_misses <= 5 {
+                    log("plant", &format!("deadline miss at step {step} ({:?} policy)", opts.miss_policy));
+                }
+                if let Some((w, _)) = recorder.as_mut() {
+                    record_row(w, step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, true);
+                }
+            }
+        }
+        norms.push(norm(&x));
+        let _ = lat_ns;
+        match plant.step_input(&u, &mut rng) {
+            Some(next) => x = next,
+            None => x.iter_mut().for_each(|v| *v = f64::INFINITY),
+        }
+        step += 1;
+        let n = norm(&x);
+        let stop_reason = if !(n <= opts.safety_bound) {
+            Some("diverged")
+        } else if final_input {
+            Some("finished")
+        } else if transport.stop_requested() {
+            Some("stopped")
+        } else if opts.max_steps.is_some_and(|m| step >= m) {
+            Some("finished")
+        } else {
+            None
+        };
+        if let Some(reason) = stop_reason {
+            report.outcome = reason.into();
+            if reason == "diverged" {
+                log(
+                    "plant",
+                    &format!(
+                        "state norm {n:.3e} exceeds the safety bound {:.1e} at step {step}: stopping (diverged)",
+                        opts.safety_bound
+                    ),
+                );
+            }
+            // The final state; its values are only sent when finite.
+            let xs: Vec<f64> = if x.iter().all(|v| v.is_finite()) { x.clone() } else { vec![0.0; p] };
+            let stop = StateMsg::new(
+                Header::new(p, r, step, now_ns(), STATE_FLAG_STOP),
+                period,
+                applied_gain_id,
+                &xs,
+            );
+            state_pub.send(&stop)?;
+            state_notifier.notify()?;
+            break;
+        }
+    }
+    report.steps = step;
+    report.final_norm = norm(&x);
+    report.peak_norm = norms.iter().copied().fold(0.0, f64::max);
+    report.latency_ns = latency.summary();
+    report.tick_jitter_ns = jitter.summary();
+    report.rejections = rejects.counts();
+    report.wall_time_ns = now_ns() - t0;
+    report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
+    settle_metrics(&mut report, &norms);
+    if let Some((mut w, path)) = recorder {
+        w.flush().map_err(|source| RoleError::Io { path, source })?;
+    }
+    finish(report, opts)
+}
+
+fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
+    if let Some(path) = &opts.report {
+        write_json_atomic(path, &report).map_err(|source| RoleError::Io {
+            path: path.clone(),
+            source,
+        })?;
+    }
+    Ok(report)
+}
+
+/// Euclidean norm without overflow for huge states (scaled by the largest entry).
+fn norm(x: &[f64]) -> f64 {
+    let m = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    if m == 0.0 || !m.is_finite() {
+        return m;
+    }
+    m * x.iter().map(|v| (v / m) * (v / m)).sum::<f64>().sqrt()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record_row(
+    w: &mut impl Write,
+    step: u64,
+    t: u64,
+    x: &[f64],
+    u: &[f64],
+    gain_id: u64,
+    episode: u32,
+    lat: u64,
+    missed: bool,
+) {
+    let mut line = format!("{step},{t}");
+    for v in x.iter().chain(u) {
+        line.push_str(&format!(",{v}"));
+    }
+    let ep = if episode == u32::MAX { String::from("learned_or_none") } else { episode.to_string() };
+    line.push_str(&format!(",{gain_id},{ep},{lat},{}\n", missed as u8));
+    let _ = w.write_all(line.as_bytes());
+}
+
+/// Decay of the state norm after the learned gain was switched in.
+fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
+    let Some(s) = report.switch_step else { return };
+    let s = s as usize;
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    if s > 0 {
+        report.exploration_rms_norm = Some(rms(&norms[..s.min(norms.len())]));
+    }
+    if norms.len() > s + 2 {
+        let after = &norms[s..];
+        let settled = rms(&after[after.len() / 2..]);
+        report.settled_rms_norm = Some(settled);
+        report.steps_to_settle = after.iter().position(|n| *n <= 3.0 * settled).map(|i| i as u64);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn wait_input(
+    sub: &crate::transport::Subscriber<InputMsg>,
+    listener: &crate::transport::Listener,
+    state_notifier: &crate::transport::Notifier,
+    opts: &PlantOptions,
+    step: u64,
+    pub_ts: u64,
+    deadline: u64,
+    dims: (usize, usize),
+    report: &mut PlantReport,
+    rejects: &mut RateLimitedLog,
+) -> Result<Option<(u64, InputMsg)>, RoleError> {
+    let spin_until = match opts.wait {
+        WaitStrategy::Spin => deadline,
+        WaitStrategy::Event => pub_ts,
+        WaitStrategy::Adaptive => (pub_ts + opts.spin_budget_ns).min(deadline),
+    };
+    let mut notified = opts.wait != WaitStrategy::Adaptive;
+    loop {
+        while let Some(sample) = sub.receive()? {
+            let recv = now_ns();
+            let msg: InputMsg = *sample;
+            drop(sample);
+            if let Err(e) = msg.validate(Some(dims)) {
+                report.rejected_inputs += 1;
+                rejects.log("plant", "invalid_input", &format!("refused input for step {}: {e}", msg.header.step));
+                continue;
+            }
+            if msg.header.step == step {
+                return Ok(Some((recv, msg)));
+            }
+            if msg.header.step < step {
+                report.stale_inputs += 1;
+            } else {
+                report.rejected_inputs += 1;
+                rejects.log(
+                    "plant",
+                    "future_input",
+                    &format!("refused input for future step {} (now at {step})", msg.header.step),
+                );
+            }
+        }
+        let now = now_ns();
+        if now >= deadline {
+            return Ok(None);
+        }
+        if now < spin_until {
+            std::hint::spin_loop();
+            continue;
+        }
+        if !notified {
+            // Adaptive fallback: wake a controller that went to sleep.
+            state_notifier.notify()?;
+            notified = true;
+        }
+        listener.wait(Duration::from_nanos(deadline - now))?;
+    }
+}

@@ -1,0 +1,467 @@
+//! The only user of iceoryx2: the node of one process, the services of one
+//! loop, typed publishers/subscribers, event notifiers/listeners, and the
+//! clean-up of resources left behind by dead processes.
+//!
+//! Every service of loop `L` lives under `stabilizer/L/` (see
+//! [`crate::protocol::ServiceNames`]), so loops with different names never
+//! see each other's samples. Each data service allows exactly one publisher:
+//! a second plant, controller or estimator on the same loop is refused.
+
+use std::time::Duration;
+
+use iceoryx2::node::NodeView;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+
+use crate::protocol::{GainMsg, InputMsg, ProtocolError, ServiceNames, StateMsg};
+
+/// The iceoryx2 service flavour used everywhere (inter-process, ports are
+/// used from the thread that created them).
+pub type Svc = ipc::Service;
+
+/// A received sample, read in place from shared memory (derefs to the payload).
+pub type Sample<T> = iceoryx2::sample::Sample<Svc, T, ()>;
+
+/// Subscriber buffer of the state service: the estimator may fall this many
+/// samples behind before the oldest are overwritten (and counted as lost).
+pub const STATE_BUFFER: usize = 8192;
+/// Gains kept for late or restarted controllers.
+pub const GAIN_HISTORY: usize = 8;
+
+/// Errors of the transport layer.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+    #[error("cannot create the iceoryx2 node `{name}`: {message}; is /dev/shm writable and not full?")]
+    Node { name: String, message: String },
+    #[error("cannot open service `{service}`: {message}")]
+    Service { service: String, message: String },
+    #[error(
+        "another {role} is already running on loop `{loop_name}` (service `{service}` allows one publisher); stop it first or use another --loop name"
+    )]
+    AlreadyRunning {
+        role: &'static str,
+        loop_name: String,
+        service: String,
+    },
+    #[error("cannot create a {what} on `{service}`: {message}")]
+    Port {
+        what: &'static str,
+        service: String,
+        message: String,
+    },
+    #[error("cannot send on `{service}`: {message}")]
+    Send { service: String, message: String },
+    #[error("cannot receive on `{service}`: {message}")]
+    Receive { service: String, message: String },
+}
+
+/// Which process this is (for node names and messages).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Plant,
+    Controller,
+    Estimator,
+    Monitor,
+}
+
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Plant => "plant",
+            Role::Controller => "controller",
+            Role::Estimator => "estimator",
+            Role::Monitor => "monitor",
+        }
+    }
+}
+
+type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>;
+type EventService = iceoryx2::service::port_factory::event::PortFactory<Svc>;
+
+/// One process's view of one loop.
+pub struct Transport {
+    node: Node<Svc>,
+    loop_name: String,
+    role: Role,
+    names: ServiceNames,
+    state: PubSub<StateMsg>,
+    input: PubSub<InputMsg>,
+    gain: PubSub<GainMsg>,
+    state_event: EventService,
+    input_event: EventService,
+    cleaned: u64,
+}
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, default: errors only
+/// (iceoryx2 otherwise warns on every start that no config file exists).
+pub fn init_logging() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+/// Removes the resources of every dead iceoryx2 node on this machine
+/// (processes killed with SIGKILL leave them behind); returns how many.
+pub fn cleanup_dead_nodes() -> u64 {
+    let mut cleaned = 0;
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+fn service_err(service: &str) -> impl Fn(String) -> TransportError + '_ {
+    move |message| TransportError::Service {
+        service: service.to_string(),
+        message,
+    }
+}
+
+impl Transport {
+    /// Creates this process's node and opens (or creates) every service of
+    /// loop `loop_name`, after removing stale resources of dead nodes.
+    pub fn open(loop_name: &str, role: Role) -> Result<Self, TransportError> {
+        init_logging();
+        let names = ServiceNames::new(loop_name)?;
+        let cleaned = cleanup_dead_nodes();
+        let node_name = format!("stabilizer-{loop_name}-{}", role.name());
+        let node = NodeName::new(&node_name)
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|n| {
+                NodeBuilder::new()
+                    .name(&n)
+                    .create::<Svc>()
+                    .map_err(|e| format!("{e:?}"))
+            })
+            .map_err(|message| TransportError::Node {
+                name: node_name.clone(),
+                message,
+            })?;
+        // Install the signal handler now (iceoryx2 does it on the first wait):
+        // a SIGTERM from here on is a clean termination request.
+        let _ = node.wait(Duration::ZERO);
+
+        let state = Self::pubsub::<StateMsg>(&node, &names.state, STATE_BUFFER, 0)?;
+        let input = Self::pubsub::<InputMsg>(&node, &names.input, 64, 0)?;
+        let gain = Self::pubsub::<GainMsg>(&node, &names.gain, 64, GAIN_HISTORY)?;
+        let state_event = Self::event(&node, &names.state_event)?;
+        let input_event = Self::event(&node, &names.input_event)?;
+        Ok(Transport {
+            node,
+            loop_name: loop_name.to_string(),
+            role,
+            names,
+            state,
+            input,
+            gain,
+            state_event,
+            input_event,
+            cleaned,
+        })
+    }
+
+    fn pubsub<T: ZeroCopySend + std::fmt::Debug + 'static>(
+        node: &Node<Svc>,
+        name: &str,
+        buffer: usize,
+        history: usize,
+    ) -> Result<PubSub<T>, TransportError> {
+        let err = service_err(name);
+        let sname = ServiceName::new(name).map_err(|e| err(format!("{e:?}")))?;
+        node.service_builder(&sname)
+            .publish_subscribe::<T>()
+            .max_publishers(1)
+            .max_subscribers(8)
+            .max_nodes(16)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .open_or_create()
+            .map_err(|e| {
+                err(format!(
+                    "{e:?} (a process of another stabilizer version may hold it with other settings; stop it, or use another --loop name)"
+                ))
+            })
+    }
+
+    fn event(node: &Node<Svc>, name: &str) -> Result<EventService, TransportError> {
+        let err = service_err(name);
+        let sname = ServiceName::new(name).map_err(|e| err(format!("{e:?}")))?;
+        node.service_builder(&sname)
+            .event()
+            .open_or_create()
+            .map_err(|e| err(format!("{e:?}")))
+    }
+
+    pub fn loop_name(&self) -> &str {
+        &self.loop_name
+    }
+
+    pub fn names(&self) -> &ServiceNames {
+        &self.names
+    }
+
+    /// Dead nodes whose resources were removed when this transport opened.
+    pub fn cleaned_dead_nodes(&self) -> u64 {
+        self.cleaned
+    }
+
+    /// Removes stale resources of dead nodes now (e.g. after a peer vanished).
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    /// Sleeps up to `d`; `false` once SIGINT or SIGTERM asked this process to stop.
+    pub fn sleep(&self, d: Duration) -> bool {
+        self.node.wait(d).is_ok()
+    }
+
+    /// `true` once SIGINT or SIGTERM asked this process to stop (no syscall).
+    pub fn stop_requested(&self) -> bool {
+        self.node.wait(Duration::ZERO).is_err()
+    }
+
+    fn publisher<T: ZeroCopySend + std::fmt::Debug + 'static>(
+        &self,
+        svc: &PubSub<T>,
+        service: &str,
+    ) -> Result<Publisher<T>, TransportError> {
+        match svc.publisher_builder().create() {
+            Ok(p) => Ok(Publisher {
+                inner: p,
+                service: service.to_string(),
+            }),
+            Err(iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                Err(TransportError::AlreadyRunning {
+                    role: self.role.name(),
+                    loop_name: self.loop_name.clone(),
+                    service: service.to_string(),
+                })
+            }
+            Err(e) => Err(TransportError::Port {
+                what: "publisher",
+                service: service.to_string(),
+                message: format!("{e:?}"),
+            }),
+        }
+    }
+
+    fn subscriber<T: ZeroCopySend + std::fmt::Debug + 'static>(
+        &self,
+        svc: &PubSub<T>,
+        service: &str,
+        buffer: usize,
+    ) -> Result<Subscriber<T>, TransportError> {
+        svc.subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map(|s| Subscriber {
+                inner: s,
+                service: service.to_string(),
+            })
+            .map_err(|e| TransportError::Port {
+                what: "subscriber",
+                service: service.to_string(),
+                message: format!("{e:?}"),
+            })
+    }
+
+    pub fn state_publisher(&self) -> Result<Publisher<StateMsg>, TransportError> {
+        self.publisher(&self.state, &self.names.state)
+    }
+
+    /// `buffer`: samples kept before the oldest is overwritten.
+    pub fn state_subscriber(&self, buffer: usize) -> Result<Subscriber<StateMsg>, TransportError> {
+        self.subscriber(&self.state, &self.names.state, buffer.min(STATE_BUFFER))
+    }
+
+    pub fn input_publisher(&self) -> Result<Publisher<InputMsg>, TransportError> {
+        self.publisher(&self.input, &self.names.input)
+    }
+
+    pub fn input_subscriber(&self) -> Result<Subscriber<InputMsg>, TransportError> {
+        self.subscriber(&self.input, &self.names.input, 64)
+    }
+
+    pub fn gain_publisher(&self) -> Result<Publisher<GainMsg>, TransportError> {
+        self.publisher(&self.gain, &self.names.gain)
+    }
+
+    pub fn gain_subscriber(&self) -> Result<Subscriber<GainMsg>, TransportError> {
+        self.subscriber(&self.gain, &self.names.gain, 64)
+    }
+
+    pub fn state_notifier(&self) -> Result<Notifier, TransportError> {
+        Notifier::new(&self.state_event, &self.names.state_event)
+    }
+
+    pub fn state_listener(&self) -> Result<Listener, TransportError> {
+        Listener::new(&self.state_event, &self.names.state_event)
+    }
+
+    pub fn input_notifier(&self) -> Result<Notifier, TransportError> {
+        Notifier::new(&self.input_event, &self.names.input_event)
+    }
+
+    pub fn input_listener(&self) -> Result<Listener, TransportError> {
+        Listener::new(&self.input_event, &self.names.input_event)
+    }
+
+    /// Publishers currently connected to the state service (0 or 1).
+    pub fn state_publishers(&self) -> usize {
+        self.state.dynamic_config().number_of_publishers()
+    }
+
+    /// Subscribers currently connected to the state service.
+    pub fn state_subscribers(&self) -> usize {
+        self.state.dynamic_config().number_of_subscribers()
+    }
+
+    /// Publishers currently connected to the input service (0 or 1).
+    pub fn input_publishers(&self) -> usize {
+        self.input.dynamic_config().number_of_publishers()
+    }
+
+    /// Publishers currently connected to the gain service (0 or 1).
+    pub fn gain_publishers(&self) -> usize {
+        self.gain.dynamic_config().number_of_publishers()
+    }
+}
+
+/// A typed publisher; samples are written straight into shared memory.
+pub struct Publisher<T: ZeroCopySend + std::fmt::Debug + 'static> {
+    inner: iceoryx2::port::publisher::Publisher<Svc, T, ()>,
+    service: String,
+}
+
+impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Publisher<T> {
+    /// Loans a sample, writes `msg` into it and delivers it; returns the
+    /// number of subscribers reached.
+    pub fn send(&self, msg: &T) -> Result<usize, TransportError> {
+        let sample = self.inner.loan_uninit().map_err(|e| TransportError::Send {
+            service: self.service.clone(),
+            message: format!("{e:?}"),
+        })?;
+        sample.write_payload(*msg).send().map_err(|e| TransportError::Send {
+            service: self.service.clone(),
+            message: format!("{e:?}"),
+        })
+    }
+
+    /// Delivers the history to subscribers that connected since the last send.
+    pub fn update_connections(&self) {
+        let _ = self.inner.update_connections();
+    }
+}
+
+/// A typed subscriber.
+pub struct Subscriber<T: ZeroCopySend + std::fmt::Debug + 'static> {
+    inner: iceoryx2::port::subscriber::Subscriber<Svc, T, ()>,
+    service: String,
+}
+
+impl<T: ZeroCopySend + std::fmt::Debug + 'static> Subscriber<T> {
+    /// The oldest unread sample, if any (non-blocking).
+    pub fn receive(&self) -> Result<Option<Sample<T>>, TransportError> {
+        self.inner.receive().map_err(|e| TransportError::Receive {
+            service: self.service.clone(),
+            message: format!("{e:?}"),
+        })
+    }
+
+    /// Whether a sample is waiting.
+    pub fn has_samples(&self) -> bool {
+        self.inner.has_samples().unwrap_or(false)
+    }
+}
+
+/// Wakes the listeners of one event service.
+pub struct Notifier {
+    inner: iceoryx2::port::notifier::Notifier<Svc>,
+    service: String,
+}
+
+impl Notifier {
+    fn new(svc: &EventService, service: &str) -> Result<Self, TransportError> {
+        svc.notifier_builder()
+            .create()
+            .map(|n| Notifier {
+                inner: n,
+                service: service.to_string(),
+            })
+            .map_err(|e| TransportError::Port {
+                what: "notifier",
+                service: service.to_string(),
+                message: format!("{e:?}"),
+            })
+    }
+
+    pub fn notify(&self) -> Result<(), TransportError> {
+        self.inner.notify().map(|_| ()).map_err(|e| TransportError::Send {
+            service: self.service.clone(),
+            message: format!("{e:?}"),
+        })
+    }
+}
+
+/// Blocks until a notifier of its event service fires.
+pub struct Listener {
+    inner: iceoryx2::port::listener::Listener<Svc>,
+    service: String,
+}
+
+impl Listener {
+    fn new(svc: &EventService, service: &str) -> Result<Self, TransportError> {
+        svc.listener_builder()
+            .create()
+            .map(|l| Listener {
+                inner: l,
+                service: service.to_string(),
+            })
+            .map_err(|e| TransportError::Port {
+                what: "listener",
+                service: service.to_string(),
+                message: format!("{e:?}"),
+            })
+    }
+
+    /// Waits up to `timeout` for a notification (consuming all pending
+    /// ones); `Ok(true)` if one came, `Ok(false)` on timeout or signal.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, TransportError> {
+        match self.inner.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(e) => Err(TransportError::Receive {
+                service: self.service.clone(),
+                message: format!("{e:?}"),
+            }),
+        }
+    }
+
+    /// Consumes pending notifications without blocking.
+    pub fn drain(&self) {
+        let _ = self.inner.try_wait(|_| {});
+    }
+}
+
+/// Lists the live iceoryx2 nodes of loop `loop_name` (by node name).
+pub fn live_nodes(loop_name: &str) -> Vec<String> {
+    let prefix = format!("stabilizer-{loop_name}-");
+    let mut out = Vec::new();
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = view.details() {
+                let name = d.name().to_string();
+                if name.starts_with(&prefix) {
+                    out.push(name);
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
