@@ -17,6 +17,9 @@ struct Args {
     /// Write the JSON report here at the end.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Pin this process to one CPU (default: let the scheduler place it).
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Adaptive: wake this many microseconds before the next state is due.
     #[arg(long, default_value_t = 150)]
     wake_margin_us: u64,
@@ -35,6 +38,9 @@ fn main() {
 fn run() -> Result<()> {
     let args = Args::parse();
     let cfg = args.common.resolve().context("reading the loop configuration")?;
+    if let Some(cpu) = args.cpu {
+        stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
+    }
     let opts = ControllerOptions {
         loop_name: cfg.loop_name.clone(),
         wait: cfg.wait,

@@ -17,6 +17,9 @@ struct Args {
     /// Write the JSON report here at the end.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Pin this process to one CPU (default: let the scheduler place it).
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Milliseconds between polls of the state buffer.
     #[arg(long, default_value_t = 1.0)]
     poll_ms: f64,
@@ -32,6 +35,9 @@ fn main() {
 fn run() -> Result<()> {
     let args = Args::parse();
     let cfg = args.common.resolve().context("reading the loop configuration")?;
+    if let Some(cpu) = args.cpu {
+        stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
+    }
     let system = cfg.system().context("loading the system (for Q and R)")?;
     let opts = EstimatorOptions {
         loop_name: cfg.loop_name.clone(),

@@ -10,7 +10,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use stabilizer::algorithm::Method;
 use stabilizer::math::dare::solve_dare;
 use stabilizer::system::System;
-use stabilizer::{plots, report, sweep};
+use stabilizer::cli::LoopArgs;
+use stabilizer::{launch, plots, report, sweep};
 
 #[derive(Parser)]
 #[command(name = "stabilizer", version, about = "Learn to stabilize an unknown, unstable stochastic linear plant (SF / SP randomized algorithms)")]
@@ -60,6 +61,32 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Run the live loop: plant, controller and estimator as three processes over iceoryx2.
+    Run {
+        #[command(flatten)]
+        common: LoopArgs,
+        /// Print one JSON object instead of the human report.
+        #[arg(long)]
+        json: bool,
+        /// Draw the state norm over time and the latency distribution to this PNG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Write every step (step, time, x, u, gain, episode, latency) to this CSV.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Directory for the processes' reports (default: a fresh temporary directory).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 600.0)]
+        timeout: f64,
+        /// Directory of the stabilizer-* binaries (default: next to this one).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+        /// Pin the plant to CPU 0 and the controller to CPU 1.
+        #[arg(long)]
+        pin: bool,
+    },
 }
 
 fn main() {
@@ -94,7 +121,60 @@ fn real_main() -> Result<()> {
             };
             run_sweep(system, cfg, out, !no_plots)
         }
+        Command::Run {
+            common,
+            json,
+            plot,
+            record,
+            run_dir,
+            timeout,
+            bin_dir,
+            pin,
+        } => run_loop(common, json, plot, record, run_dir, timeout, bin_dir, pin),
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_loop(
+    common: LoopArgs,
+    json: bool,
+    plot: Option<PathBuf>,
+    record: Option<PathBuf>,
+    run_dir: Option<PathBuf>,
+    timeout: f64,
+    bin_dir: Option<PathBuf>,
+    pin: bool,
+) -> Result<()> {
+    let config = common.resolve().context("reading the loop configuration")?;
+    let run_dir = run_dir.unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("stabilizer-run-{}-{}", config.loop_name, std::process::id()))
+    });
+    if !json {
+        eprintln!(
+            "starting loop `{}`: plant, controller and estimator as separate processes (reports in {})",
+            config.loop_name,
+            run_dir.display()
+        );
+    }
+    let opts = launch::RunOptions {
+        config,
+        bin_dir: bin_dir.unwrap_or_else(launch::default_bin_dir),
+        run_dir,
+        record,
+        plot,
+        timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
+        pin,
+    };
+    let report = launch::run(&opts)?;
+    if json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.render());
+    }
+    if report.outcome != "finished" {
+        std::process::exit(2);
+    }
+    Ok(())
 }
 
 fn load_system(path: Option<PathBuf>) -> Result<System> {

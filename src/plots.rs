@@ -334,3 +334,141 @@ fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<
     root.present().map_err(&err)?;
     Ok(())
 }
+
+/// The picture of one live run: the state norm over time (log scale) with
+/// the episode boundaries and the gain switch marked, and the distribution
+/// of the step latency (CDF, log scale). Reads the plant's record CSV.
+pub fn write_run_plot(
+    report: &crate::launch::RunReport,
+    record: &Path,
+    path: &Path,
+) -> Result<(), SweepError> {
+    ensure_font();
+    let err = plot_err(path);
+    let text = std::fs::read_to_string(record).map_err(|source| SweepError::Io {
+        path: record.display().to_string(),
+        source,
+    })?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let xs: Vec<usize> = (0..header.len()).filter(|&i| header[i].starts_with('x')).collect();
+    let (Some(c_step), Some(c_lat), Some(c_miss)) = (col("step"), col("latency_ns"), col("missed")) else {
+        return Err(SweepError::Plot {
+            path: record.display().to_string(),
+            message: "not a plant record (missing step, latency_ns or missed columns)".into(),
+        });
+    };
+    let mut norms = Vec::new();
+    let mut lats = Vec::new();
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        let get = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+        let Some(step) = get(c_step) else { continue };
+        let n = xs.iter().filter_map(|&i| get(i)).map(|v| v * v).sum::<f64>().sqrt();
+        if n.is_finite() && n > 0.0 {
+            norms.push((step, n));
+        }
+        if get(c_miss) == Some(0.0) {
+            if let Some(l) = get(c_lat) {
+                lats.push(l.max(1.0));
+            }
+        }
+    }
+    lats.sort_by(f64::total_cmp);
+    let root = BitMapBackend::new(path, (1400, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    let (left, right) = root.split_horizontally(860);
+    let smax = norms.last().map_or(1.0, |p| p.0).max(1.0);
+    let nmin = norms.iter().map(|p| p.1).fold(f64::INFINITY, f64::min).max(1e-6);
+    let nmax = norms.iter().map(|p| p.1).fold(0.0_f64, f64::max).max(nmin * 10.0);
+    let mut chart = ChartBuilder::on(&left)
+        .caption(
+            format!(
+                "{} live run: state norm (k = {}, sigma = {}, T = {})",
+                report.method.to_uppercase(),
+                report.episodes,
+                report.sigma,
+                report.horizon
+            ),
+            ("sans-serif", 20),
+        )
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..smax, (nmin * 0.5..nmax * 2.0).log_scale())
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .y_desc("||x(t)||")
+        .y_label_formatter(&log_label)
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(&err)?;
+    if let Some(e) = &report.estimator {
+        for i in 0..=e.episodes {
+            let b = (e.schedule_start + (i * e.episode_len) as u64) as f64;
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(b, nmin * 0.5), (b, nmax * 2.0)],
+                    RGBColor(120, 120, 120).stroke_width(1),
+                )))
+                .map_err(&err)?;
+        }
+    }
+    chart
+        .draw_series(LineSeries::new(norms.iter().copied(), RGBColor(31, 90, 220).stroke_width(1)))
+        .map_err(&err)?
+        .label("||x(t)||")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(31, 90, 220).stroke_width(2)));
+    chart
+        .draw_series(std::iter::once(PathElement::new(vec![(0.0, nmin), (0.0, nmin)], RGBColor(120, 120, 120))))
+        .map_err(&err)?
+        .label("episode boundaries")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120).stroke_width(1)));
+    if let Some(sw) = report.learned_applied_step {
+        let x = sw as f64;
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(x, nmin * 0.5), (x, nmax * 2.0)],
+                RED.stroke_width(2),
+            )))
+            .map_err(&err)?
+            .label(format!("learned gain applied (step {sw})"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(&err)?;
+
+    let lmin = lats.first().copied().unwrap_or(100.0).max(1.0);
+    let lmax = lats.last().copied().unwrap_or(1e4).max(lmin * 10.0);
+    let mut cdf = ChartBuilder::on(&right)
+        .caption("step latency (x published -> u received)", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d((lmin / 1e3 * 0.8..lmax / 1e3 * 1.25).log_scale(), 0.0..1.0)
+        .map_err(&err)?;
+    cdf.configure_mesh()
+        .x_desc("microseconds")
+        .y_desc("fraction of steps <= x")
+        .x_label_formatter(&log_label)
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(&err)?;
+    let n = lats.len().max(1) as f64;
+    cdf.draw_series(LineSeries::new(
+        lats.iter().enumerate().map(|(i, v)| (v / 1e3, (i + 1) as f64 / n)),
+        RGBColor(20, 150, 40).stroke_width(2),
+    ))
+    .map_err(&err)?;
+    root.present().map_err(&err)?;
+    Ok(())
+}

@@ -245,8 +245,8 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             break;
         }
         expected_next = Some(state.header.timestamp_ns + state.period_ns);
-        // 2. The gain for this step.
-        poll_gains(&gain_sub, dims, &mut pending, &mut report, &mut rejects)?;
+        // 2. The gain for this step (gains arrive ahead of time: they are
+        // polled while waiting and right after each input is sent).
         while pending.first().is_some_and(|g| g.apply_from <= step) {
             let g = pending.remove(0);
             report.switches.push(SwitchRecord {
@@ -296,6 +296,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         if opts.wait != WaitStrategy::Spin {
             input_notifier.notify()?;
         }
+        poll_gains(&gain_sub, dims, &mut pending, &mut report, &mut rejects)?;
         if let Some(last) = report.switches.last_mut() {
             if last.applied_ns == 0 {
                 last.applied_ns = ts;

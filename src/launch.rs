@@ -1,0 +1,515 @@
+//! The launcher: spawns the plant, controller and estimator binaries as
+//! child processes of one loop, waits for them, and merges their JSON
+//! reports into one [`RunReport`].
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::LoopConfig;
+use crate::math::{spectral_norm, spectral_radius};
+use crate::report::LatencySummary;
+use crate::roles::controller::ControllerReport;
+use crate::roles::estimator::EstimatorReport;
+use crate::roles::plant::PlantReport;
+
+/// Errors of the launcher.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    #[error("cannot find `{name}` next to {dir}: build all binaries (`cargo build --release`) or pass --bin-dir")]
+    MissingBinary { name: String, dir: PathBuf },
+    #[error("cannot start {name}: {source}")]
+    Spawn {
+        name: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot write {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error("the {role} wrote no readable report ({path}): {message}; its log above says why")]
+    Report {
+        role: &'static str,
+        path: PathBuf,
+        message: String,
+    },
+}
+
+/// How to launch a run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub config: LoopConfig,
+    /// Directory holding the stabilizer-* binaries.
+    pub bin_dir: PathBuf,
+    /// Directory for the children's reports and the merged config.
+    pub run_dir: PathBuf,
+    /// Per-step CSV of the plant (also used for `plot`).
+    pub record: Option<PathBuf>,
+    pub plot: Option<PathBuf>,
+    /// Give up (terminate the children) after this long.
+    pub timeout: Duration,
+    /// Pin the plant to CPU 0 and the controller to CPU 1.
+    pub pin: bool,
+}
+
+/// Exit status of one child.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ChildStatus {
+    pub pid: u32,
+    pub exit_code: Option<i32>,
+}
+
+/// Process ids of the three children.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Pids {
+    pub plant: u32,
+    pub controller: u32,
+    pub estimator: u32,
+}
+
+/// The merged report of one run.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct RunReport {
+    pub loop_name: String,
+    pub method: String,
+    pub episodes: usize,
+    pub sigma: f64,
+    pub horizon: usize,
+    pub rate_hz: f64,
+    pub wait: String,
+    /// finished | interrupted | diverged | fit_failed | timeout | error
+    pub outcome: String,
+    /// The learned gain stabilizes the plant: rho(A0 + B0 L_hat) < 1 when
+    /// the plant's truth is known, else the estimated rho < 1 and the state
+    /// norm settled after the switch.
+    pub stabilized: bool,
+    pub steps: u64,
+    pub deadline_misses: u64,
+    pub latency_ns: LatencySummary,
+    pub tick_jitter_ns: LatencySummary,
+    /// Last exploration sample x(S + k n) published -> learned gain
+    /// published (in shared memory, ready for the controller's next state).
+    pub gain_switch_latency_ns: Option<u64>,
+    /// Last exploration sample published -> first input with the learned
+    /// gain published (includes waiting for the next tick).
+    pub gain_apply_latency_ns: Option<u64>,
+    pub learned_scheduled_step: Option<u64>,
+    pub learned_applied_step: Option<u64>,
+    /// Exploration switches applied at exactly their scheduled step.
+    pub switches_on_schedule: bool,
+    pub true_rho: Option<f64>,
+    pub estimated_rho: Option<f64>,
+    pub theta_error: Option<f64>,
+    pub learned_gain: Option<Vec<Vec<f64>>>,
+    pub norm_at_switch: Option<f64>,
+    pub settled_rms_norm: Option<f64>,
+    pub exploration_rms_norm: Option<f64>,
+    pub steps_to_settle: Option<u64>,
+    pub lost_samples: u64,
+    pub off_schedule_pairs: u64,
+    pub used_rows: Vec<usize>,
+    /// CPU time / wall time of each process.
+    pub cpu_fraction: CpuFractions,
+    pub pids: Pids,
+    pub exit_codes: ExitCodes,
+    pub plant: Option<PlantReport>,
+    pub controller: Option<ControllerReport>,
+    pub estimator: Option<EstimatorReport>,
+    pub record: Option<PathBuf>,
+    pub plot: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct CpuFractions {
+    pub plant: f64,
+    pub controller: f64,
+    pub estimator: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ExitCodes {
+    pub plant: Option<i32>,
+    pub controller: Option<i32>,
+    pub estimator: Option<i32>,
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// The directory of the running executable (where cargo puts all binaries).
+pub fn default_bin_dir() -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+fn binary(dir: &Path, name: &str) -> Result<PathBuf, LaunchError> {
+    let p = dir.join(name);
+    if p.is_file() {
+        Ok(p)
+    } else {
+        Err(LaunchError::MissingBinary {
+            name: name.into(),
+            dir: dir.to_path_buf(),
+        })
+    }
+}
+
+fn spawn(bin: &Path, args: &[String]) -> Result<Child, LaunchError> {
+    Command::new(bin)
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .map_err(|source| LaunchError::Spawn {
+            name: bin.display().to_string(),
+            source,
+        })
+}
+
+fn read_report<T: for<'de> Deserialize<'de>>(role: &'static str, path: &Path) -> Result<T, LaunchError> {
+    let text = std::fs::read_to_string(path).map_err(|e| LaunchError::Report {
+        role,
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    serde_json::from_str(&text).map_err(|e| LaunchError::Report {
+        role,
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Runs one loop to the end and returns the merged report.
+pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let system = cfg.system()?;
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| LaunchError::Io { path, source }
+    };
+    std::fs::create_dir_all(&opts.run_dir).map_err(io(&opts.run_dir))?;
+    // One config file for all three children: the same loop, system and seed.
+    let mut child_cfg = cfg.clone();
+    child_cfg.system = Some(
+        toml::from_str(&system.to_toml()).map_err(|e| crate::config::ConfigError::Invalid(e.to_string()))?,
+    );
+    child_cfg.system_file = None;
+    let cfg_path = opts.run_dir.join("loop.toml");
+    std::fs::write(&cfg_path, child_cfg.to_toml()).map_err(io(&cfg_path))?;
+    let report_path = |role: &str| opts.run_dir.join(format!("{role}.json"));
+    for role in ["plant", "controller", "estimator"] {
+        let _ = std::fs::remove_file(report_path(role));
+    }
+    let common = vec!["--config".to_string(), cfg_path.display().to_string()];
+    let with = |role: &str, extra: &[String]| -> Vec<String> {
+        let mut v = common.clone();
+        v.push("--report".into());
+        v.push(report_path(role).display().to_string());
+        v.extend_from_slice(extra);
+        v
+    };
+    let record = opts
+        .record
+        .clone()
+        .or_else(|| opts.plot.as_ref().map(|_| opts.run_dir.join("record.csv")));
+    let mut plant_extra = Vec::new();
+    let mut controller_extra = Vec::new();
+    if opts.pin {
+        plant_extra.extend(["--cpu".to_string(), "0".to_string()]);
+        controller_extra.extend(["--cpu".to_string(), (1 % crate::clock::num_cpus()).to_string()]);
+    }
+    if let Some(r) = &record {
+        plant_extra.push("--record".into());
+        plant_extra.push(r.display().to_string());
+    }
+    let bins = [
+        binary(&opts.bin_dir, "stabilizer-estimator")?,
+        binary(&opts.bin_dir, "stabilizer-controller")?,
+        binary(&opts.bin_dir, "stabilizer-plant")?,
+    ];
+    INTERRUPTED.store(false, Ordering::SeqCst);
+    // SAFETY: installs a handler that only stores to an atomic.
+    unsafe {
+        libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
+    }
+    let mut children: Vec<(&'static str, Child)> = Vec::new();
+    for (role, bin, extra) in [
+        ("estimator", &bins[0], Vec::new()),
+        ("controller", &bins[1], controller_extra),
+        ("plant", &bins[2], plant_extra),
+    ] {
+        match spawn(bin, &with(role, &extra)) {
+            Ok(c) => children.push((role, c)),
+            Err(e) => {
+                terminate(&mut children);
+                return Err(e);
+            }
+        }
+    }
+    let pids = Pids {
+        estimator: children[0].1.id(),
+        controller: children[1].1.id(),
+        plant: children[2].1.id(),
+    };
+    let started = Instant::now();
+    let mut statuses: [Option<ExitStatus>; 3] = [None, None, None];
+    let mut outcome_override = None;
+    let mut term_sent = false;
+    let mut plant_done_at: Option<Instant> = None;
+    loop {
+        for (i, (_, c)) in children.iter_mut().enumerate() {
+            if statuses[i].is_none() {
+                if let Ok(Some(s)) = c.try_wait() {
+                    statuses[i] = Some(s);
+                }
+            }
+        }
+        if statuses.iter().all(Option::is_some) {
+            break;
+        }
+        if statuses[2].is_some() && plant_done_at.is_none() {
+            plant_done_at = Some(Instant::now());
+        }
+        let interrupted = INTERRUPTED.load(Ordering::SeqCst);
+        let timed_out = started.elapsed() > opts.timeout;
+        // The others follow the plant's final state within moments; a child
+        // that failed stops the rest.
+        let stragglers = plant_done_at.is_some_and(|t| t.elapsed() > Duration::from_secs(5));
+        let any_failed = statuses.iter().flatten().any(|s| !s.success());
+        if (interrupted || timed_out || stragglers || any_failed) && !term_sent {
+            if interrupted {
+                outcome_override = Some("interrupted");
+            } else if timed_out {
+                outcome_override = Some("timeout");
+            }
+            std::thread::sleep(Duration::from_millis(300));
+            for (i, (_, c)) in children.iter().enumerate() {
+                if statuses[i].is_none() {
+                    // SAFETY: sending SIGTERM to our own child process.
+                    unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGTERM) };
+                }
+            }
+            term_sent = true;
+        }
+        if term_sent && started.elapsed() > opts.timeout + Duration::from_secs(10) {
+            terminate(&mut children);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: restores the default SIGINT disposition.
+    unsafe {
+        libc::signal(libc::SIGINT, libc::SIG_DFL);
+    }
+    let code = |i: usize| statuses[i].and_then(|s| s.code());
+    let exit_codes = ExitCodes {
+        estimator: code(0),
+        controller: code(1),
+        plant: code(2),
+    };
+    let plant: Option<PlantReport> = read_report("plant", &report_path("plant")).ok();
+    let controller: Option<ControllerReport> = read_report("controller", &report_path("controller")).ok();
+    let estimator: Option<EstimatorReport> = read_report("estimator", &report_path("estimator")).ok();
+    let mut rep = RunReport {
+        loop_name: cfg.loop_name.clone(),
+        method: cfg.estimator.method.name().into(),
+        episodes: cfg.estimator.episodes,
+        sigma: cfg.estimator.sigma,
+        horizon: cfg.estimator.horizon,
+        rate_hz: cfg.rate_hz,
+        wait: cfg.wait.name().into(),
+        pids,
+        exit_codes,
+        record: opts.record.clone(),
+        ..RunReport::default()
+    };
+    if let Some(p) = &plant {
+        rep.steps = p.steps;
+        rep.deadline_misses = p.deadline_misses;
+        rep.latency_ns = p.latency_ns;
+        rep.tick_jitter_ns = p.tick_jitter_ns;
+        rep.norm_at_switch = p.norm_at_switch;
+        rep.settled_rms_norm = p.settled_rms_norm;
+        rep.exploration_rms_norm = p.exploration_rms_norm;
+        rep.steps_to_settle = p.steps_to_settle;
+        rep.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
+        rep.learned_applied_step = p.switch_step;
+    }
+    if let Some(e) = &estimator {
+        rep.estimated_rho = e.estimated_rho;
+        rep.learned_gain = e.learned_gain.clone();
+        rep.learned_scheduled_step = e.learned_scheduled_step;
+        rep.lost_samples = e.lost_samples;
+        rep.off_schedule_pairs = e.off_schedule_pairs;
+        rep.used_rows = e.used_rows.clone();
+        rep.cpu_fraction.estimator = e.cpu_time_ns as f64 / e.wall_time_ns.max(1) as f64;
+        if let (Some(a), Some(b)) = (e.last_sample_ns, e.learned_published_ns) {
+            rep.gain_switch_latency_ns = Some(b.saturating_sub(a));
+        }
+        if let Some(theta) = &e.theta_hat {
+            let th = rows_to_matrix(theta);
+            rep.theta_error = spectral_norm(&(th - system.theta()));
+        }
+        if let Some(l) = &e.learned_gain {
+            let l = rows_to_matrix(l);
+            if l.shape() == (system.r_dim(), system.p()) {
+                rep.true_rho = spectral_radius(&(&system.a + &system.b * l));
+            }
+        }
+    }
+    if let Some(c) = &controller {
+        rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
+        rep.switches_on_schedule = c
+            .switches
+            .iter()
+            .filter(|s| s.kind == "exploration")
+            .all(|s| s.applied_step == s.scheduled_step)
+            && !c.switches.is_empty();
+        if let (Some(sw), Some(e)) = (c.switches.iter().find(|s| s.kind == "learned"), &estimator) {
+            if let Some(last) = e.last_sample_ns {
+                rep.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
+            }
+        }
+    }
+    let settled = match (rep.settled_rms_norm, rep.exploration_rms_norm) {
+        (Some(s), Some(x)) => s < x,
+        _ => false,
+    };
+    rep.stabilized = match rep.true_rho {
+        Some(rho) => rho < 1.0,
+        None => rep.estimated_rho.is_some_and(|r| r < 1.0) && settled,
+    };
+    rep.outcome = if let Some(o) = outcome_override {
+        o.into()
+    } else if plant.as_ref().is_some_and(|p| p.outcome == "diverged") {
+        "diverged".into()
+    } else if estimator.as_ref().is_some_and(|e| e.outcome == "fit_failed") {
+        "fit_failed".into()
+    } else if [rep.exit_codes.plant, rep.exit_codes.controller, rep.exit_codes.estimator]
+        .iter()
+        .all(|c| *c == Some(0))
+        && plant.as_ref().is_some_and(|p| p.outcome == "finished")
+    {
+        "finished".into()
+    } else {
+        "error".into()
+    };
+    rep.plant = plant;
+    rep.controller = controller;
+    rep.estimator = estimator;
+    if let (Some(plot), Some(record)) = (&opts.plot, &record) {
+        match crate::plots::write_run_plot(&rep, record, plot) {
+            Ok(()) => rep.plot = Some(plot.clone()),
+            Err(e) => eprintln!("[run] could not draw {}: {e}", plot.display()),
+        }
+    }
+    Ok(rep)
+}
+
+fn terminate(children: &mut [(&'static str, Child)]) {
+    for (_, c) in children.iter_mut() {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+}
+
+fn rows_to_matrix(rows: &[Vec<f64>]) -> nalgebra::DMatrix<f64> {
+    let n = rows.len();
+    let m = rows.first().map_or(0, Vec::len);
+    nalgebra::DMatrix::from_fn(n, m, |i, j| rows[i].get(j).copied().unwrap_or(f64::NAN))
+}
+
+impl RunReport {
+    /// The report for people.
+    pub fn render(&self) -> String {
+        let f = |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
+        let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
+        let mut s = String::new();
+        s.push_str(&format!(
+            "run `{}`: {} with k = {}, sigma = {}, T = {}, at {:.0} Hz, wait {}\n",
+            self.loop_name,
+            self.method.to_uppercase(),
+            self.episodes,
+            self.sigma,
+            self.horizon,
+            self.rate_hz,
+            self.wait
+        ));
+        s.push_str(&format!(
+            "outcome: {}   learned gain stabilizes: {}\n",
+            self.outcome,
+            if self.stabilized { "YES" } else { "NO" }
+        ));
+        s.push_str(&format!(
+            "  rho(A0 + B0 L_hat) = {}   estimated rho(A_hat + B_hat L_hat) = {}   ||theta_hat - theta0|| = {}\n",
+            f(self.true_rho, 3),
+            f(self.estimated_rho, 3),
+            f(self.theta_error, 3)
+        ));
+        s.push_str(&format!(
+            "  state norm: {} at the switch (step {}), RMS {} during exploration -> RMS {} settled, {} steps to settle\n",
+            self.norm_at_switch.map(|v| format!("{v:.3e}")).unwrap_or_else(|| "-".into()),
+            self.learned_applied_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+            self.exploration_rms_norm.map(|v| format!("{v:.3e}")).unwrap_or_else(|| "-".into()),
+            f(self.settled_rms_norm, 3),
+            self.steps_to_settle.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+        ));
+        s.push_str(&format!(
+            "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
+            self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
+        ));
+        s.push_str(&format!("step latency (x published -> u received): {}\n", self.latency_ns.render()));
+        s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
+        s.push_str(&format!(
+            "gain switch: scheduled step {}, applied step {}; exploration switches on schedule: {}\n",
+            self.learned_scheduled_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+            self.learned_applied_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+            if self.switches_on_schedule { "yes" } else { "NO" }
+        ));
+        s.push_str(&format!(
+            "  last exploration sample -> learned gain published {}, -> applied {}\n",
+            ns(self.gain_switch_latency_ns),
+            ns(self.gain_apply_latency_ns)
+        ));
+        s.push_str(&format!(
+            "cpu: plant {:.0}%  controller {:.0}%  estimator {:.0}% of a core\n",
+            100.0 * self.cpu_fraction.plant,
+            100.0 * self.cpu_fraction.controller,
+            100.0 * self.cpu_fraction.estimator
+        ));
+        s.push_str(&format!(
+            "pids: plant {}  controller {}  estimator {}   exit codes: {:?} {:?} {:?}\n",
+            self.pids.plant,
+            self.pids.controller,
+            self.pids.estimator,
+            self.exit_codes.plant,
+            self.exit_codes.controller,
+            self.exit_codes.estimator
+        ));
+        if let Some(p) = &self.plot {
+            s.push_str(&format!("plot: {}\n", p.display()));
+        }
+        if let Some(r) = &self.record {
+            s.push_str(&format!("record: {}\n", r.display()));
+        }
+        s
+    }
+
+    /// The JSON object of `stabilizer run --json`.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
+    }
+}
