@@ -48,6 +48,7 @@ fn run() -> Result<()> {
         seed: cfg.seed,
         settle_steps: cfg.settle_steps,
         lead_steps: cfg.estimator.lead_steps,
+        switch_delay_steps: cfg.estimator.switch_delay_steps,
         noise_floor: system.noise_std,
         q: system.q.clone(),
         r: system.r.clone(),

@@ -71,6 +71,9 @@ pub struct EstimatorSection {
     /// Steps between the estimator's first sample and the first episode
     /// (0: automatic, 20 ms worth of steps, at least 10).
     pub lead_steps: u64,
+    /// Steps from the last exploration sample to the learned gain's
+    /// scheduled step (0: automatic, 2 ms worth of steps, at least 1).
+    pub switch_delay_steps: u64,
 }
 
 impl Default for EstimatorSection {
@@ -81,6 +84,7 @@ impl Default for EstimatorSection {
             sigma: 1.0,
             horizon: 200,
             lead_steps: 0,
+            switch_delay_steps: 0,
         }
     }
 }

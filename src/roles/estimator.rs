@@ -35,6 +35,10 @@ pub struct EstimatorOptions {
     pub settle_steps: u64,
     /// Steps between the first sample seen and the first episode (0: auto).
     pub lead_steps: u64,
+    /// Steps between the last exploration sample and the step the learned
+    /// gain is scheduled for (0: auto, 2 ms worth of steps, at least 1),
+    /// so the fit has time to finish and the switch lands on schedule.
+    pub switch_delay_steps: u64,
     pub noise_floor: f64,
     /// LQR cost of the learned gain (its size must match the plant's).
     pub q: DMatrix<f64>,
@@ -214,6 +218,11 @@ fn estimate(
         (20_000_000 / period).max(10)
     };
     let s0 = first.header.step + lead;
+    let switch_delay = if opts.switch_delay_steps > 0 {
+        opts.switch_delay_steps
+    } else {
+        2_000_000_u64.div_ceil(period).max(1)
+    };
     report.episode_len = n as usize;
     report.schedule_start = s0;
     report.sp_redraws = learner.redraws();
@@ -222,7 +231,7 @@ fn estimate(
         "estimator",
         &format!(
             "plant has p = {p}, r = {r}; episodes of {n} steps from step {s0} (learned gain scheduled at step {})",
-            s0 + k * n + 1
+            s0 + k * n + switch_delay
         ),
     );
     let gains: Vec<Vec<f64>> = learner.gains().iter().map(row_major).collect();
@@ -325,7 +334,7 @@ fn estimate(
                 learned = true;
                 report.last_sample_seen_ns = Some(now_ns());
                 report.last_sample_ns = Some(msg.header.timestamp_ns);
-                finish_learning(opts, &learner, gain_pub, (p, r), last_step + 1, report)?;
+                finish_learning(opts, &learner, gain_pub, (p, r), last_step + switch_delay, report)?;
             }
         }
         if stop {

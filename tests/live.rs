@@ -1,0 +1,206 @@
+//! The live loop as real processes over real iceoryx2 shared memory: the
+//! launcher, the three binaries started by hand, two loops side by side,
+//! and a second controller refused.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// Files iceoryx2 keeps on purpose (a global counter) are ignored.
+fn ipc_files() -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
+                if !name.ends_with(".global_mgmt") && !is_dir {
+                    out.insert(format!("{dir}/{name}"));
+                }
+            }
+        }
+    }
+    out
+}
+
+fn unique(tag: &str) -> String {
+    format!("t{}-{tag}", std::process::id())
+}
+
+fn run_json(args: &[&str]) -> (Value, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .arg("run")
+        .arg("--json")
+        .args(args)
+        .output()
+        .expect("stabilizer run starts");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
+    assert!(out.status.success(), "run failed: {}\n{stderr}", v["outcome"]);
+    (v, stderr)
+}
+
+fn assert_learned_run(v: &Value, stderr: &str) {
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["stabilized"], true, "{stderr}");
+    assert!(v["true_rho"].as_f64().unwrap() < 1.0);
+    assert!(v["estimated_rho"].as_f64().unwrap() < 1.0);
+    // Every step either got its input (a latency sample) or is a counted miss.
+    let steps = v["steps"].as_u64().unwrap();
+    let count = v["latency_ns"]["count"].as_u64().unwrap();
+    let misses = v["deadline_misses"].as_u64().unwrap();
+    assert!(steps > 700, "steps {steps}");
+    assert_eq!(count + misses, steps, "every step has a latency sample or a counted miss");
+    for k in ["p50", "p99", "p999", "max"] {
+        assert!(v["latency_ns"][k].as_u64().unwrap() > 0, "{k}");
+    }
+    assert!(v["gain_switch_latency_ns"].as_u64().is_some());
+    // Exploration gains switch at exactly their scheduled steps; the learned one too.
+    assert_eq!(v["switches_on_schedule"], true, "{stderr}");
+    assert_eq!(v["learned_applied_step"], v["learned_scheduled_step"], "{stderr}");
+    // The state settled after the switch.
+    let settled = v["settled_rms_norm"].as_f64().unwrap();
+    let explo = v["exploration_rms_norm"].as_f64().unwrap();
+    assert!(settled < 10.0 && settled < explo, "settled {settled}, exploration {explo}");
+    // Three distinct processes, all exited 0.
+    let pids: BTreeSet<u64> = ["plant", "controller", "estimator"]
+        .iter()
+        .map(|r| v["pids"][r].as_u64().unwrap())
+        .collect();
+    assert_eq!(pids.len(), 3);
+    assert!(!pids.contains(&(std::process::id() as u64)));
+    for r in ["plant", "controller", "estimator"] {
+        assert_eq!(v["exit_codes"][r], 0, "{r} exit code; {stderr}");
+    }
+}
+
+#[test]
+fn sf_run_learns_a_stabilizing_gain_and_leaves_nothing_behind() {
+    let before = ipc_files();
+    let name = unique("sf");
+    let (v, stderr) = run_json(&["--loop", &name, "--rate-hz", "2000", "--settle-steps", "800", "--method", "sf"]);
+    assert_learned_run(&v, &stderr);
+    assert_eq!(v["method"], "sf");
+    let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
+    assert!(leftover.is_empty(), "left behind in shared memory: {leftover:?}");
+}
+
+#[test]
+fn sp_run_learns_a_stabilizing_gain() {
+    let before = ipc_files();
+    let name = unique("sp");
+    let (v, stderr) = run_json(&["--loop", &name, "--rate-hz", "2000", "--settle-steps", "800", "--method", "sp"]);
+    assert_learned_run(&v, &stderr);
+    assert_eq!(v["method"], "sp");
+    let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
+    assert!(leftover.is_empty(), "left behind in shared memory: {leftover:?}");
+}
+
+#[test]
+fn two_loops_with_different_names_run_side_by_side() {
+    let spawn = |name: &str, seed: &str| {
+        Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+            .args(["run", "--json", "--loop", name, "--rate-hz", "1000", "--settle-steps", "800", "--seed", seed])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let a = spawn(&unique("a"), "1");
+    let b = spawn(&unique("b"), "2");
+    let mut reports = Vec::new();
+    for child in [a, b] {
+        let out = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+        assert!(out.status.success(), "{stderr}");
+        assert_learned_run(&v, &stderr);
+        reports.push(v);
+    }
+    // No cross-talk: each estimator saw its own plant's samples only.
+    for v in &reports {
+        let samples = v["estimator"]["samples"].as_u64().unwrap();
+        let steps = v["steps"].as_u64().unwrap();
+        assert_eq!(samples, steps + 1, "estimator samples = plant states (incl. the final one)");
+        assert_eq!(v["lost_samples"], 0);
+    }
+    assert_ne!(reports[0]["learned_gain"], reports[1]["learned_gain"], "different seeds, different loops");
+}
+
+fn bin(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_BIN_EXE_stabilizer")).with_file_name(name)
+}
+
+#[test]
+fn the_three_binaries_started_by_hand_complete_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = unique("hand");
+    let report = |r: &str| dir.path().join(format!("{r}.json"));
+    let common = ["--loop", name.as_str(), "--rate-hz", "2000", "--settle-steps", "800"];
+    let start = |b: &str, role: &str| {
+        Command::new(bin(b))
+            .args(common)
+            .arg("--report")
+            .arg(report(role))
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    // Start order does not matter: plant first here.
+    let mut plant = start("stabilizer-plant", "plant");
+    std::thread::sleep(Duration::from_millis(200));
+    let mut controller = start("stabilizer-controller", "controller");
+    let mut estimator = start("stabilizer-estimator", "estimator");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for c in [&mut plant, &mut controller, &mut estimator] {
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                assert!(s.success(), "exit status {s}");
+                break;
+            }
+            assert!(Instant::now() < deadline, "processes did not finish");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let read = |r: &str| -> Value { serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap() };
+    let (p, c, e) = (read("plant"), read("controller"), read("estimator"));
+    assert_eq!(p["outcome"], "finished");
+    assert_eq!(c["outcome"], "finished");
+    assert_eq!(e["outcome"], "finished");
+    assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
+    assert_eq!(p["switch_step"], e["learned_scheduled_step"]);
+    assert!(p["settled_rms_norm"].as_f64().unwrap() < 10.0);
+}
+
+#[test]
+fn a_second_controller_on_the_same_loop_is_refused() {
+    let name = unique("dup");
+    let mut first = Command::new(bin("stabilizer-controller"))
+        .args(["--loop", &name, "--connect-timeout", "20"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let second = Command::new(bin("stabilizer-controller"))
+        .args(["--loop", &name, "--connect-timeout", "2"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(err.contains("already running"), "{err}");
+    // SAFETY: terminating our own child with SIGTERM (a clean stop).
+    unsafe { libc::kill(first.id() as i32, libc::SIGTERM) };
+    let s = first.wait().unwrap();
+    assert!(s.success(), "the first controller stops cleanly on SIGTERM: {s}");
+    // Another loop name is independent.
+    let other = Command::new(bin("stabilizer-controller"))
+        .args(["--loop", &format!("{name}x"), "--connect-timeout", "0.5"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(err.contains("no plant published"), "{err}");
+}
