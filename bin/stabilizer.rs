@@ -5,16 +5,23 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+
+#[path = "roles_main.rs"]
+mod roles_main;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use stabilizer::algorithm::Method;
+use stabilizer::cli::LoopArgs;
 use stabilizer::math::dare::solve_dare;
 use stabilizer::system::System;
-use stabilizer::cli::LoopArgs;
 use stabilizer::{launch, plots, report, sweep};
 
 #[derive(Parser)]
-#[command(name = "stabilizer", version, about = "Learn to stabilize an unknown, unstable stochastic linear plant (SF / SP randomized algorithms)")]
+#[command(
+    name = "stabilizer",
+    version,
+    about = "Learn to stabilize an unknown, unstable stochastic linear plant (SF / SP randomized algorithms)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -46,7 +53,11 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "0.01,1,100")]
         sigma: Vec<f64>,
         /// Horizons T, comma separated.
-        #[arg(long, value_delimiter = ',', default_value = "10,20,30,50,75,100,150,200,300,500,750,1000")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "10,20,30,50,75,100,150,200,300,500,750,1000"
+        )]
         horizons: Vec<usize>,
         /// Replications per combination.
         #[arg(long, default_value_t = 100)]
@@ -61,6 +72,12 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// One process of the live loop: the simulated plant (same as stabilizer-plant).
+    Plant(stabilizer::cli::PlantArgs),
+    /// One process of the live loop: the controller (same as stabilizer-controller).
+    Controller(stabilizer::cli::ControllerArgs),
+    /// One process of the live loop: the estimator (same as stabilizer-estimator).
+    Estimator(stabilizer::cli::EstimatorArgs),
     /// Run the live loop: plant, controller and estimator as three processes over iceoryx2.
     Run {
         #[command(flatten)]
@@ -121,6 +138,9 @@ fn real_main() -> Result<()> {
             };
             run_sweep(system, cfg, out, !no_plots)
         }
+        Command::Plant(a) => std::process::exit(roles_main::plant_main(a)),
+        Command::Controller(a) => std::process::exit(roles_main::controller_main(a)),
+        Command::Estimator(a) => std::process::exit(roles_main::estimator_main(a)),
         Command::Run {
             common,
             json,
@@ -147,7 +167,11 @@ fn run_loop(
 ) -> Result<()> {
     let config = common.resolve().context("reading the loop configuration")?;
     let run_dir = run_dir.unwrap_or_else(|| {
-        std::env::temp_dir().join(format!("stabilizer-run-{}-{}", config.loop_name, std::process::id()))
+        std::env::temp_dir().join(format!(
+            "stabilizer-run-{}-{}",
+            config.loop_name,
+            std::process::id()
+        ))
     });
     if !json {
         eprintln!(
@@ -171,16 +195,22 @@ fn run_loop(
     } else {
         print!("{}", report.render());
     }
-    if report.outcome != "finished" {
-        std::process::exit(2);
+    match report.outcome.as_str() {
+        "finished" => {}
+        "interrupted" => std::process::exit(130),
+        _ => std::process::exit(2),
     }
     Ok(())
 }
 
 fn load_system(path: Option<PathBuf>) -> Result<System> {
     let shown = path.as_ref().map(|p| p.display().to_string());
-    System::load_or_paper(path.as_deref())
-        .with_context(|| format!("loading system {}", shown.unwrap_or_else(|| "(built-in paper system)".into())))
+    System::load_or_paper(path.as_deref()).with_context(|| {
+        format!(
+            "loading system {}",
+            shown.unwrap_or_else(|| "(built-in paper system)".into())
+        )
+    })
 }
 
 fn lqr(system: Option<PathBuf>, json: bool) -> Result<()> {
@@ -194,7 +224,12 @@ fn lqr(system: Option<PathBuf>, json: bool) -> Result<()> {
     Ok(())
 }
 
-fn run_sweep(system: Option<PathBuf>, cfg: sweep::SweepConfig, out: PathBuf, plots_on: bool) -> Result<()> {
+fn run_sweep(
+    system: Option<PathBuf>,
+    cfg: sweep::SweepConfig,
+    out: PathBuf,
+    plots_on: bool,
+) -> Result<()> {
     let sys = load_system(system)?;
     cfg.validate(&sys)?;
     let total = cfg.total() as u64;
@@ -214,13 +249,21 @@ fn run_sweep(system: Option<PathBuf>, cfg: sweep::SweepConfig, out: PathBuf, plo
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     result.write_csv(&out)?;
-    let figures = if plots_on { plots::write_figures(&result, &out)? } else { Vec::new() };
+    let figures = if plots_on {
+        plots::write_figures(&result, &out)?
+    } else {
+        Vec::new()
+    };
     println!("{}", result.render_summary());
     println!(
         "{total} replications in {secs:.2} s ({:.0} per second)",
         total as f64 / secs.max(1e-9)
     );
-    println!("wrote {}/replications.csv and {}/summary.csv", out.display(), out.display());
+    println!(
+        "wrote {}/replications.csv and {}/summary.csv",
+        out.display(),
+        out.display()
+    );
     for f in figures {
         println!("wrote {}", f.display());
     }

@@ -38,7 +38,9 @@ pub const GROWTH_LIMIT: f64 = 1e12;
 pub const MAX_REDRAWS: usize = 1000;
 
 /// Which randomization.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Stochastic feedback: random Gaussian gains `L_i`.
@@ -94,7 +96,12 @@ pub enum AlgorithmError {
     #[error(
         "k = {k} episodes cannot identify theta for p = {p} states and r = {r} inputs: the paper requires k >= 1 + ceil(r/p) = {min_k}; use at least {min_k} episodes"
     )]
-    TooFewEpisodes { k: usize, p: usize, r: usize, min_k: usize },
+    TooFewEpisodes {
+        k: usize,
+        p: usize,
+        r: usize,
+        min_k: usize,
+    },
     #[error(
         "horizon T = {horizon} is shorter than k = {k} episodes; use T >= k (and T/k well above p for a useful fit)"
     )]
@@ -108,8 +115,14 @@ pub enum AlgorithmError {
     #[error(
         "SP: {draws} random parameters in a row had no stabilizing Riccati solution for episode {episode}; sigma = {sigma} may be degenerate"
     )]
-    NoStabilizableDraw { episode: usize, draws: usize, sigma: f64 },
-    #[error("episode {episode} cannot be fitted ({used} usable rows, {dropped} left out): {source}")]
+    NoStabilizableDraw {
+        episode: usize,
+        draws: usize,
+        sigma: f64,
+    },
+    #[error(
+        "episode {episode} cannot be fitted ({used} usable rows, {dropped} left out): {source}"
+    )]
     EpisodeFit {
         episode: usize,
         used: usize,
@@ -412,7 +425,8 @@ impl Learner {
     pub fn finish(&self) -> Result<Learned, AlgorithmError> {
         let est = self.estimate_theta()?;
         let theta_hat = est.theta_hat;
-        let lqr = lqr_from_theta(&theta_hat, &self.q_cost, &self.r_cost).map_err(AlgorithmError::LearnedGain)?;
+        let lqr = lqr_from_theta(&theta_hat, &self.q_cost, &self.r_cost)
+            .map_err(AlgorithmError::LearnedGain)?;
         let (p, r) = (self.p, self.r);
         let a_hat = theta_hat.columns(0, p);
         let b_hat = theta_hat.columns(p, r);
@@ -460,7 +474,9 @@ impl Learner {
         }
         let min_k = min_episodes(p, r);
         if used.len() < min_k {
-            return Err(first_error.unwrap_or(AlgorithmError::JointRankDeficient { rank: 0, needed: q }));
+            return Err(
+                first_error.unwrap_or(AlgorithmError::JointRankDeficient { rank: 0, needed: q })
+            );
         }
         let k = used.len();
         // theta M = D with M = [[I; L_1] .. [I; L_k]] (q x kp): solve M' theta' = D'.
@@ -468,7 +484,8 @@ impl Learner {
         let mut dt = DMatrix::zeros(k * p, p);
         for (row, (&i, d)) in used.iter().zip(&closed_loops).enumerate() {
             mt.view_mut((row * p, 0), (p, p)).fill_with_identity();
-            mt.view_mut((row * p, p), (p, r)).copy_from(&self.gains[i].transpose());
+            mt.view_mut((row * p, p), (p, r))
+                .copy_from(&self.gains[i].transpose());
             dt.view_mut((row * p, 0), (p, p)).copy_from(&d.transpose());
         }
         let svd = nalgebra::linalg::SVD::try_new(mt, true, true, f64::EPSILON, 10_000)

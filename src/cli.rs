@@ -101,3 +101,66 @@ impl LoopArgs {
         Ok(c)
     }
 }
+
+/// `stabilizer-plant` / `stabilizer plant`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlantArgs {
+    #[command(flatten)]
+    pub common: LoopArgs,
+    /// Stop after this many steps even without a final input.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Subscribers (controller + estimator) to wait for before the first tick.
+    #[arg(long, default_value_t = 2)]
+    pub min_subscribers: usize,
+    /// Write every step (step, time, x, u, gain, episode, latency) to this CSV.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Write the JSON report here at the end.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Pin this process to one CPU (default: let the scheduler place it).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Sleep until this many microseconds before each tick, then spin.
+    #[arg(long, default_value_t = 150)]
+    pub wake_margin_us: u64,
+    /// Adaptive: spin this many microseconds for u(t) before an event wait.
+    #[arg(long, default_value_t = 50)]
+    pub spin_budget_us: u64,
+}
+
+/// `stabilizer-controller` / `stabilizer controller`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ControllerArgs {
+    #[command(flatten)]
+    pub common: LoopArgs,
+    /// Write the JSON report here at the end.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Pin this process to one CPU (default: let the scheduler place it).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Adaptive: wake this many microseconds before the next state is due.
+    #[arg(long, default_value_t = 150)]
+    pub wake_margin_us: u64,
+    /// Adaptive: spin this many microseconds past the due time before an event wait.
+    #[arg(long, default_value_t = 100)]
+    pub late_budget_us: u64,
+}
+
+/// `stabilizer-estimator` / `stabilizer estimator`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EstimatorArgs {
+    #[command(flatten)]
+    pub common: LoopArgs,
+    /// Write the JSON report here at the end.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Pin this process to one CPU (default: let the scheduler place it).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Milliseconds between polls of the state buffer.
+    #[arg(long, default_value_t = 1.0)]
+    pub poll_ms: f64,
+}

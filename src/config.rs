@@ -169,7 +169,8 @@ impl LoopConfig {
 
     /// Checks the values that do not need the system.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        crate::protocol::validate_loop_name(&self.loop_name).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        crate::protocol::validate_loop_name(&self.loop_name)
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= 1e6) {
             return Err(ConfigError::Invalid(format!(
                 "rate_hz = {} must be in (0, 1e6]",

@@ -19,7 +19,9 @@ use crate::roles::plant::PlantReport;
 /// Errors of the launcher.
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
-    #[error("cannot find `{name}` next to {dir}: build all binaries (`cargo build --release`) or pass --bin-dir")]
+    #[error(
+        "cannot find `{name}` next to {dir}: build all binaries (`cargo build --release`) or pass --bin-dir"
+    )]
     MissingBinary { name: String, dir: PathBuf },
     #[error("cannot start {name}: {source}")]
     Spawn {
@@ -155,16 +157,22 @@ pub fn default_bin_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-fn binary(dir: &Path, name: &str) -> Result<PathBuf, LaunchError> {
-    let p = dir.join(name);
-    if p.is_file() {
-        Ok(p)
-    } else {
-        Err(LaunchError::MissingBinary {
-            name: name.into(),
-            dir: dir.to_path_buf(),
-        })
+/// The program and leading arguments that start `role`: the dedicated
+/// `stabilizer-ROLE` binary in `dir` when it exists, else the `stabilizer`
+/// binary's `ROLE` subcommand (the same code; `cargo run` builds only that one).
+fn role_command(dir: &Path, role: &str) -> Result<(PathBuf, Vec<String>), LaunchError> {
+    let dedicated = dir.join(format!("stabilizer-{role}"));
+    if dedicated.is_file() {
+        return Ok((dedicated, Vec::new()));
     }
+    let main = dir.join("stabilizer");
+    if main.is_file() {
+        return Ok((main, vec![role.to_string()]));
+    }
+    Err(LaunchError::MissingBinary {
+        name: format!("stabilizer-{role}"),
+        dir: dir.to_path_buf(),
+    })
 }
 
 fn spawn(bin: &Path, args: &[String]) -> Result<Child, LaunchError> {
@@ -179,7 +187,10 @@ fn spawn(bin: &Path, args: &[String]) -> Result<Child, LaunchError> {
         })
 }
 
-fn read_report<T: for<'de> Deserialize<'de>>(role: &'static str, path: &Path) -> Result<T, LaunchError> {
+fn read_report<T: for<'de> Deserialize<'de>>(
+    role: &'static str,
+    path: &Path,
+) -> Result<T, LaunchError> {
     let text = std::fs::read_to_string(path).map_err(|e| LaunchError::Report {
         role,
         path: path.to_path_buf(),
@@ -205,7 +216,8 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     // One config file for all three children: the same loop, system and seed.
     let mut child_cfg = cfg.clone();
     child_cfg.system = Some(
-        toml::from_str(&system.to_toml()).map_err(|e| crate::config::ConfigError::Invalid(e.to_string()))?,
+        toml::from_str(&system.to_toml())
+            .map_err(|e| crate::config::ConfigError::Invalid(e.to_string()))?,
     );
     child_cfg.system_file = None;
     let cfg_path = opts.run_dir.join("loop.toml");
@@ -215,8 +227,9 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         let _ = std::fs::remove_file(report_path(role));
     }
     let common = vec!["--config".to_string(), cfg_path.display().to_string()];
-    let with = |role: &str, extra: &[String]| -> Vec<String> {
-        let mut v = common.clone();
+    let with = |lead: &[String], role: &str, extra: &[String]| -> Vec<String> {
+        let mut v = lead.to_vec();
+        v.extend_from_slice(&common);
         v.push("--report".into());
         v.push(report_path(role).display().to_string());
         v.extend_from_slice(extra);
@@ -230,16 +243,19 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     let mut controller_extra = Vec::new();
     if opts.pin {
         plant_extra.extend(["--cpu".to_string(), "0".to_string()]);
-        controller_extra.extend(["--cpu".to_string(), (1 % crate::clock::num_cpus()).to_string()]);
+        controller_extra.extend([
+            "--cpu".to_string(),
+            (1 % crate::clock::num_cpus()).to_string(),
+        ]);
     }
     if let Some(r) = &record {
         plant_extra.push("--record".into());
         plant_extra.push(r.display().to_string());
     }
     let bins = [
-        binary(&opts.bin_dir, "stabilizer-estimator")?,
-        binary(&opts.bin_dir, "stabilizer-controller")?,
-        binary(&opts.bin_dir, "stabilizer-plant")?,
+        role_command(&opts.bin_dir, "estimator")?,
+        role_command(&opts.bin_dir, "controller")?,
+        role_command(&opts.bin_dir, "plant")?,
     ];
     INTERRUPTED.store(false, Ordering::SeqCst);
     // SAFETY: installs a handler that only stores to an atomic.
@@ -252,7 +268,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         ("controller", &bins[1], controller_extra),
         ("plant", &bins[2], plant_extra),
     ] {
-        match spawn(bin, &with(role, &extra)) {
+        match spawn(&bin.0, &with(&bin.1, role, &extra)) {
             Ok(c) => children.push((role, c)),
             Err(e) => {
                 terminate(&mut children);
@@ -310,6 +326,9 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    if INTERRUPTED.load(Ordering::SeqCst) {
+        outcome_override = Some("interrupted");
+    }
     // SAFETY: restores the default SIGINT disposition.
     unsafe {
         libc::signal(libc::SIGINT, libc::SIG_DFL);
@@ -321,8 +340,10 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         plant: code(2),
     };
     let plant: Option<PlantReport> = read_report("plant", &report_path("plant")).ok();
-    let controller: Option<ControllerReport> = read_report("controller", &report_path("controller")).ok();
-    let estimator: Option<EstimatorReport> = read_report("estimator", &report_path("estimator")).ok();
+    let controller: Option<ControllerReport> =
+        read_report("controller", &report_path("controller")).ok();
+    let estimator: Option<EstimatorReport> =
+        read_report("estimator", &report_path("estimator")).ok();
     let mut rep = RunReport {
         loop_name: cfg.loop_name.clone(),
         method: cfg.estimator.method.name().into(),
@@ -396,11 +417,18 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         o.into()
     } else if plant.as_ref().is_some_and(|p| p.outcome == "diverged") {
         "diverged".into()
-    } else if estimator.as_ref().is_some_and(|e| e.outcome == "fit_failed") {
+    } else if estimator
+        .as_ref()
+        .is_some_and(|e| e.outcome == "fit_failed")
+    {
         "fit_failed".into()
-    } else if [rep.exit_codes.plant, rep.exit_codes.controller, rep.exit_codes.estimator]
-        .iter()
-        .all(|c| *c == Some(0))
+    } else if [
+        rep.exit_codes.plant,
+        rep.exit_codes.controller,
+        rep.exit_codes.estimator,
+    ]
+    .iter()
+    .all(|c| *c == Some(0))
         && plant.as_ref().is_some_and(|p| p.outcome == "finished")
     {
         "finished".into()
@@ -435,7 +463,8 @@ fn rows_to_matrix(rows: &[Vec<f64>]) -> nalgebra::DMatrix<f64> {
 impl RunReport {
     /// The report for people.
     pub fn render(&self) -> String {
-        let f = |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
+        let f =
+            |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
         let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
         let mut s = String::new();
         s.push_str(&format!(
@@ -471,7 +500,10 @@ impl RunReport {
             "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
         ));
-        s.push_str(&format!("step latency (x published -> u received): {}\n", self.latency_ns.render()));
+        s.push_str(&format!(
+            "step latency (x published -> u received): {}\n",
+            self.latency_ns.render()
+        ));
         s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
         s.push_str(&format!(
             "gain switch: scheduled step {}, applied step {}; exploration switches on schedule: {}\n",

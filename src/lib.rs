@@ -16,5 +16,5 @@ pub mod report;
 pub mod roles;
 pub mod sim;
 pub mod sweep;
-pub mod transport;
 pub mod system;
+pub mod transport;

@@ -74,7 +74,10 @@ pub fn write_figures(result: &SweepResult, dir: &Path) -> Result<Vec<PathBuf>, S
     Ok(out)
 }
 
-fn panels<'a>(root: &DrawingArea<BitMapBackend<'a>, Shift>, n: usize) -> Vec<DrawingArea<BitMapBackend<'a>, Shift>> {
+fn panels<'a>(
+    root: &DrawingArea<BitMapBackend<'a>, Shift>,
+    n: usize,
+) -> Vec<DrawingArea<BitMapBackend<'a>, Shift>> {
     root.split_evenly((1, n.max(1)))
 }
 
@@ -89,7 +92,11 @@ fn log_label(v: &f64) -> String {
     } else {
         let e = a.log10().round() as i32;
         let m = v / 10f64.powi(e);
-        if (m.abs() - 1.0).abs() < 1e-6 { format!("1e{e}") } else { format!("{m:.1}e{e}") }
+        if (m.abs() - 1.0).abs() < 1e-6 {
+            format!("1e{e}")
+        } else {
+            format!("{m:.1}e{e}")
+        }
     }
 }
 
@@ -107,16 +114,27 @@ fn fig1(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
     let pts: Vec<(f64, f64, Method)> = result
         .records
         .iter()
-        .filter(|r| r.outcome.error.is_finite() && r.outcome.spectral_radius.is_finite() && r.outcome.error > 0.0)
+        .filter(|r| {
+            r.outcome.error.is_finite()
+                && r.outcome.spectral_radius.is_finite()
+                && r.outcome.error > 0.0
+        })
         .map(|r| (r.outcome.error, r.outcome.spectral_radius, r.combo.method))
         .collect();
-    let (xmin, xmax) = pts
-        .iter()
-        .fold((f64::INFINITY, 0.0_f64), |(a, b), p| (a.min(p.0), b.max(p.0)));
-    let (xmin, xmax) = if pts.is_empty() { (1e-3, 10.0) } else { (xmin * 0.8, xmax * 1.25) };
+    let (xmin, xmax) = pts.iter().fold((f64::INFINITY, 0.0_f64), |(a, b), p| {
+        (a.min(p.0), b.max(p.0))
+    });
+    let (xmin, xmax) = if pts.is_empty() {
+        (1e-3, 10.0)
+    } else {
+        (xmin * 0.8, xmax * 1.25)
+    };
     let ymax = pts.iter().fold(1.2_f64, |a, p| a.max(p.1)).min(1e6) * 1.1;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Fig. 1: spectral radius vs estimation error", ("sans-serif", 24))
+        .caption(
+            "Fig. 1: spectral radius vs estimation error",
+            ("sans-serif", 24),
+        )
         .margin(15)
         .x_label_area_size(50)
         .y_label_area_size(70)
@@ -131,19 +149,33 @@ fn fig1(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(&err)?;
-    for (method, color) in [(Method::Sf, RGBColor(31, 90, 220)), (Method::Sp, RGBColor(220, 120, 20))] {
-        let series: Vec<(f64, f64)> = pts.iter().filter(|p| p.2 == method).map(|p| (p.0, p.1)).collect();
+    for (method, color) in [
+        (Method::Sf, RGBColor(31, 90, 220)),
+        (Method::Sp, RGBColor(220, 120, 20)),
+    ] {
+        let series: Vec<(f64, f64)> = pts
+            .iter()
+            .filter(|p| p.2 == method)
+            .map(|p| (p.0, p.1))
+            .collect();
         if series.is_empty() {
             continue;
         }
         chart
-            .draw_series(series.iter().map(|&(x, y)| Circle::new((x, y), 2, color.mix(0.45).filled())))
+            .draw_series(
+                series
+                    .iter()
+                    .map(|&(x, y)| Circle::new((x, y), 2, color.mix(0.45).filled())),
+            )
             .map_err(&err)?
             .label(method.name().to_uppercase())
             .legend(move |(x, y)| Circle::new((x, y), 4, color.filled()));
     }
     chart
-        .draw_series(LineSeries::new(vec![(xmin, 1.0), (xmax, 1.0)], RED.stroke_width(2)))
+        .draw_series(LineSeries::new(
+            vec![(xmin, 1.0), (xmax, 1.0)],
+            RED.stroke_width(2),
+        ))
         .map_err(&err)?
         .label("rho = 1 (stability boundary)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
@@ -164,28 +196,52 @@ fn fig1(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
 fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
     let err = plot_err(path);
     let sigmas = &result.config.sigmas;
-    let root = BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
     let (tmin, tmax) = horizon_range(result);
     let ks: Vec<usize> = {
-        let big: Vec<usize> = result.config.ks.iter().copied().filter(|&k| k >= 3).collect();
-        if big.is_empty() { result.config.ks.clone() } else { big }
+        let big: Vec<usize> = result
+            .config
+            .ks
+            .iter()
+            .copied()
+            .filter(|&k| k >= 3)
+            .collect();
+        if big.is_empty() {
+            result.config.ks.clone()
+        } else {
+            big
+        }
     };
     let fig = if method == Method::Sf { 2 } else { 4 };
     for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
         let vals: Vec<f64> = result
             .summaries
             .iter()
-            .filter(|s| s.combo.method == method && s.combo.sigma == sigma && ks.contains(&s.combo.k))
+            .filter(|s| {
+                s.combo.method == method && s.combo.sigma == sigma && ks.contains(&s.combo.k)
+            })
             .flat_map(|s| [s.error_q1, s.error_median, s.error_q3])
             .filter(|v| v.is_finite() && *v > 0.0)
             .collect();
         let ymin = vals.iter().copied().fold(f64::INFINITY, f64::min).min(1e3);
-        let ymax = vals.iter().copied().fold(0.0_f64, f64::max).max(ymin * 10.0);
-        let (ymin, ymax) = if vals.is_empty() { (1e-3, 10.0) } else { (ymin * 0.7, ymax * 1.4) };
+        let ymax = vals
+            .iter()
+            .copied()
+            .fold(0.0_f64, f64::max)
+            .max(ymin * 10.0);
+        let (ymin, ymax) = if vals.is_empty() {
+            (1e-3, 10.0)
+        } else {
+            (ymin * 0.7, ymax * 1.4)
+        };
         let mut chart = ChartBuilder::on(panel)
             .caption(
-                format!("Fig. {fig}: {} error vs T, sigma = {sigma}", method.name().to_uppercase()),
+                format!(
+                    "Fig. {fig}: {} error vs T, sigma = {sigma}",
+                    method.name().to_uppercase()
+                ),
                 ("sans-serif", 18),
             )
             .margin(12)
@@ -223,7 +279,10 @@ fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), S
                 .collect();
             if band.len() >= 3 {
                 chart
-                    .draw_series(std::iter::once(Polygon::new(band, color.mix(0.12).filled())))
+                    .draw_series(std::iter::once(Polygon::new(
+                        band,
+                        color.mix(0.12).filled(),
+                    )))
                     .map_err(&err)?;
             }
             let line: Vec<(f64, f64)> = rows
@@ -235,9 +294,14 @@ fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), S
                 .draw_series(LineSeries::new(line.clone(), color.stroke_width(2)))
                 .map_err(&err)?
                 .label(format!("k = {k}"))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
             chart
-                .draw_series(line.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+                .draw_series(
+                    line.iter()
+                        .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
+                )
                 .map_err(&err)?;
         }
         chart
@@ -259,14 +323,18 @@ fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), S
 fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
     let err = plot_err(path);
     let sigmas = &result.config.sigmas;
-    let root = BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
     let (tmin, tmax) = horizon_range(result);
     let fig = if method == Method::Sf { 3 } else { 5 };
     for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
         let mut chart = ChartBuilder::on(panel)
             .caption(
-                format!("Fig. {fig}: {} % stabilized, sigma = {sigma}", method.name().to_uppercase()),
+                format!(
+                    "Fig. {fig}: {} % stabilized, sigma = {sigma}",
+                    method.name().to_uppercase()
+                ),
                 ("sans-serif", 18),
             )
             .margin(12)
@@ -300,9 +368,14 @@ fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<
                 .draw_series(LineSeries::new(stab.clone(), color.stroke_width(2)))
                 .map_err(&err)?
                 .label(format!("k = {k}"))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
             chart
-                .draw_series(stab.iter().map(|&(x, y)| Circle::new((x, y), 3, color.filled())))
+                .draw_series(
+                    stab.iter()
+                        .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
+                )
                 .map_err(&err)?;
             if rows.iter().any(|s| s.frac_exploded > 0.0) {
                 any_exploded = true;
@@ -317,10 +390,15 @@ fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<
         }
         if any_exploded {
             chart
-                .draw_series(std::iter::once(PathElement::new(vec![(tmin, -10.0), (tmin, -10.0)], BLACK)))
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(tmin, -10.0), (tmin, -10.0)],
+                    BLACK,
+                )))
                 .map_err(&err)?
                 .label("dashed: % state left f64 range")
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1))
+                });
         }
         chart
             .configure_series_labels()
@@ -352,8 +430,11 @@ pub fn write_run_plot(
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name);
-    let xs: Vec<usize> = (0..header.len()).filter(|&i| header[i].starts_with('x')).collect();
-    let (Some(c_step), Some(c_lat), Some(c_miss)) = (col("step"), col("latency_ns"), col("missed")) else {
+    let xs: Vec<usize> = (0..header.len())
+        .filter(|&i| header[i].starts_with('x'))
+        .collect();
+    let (Some(c_step), Some(c_lat), Some(c_miss)) = (col("step"), col("latency_ns"), col("missed"))
+    else {
         return Err(SweepError::Plot {
             path: record.display().to_string(),
             message: "not a plant record (missing step, latency_ns or missed columns)".into(),
@@ -365,7 +446,12 @@ pub fn write_run_plot(
         let f: Vec<&str> = line.split(',').collect();
         let get = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
         let Some(step) = get(c_step) else { continue };
-        let n = xs.iter().filter_map(|&i| get(i)).map(|v| v * v).sum::<f64>().sqrt();
+        let n = xs
+            .iter()
+            .filter_map(|&i| get(i))
+            .map(|v| v * v)
+            .sum::<f64>()
+            .sqrt();
         if n.is_finite() && n > 0.0 {
             norms.push((step, n));
         }
@@ -380,8 +466,16 @@ pub fn write_run_plot(
     root.fill(&WHITE).map_err(&err)?;
     let (left, right) = root.split_horizontally(860);
     let smax = norms.last().map_or(1.0, |p| p.0).max(1.0);
-    let nmin = norms.iter().map(|p| p.1).fold(f64::INFINITY, f64::min).max(1e-6);
-    let nmax = norms.iter().map(|p| p.1).fold(0.0_f64, f64::max).max(nmin * 10.0);
+    let nmin = norms
+        .iter()
+        .map(|p| p.1)
+        .fold(f64::INFINITY, f64::min)
+        .max(1e-6);
+    let nmax = norms
+        .iter()
+        .map(|p| p.1)
+        .fold(0.0_f64, f64::max)
+        .max(nmin * 10.0);
     let mut chart = ChartBuilder::on(&left)
         .caption(
             format!(
@@ -418,15 +512,31 @@ pub fn write_run_plot(
         }
     }
     chart
-        .draw_series(LineSeries::new(norms.iter().copied(), RGBColor(31, 90, 220).stroke_width(1)))
+        .draw_series(LineSeries::new(
+            norms.iter().copied(),
+            RGBColor(31, 90, 220).stroke_width(1),
+        ))
         .map_err(&err)?
         .label("||x(t)||")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(31, 90, 220).stroke_width(2)));
+        .legend(|(x, y)| {
+            PathElement::new(
+                vec![(x, y), (x + 20, y)],
+                RGBColor(31, 90, 220).stroke_width(2),
+            )
+        });
     chart
-        .draw_series(std::iter::once(PathElement::new(vec![(0.0, nmin), (0.0, nmin)], RGBColor(120, 120, 120))))
+        .draw_series(std::iter::once(PathElement::new(
+            vec![(0.0, nmin), (0.0, nmin)],
+            RGBColor(120, 120, 120),
+        )))
         .map_err(&err)?
         .label("episode boundaries")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120).stroke_width(1)));
+        .legend(|(x, y)| {
+            PathElement::new(
+                vec![(x, y), (x + 20, y)],
+                RGBColor(120, 120, 120).stroke_width(1),
+            )
+        });
     if let Some(sw) = report.learned_applied_step {
         let x = sw as f64;
         chart
@@ -450,7 +560,10 @@ pub fn write_run_plot(
     let lmin = lats.first().copied().unwrap_or(100.0).max(1.0);
     let lmax = lats.last().copied().unwrap_or(1e4).max(lmin * 10.0);
     let mut cdf = ChartBuilder::on(&right)
-        .caption("step latency (x published -> u received)", ("sans-serif", 18))
+        .caption(
+            "step latency (x published -> u received)",
+            ("sans-serif", 18),
+        )
         .margin(12)
         .x_label_area_size(45)
         .y_label_area_size(55)
@@ -465,7 +578,9 @@ pub fn write_run_plot(
         .map_err(&err)?;
     let n = lats.len().max(1) as f64;
     cdf.draw_series(LineSeries::new(
-        lats.iter().enumerate().map(|(i, v)| (v / 1e3, (i + 1) as f64 / n)),
+        lats.iter()
+            .enumerate()
+            .map(|(i, v)| (v / 1e3, (i + 1) as f64 / n)),
         RGBColor(20, 150, 40).stroke_width(2),
     ))
     .map_err(&err)?;

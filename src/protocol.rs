@@ -118,14 +118,29 @@ pub struct ServiceNames {
 /// Why a sample or a name was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProtocolError {
-    #[error("protocol version {got} is not supported (this build speaks version {PROTOCOL_VERSION}); update the sender or this service")]
+    #[error(
+        "protocol version {got} is not supported (this build speaks version {PROTOCOL_VERSION}); update the sender or this service"
+    )]
     Version { got: u32 },
-    #[error("dimensions p = {p}, r = {r} are out of range (1..={MAX_STATES} states, 1..={MAX_INPUTS} inputs)")]
+    #[error(
+        "dimensions p = {p}, r = {r} are out of range (1..={MAX_STATES} states, 1..={MAX_INPUTS} inputs)"
+    )]
     DimensionRange { p: u32, r: u32 },
-    #[error("dimensions changed: the loop runs with p = {want_p}, r = {want_r}, the sample says p = {p}, r = {r}")]
-    DimensionMismatch { want_p: u32, want_r: u32, p: u32, r: u32 },
+    #[error(
+        "dimensions changed: the loop runs with p = {want_p}, r = {want_r}, the sample says p = {p}, r = {r}"
+    )]
+    DimensionMismatch {
+        want_p: u32,
+        want_r: u32,
+        p: u32,
+        r: u32,
+    },
     #[error("{what}[{index}] is {value}, not a finite number")]
-    NonFinite { what: &'static str, index: usize, value: f64 },
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
     #[error("gain kind {0} is unknown (0 = exploration, 1 = learned)")]
     GainKind(u32),
     #[error("loop name `{0}` is invalid: use 1 to 64 characters from A-Z, a-z, 0-9, '-' and '_'")]
@@ -151,8 +166,14 @@ impl ServiceNames {
 pub fn validate_loop_name(name: &str) -> Result<(), ProtocolError> {
     let ok = !name.is_empty()
         && name.len() <= 64
-        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
-    if ok { Ok(()) } else { Err(ProtocolError::LoopName(name.to_string())) }
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    if ok {
+        Ok(())
+    } else {
+        Err(ProtocolError::LoopName(name.to_string()))
+    }
 }
 
 impl Header {
@@ -168,13 +189,19 @@ impl Header {
     }
 
     /// Version and dimension range; with `expect = Some((p, r))` also equality.
-    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<(usize, usize), ProtocolError> {
+    pub fn validate(
+        &self,
+        expect: Option<(usize, usize)>,
+    ) -> Result<(usize, usize), ProtocolError> {
         if self.version != PROTOCOL_VERSION {
             return Err(ProtocolError::Version { got: self.version });
         }
         let (p, r) = (self.p as usize, self.r as usize);
         if !(1..=MAX_STATES).contains(&p) || !(1..=MAX_INPUTS).contains(&r) {
-            return Err(ProtocolError::DimensionRange { p: self.p, r: self.r });
+            return Err(ProtocolError::DimensionRange {
+                p: self.p,
+                r: self.r,
+            });
         }
         if let Some((wp, wr)) = expect {
             if (wp, wr) != (p, r) {
@@ -219,7 +246,13 @@ impl StateMsg {
 }
 
 impl InputMsg {
-    pub fn new(header: Header, state_timestamp_ns: u64, gain_id: u64, episode: u32, u: &[f64]) -> Self {
+    pub fn new(
+        header: Header,
+        state_timestamp_ns: u64,
+        gain_id: u64,
+        episode: u32,
+        u: &[f64],
+    ) -> Self {
         let mut m = InputMsg {
             header,
             state_timestamp_ns,
@@ -243,7 +276,14 @@ impl InputMsg {
 
 impl GainMsg {
     /// `l` is r x p row-major.
-    pub fn new(header: Header, gain_id: u64, kind: u32, episode: u32, settle_steps: u64, l: &[f64]) -> Self {
+    pub fn new(
+        header: Header,
+        gain_id: u64,
+        kind: u32,
+        episode: u32,
+        settle_steps: u64,
+        l: &[f64],
+    ) -> Self {
         let mut m = GainMsg {
             header,
             gain_id,
@@ -304,7 +344,10 @@ mod tests {
         assert_eq!(size_of::<Header>(), 32);
         assert_eq!(size_of::<StateMsg>(), 32 + 16 + 8 * MAX_STATES);
         assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
-        assert_eq!(size_of::<GainMsg>(), 32 + 8 + 4 + 4 + 8 + 8 * MAX_STATES * MAX_INPUTS);
+        assert_eq!(
+            size_of::<GainMsg>(),
+            32 + 8 + 4 + 4 + 8 + 8 * MAX_STATES * MAX_INPUTS
+        );
         assert_eq!(align_of::<StateMsg>(), 8);
         assert_eq!(std::mem::offset_of!(StateMsg, x), 48);
         assert_eq!(std::mem::offset_of!(InputMsg, u), 56);
@@ -316,14 +359,30 @@ mod tests {
         let h = Header::new(3, 2, 7, 1, 0);
         let mut s = StateMsg::new(h, 1000, 0, &[1.0, 2.0, 3.0]);
         assert_eq!(s.validate(Some((3, 2))).unwrap(), &[1.0, 2.0, 3.0]);
-        assert!(matches!(s.validate(Some((4, 2))), Err(ProtocolError::DimensionMismatch { .. })));
+        assert!(matches!(
+            s.validate(Some((4, 2))),
+            Err(ProtocolError::DimensionMismatch { .. })
+        ));
         s.x[1] = f64::NAN;
-        assert!(matches!(s.validate(None), Err(ProtocolError::NonFinite { what: "x", index: 1, .. })));
+        assert!(matches!(
+            s.validate(None),
+            Err(ProtocolError::NonFinite {
+                what: "x",
+                index: 1,
+                ..
+            })
+        ));
         let mut bad = StateMsg::new(h, 1000, 0, &[0.0; 3]);
         bad.header.version = 9;
-        assert_eq!(bad.validate(None).unwrap_err(), ProtocolError::Version { got: 9 });
+        assert_eq!(
+            bad.validate(None).unwrap_err(),
+            ProtocolError::Version { got: 9 }
+        );
         bad.header = Header::new(0, 2, 0, 0, 0);
-        assert!(matches!(bad.validate(None), Err(ProtocolError::DimensionRange { .. })));
+        assert!(matches!(
+            bad.validate(None),
+            Err(ProtocolError::DimensionRange { .. })
+        ));
         let g = GainMsg::new(Header::new(3, 2, 0, 0, 0), 1, 7, 0, 0, &[0.0; 6]);
         assert_eq!(g.validate(None).unwrap_err(), ProtocolError::GainKind(7));
     }
@@ -341,7 +400,10 @@ mod tests {
     fn bytes_round_trip() {
         let s = StateMsg::new(Header::new(2, 1, 5, 9, 0), 10, 0, &[1.5, -2.0]);
         let bytes: Vec<u8> = unsafe {
-            std::slice::from_raw_parts((&s as *const StateMsg).cast::<u8>(), std::mem::size_of::<StateMsg>())
+            std::slice::from_raw_parts(
+                (&s as *const StateMsg).cast::<u8>(),
+                std::mem::size_of::<StateMsg>(),
+            )
         }
         .to_vec();
         assert_eq!(state_from_bytes(&bytes), Some(s));

@@ -6,7 +6,9 @@ use crate::math::dare::DareSolution;
 
 /// Row-major nested arrays.
 pub fn matrix_rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
+    (0..m.nrows())
+        .map(|i| m.row(i).iter().copied().collect())
+        .collect()
 }
 
 /// `{"k": [[..]], "l": [[..]], "spectral_radius": x}`.
@@ -153,7 +155,10 @@ pub fn fmt_ns(ns: u64) -> String {
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file + rename),
 /// so a reader never sees half a report, even if this process dies.
-pub fn write_json_atomic<T: serde::Serialize>(path: &std::path::Path, value: &T) -> std::io::Result<()> {
+pub fn write_json_atomic<T: serde::Serialize>(
+    path: &std::path::Path,
+    value: &T,
+) -> std::io::Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     std::fs::write(&tmp, text)?;

@@ -125,7 +125,8 @@ impl SweepConfig {
 
     /// Checks the lists before any work starts.
     pub fn validate(&self, system: &System) -> Result<(), SweepError> {
-        let empty = |name: &str| SweepError::Config(format!("--{name} is empty; give at least one value"));
+        let empty =
+            |name: &str| SweepError::Config(format!("--{name} is empty; give at least one value"));
         if self.methods.is_empty() {
             return Err(empty("methods"));
         }
@@ -139,7 +140,9 @@ impl SweepConfig {
             return Err(empty("horizons"));
         }
         if self.reps == 0 {
-            return Err(SweepError::Config("--reps is 0; give at least 1 replication".into()));
+            return Err(SweepError::Config(
+                "--reps is 0; give at least 1 replication".into(),
+            ));
         }
         let (p, r) = (system.p(), system.r_dim());
         let min_k = min_episodes(p, r);
@@ -151,7 +154,11 @@ impl SweepConfig {
         }
         let kmax = self.ks.iter().copied().max().unwrap_or(1);
         if let Some(&t) = self.horizons.iter().find(|&&t| t < kmax) {
-            return Err(AlgorithmError::HorizonTooShort { horizon: t, k: kmax }.into());
+            return Err(AlgorithmError::HorizonTooShort {
+                horizon: t,
+                k: kmax,
+            }
+            .into());
         }
         Ok(())
     }
@@ -168,7 +175,9 @@ pub fn replication_seed(seed: u64, combo: &Combo, rep: usize) -> u64 {
         combo.horizon as u64,
         rep as u64,
     ];
-    words.iter().fold(0x9e37_79b9_7f4a_7c15_u64, |h, &w| splitmix(h ^ splitmix(w)))
+    words
+        .iter()
+        .fold(0x9e37_79b9_7f4a_7c15_u64, |h, &w| splitmix(h ^ splitmix(w)))
 }
 
 fn splitmix(mut z: u64) -> u64 {
@@ -204,7 +213,11 @@ pub fn run_sweep(
             };
             let outcome = run_replication(system, cfg, &mut rng)?;
             progress();
-            Ok(Record { combo, rep, outcome })
+            Ok(Record {
+                combo,
+                rep,
+                outcome,
+            })
         })
         .collect();
     let records = records?;
@@ -254,9 +267,18 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 impl SweepResult {
     /// The summary of one combination.
-    pub fn summary(&self, method: Method, k: usize, sigma: f64, horizon: usize) -> Option<&Summary> {
+    pub fn summary(
+        &self,
+        method: Method,
+        k: usize,
+        sigma: f64,
+        horizon: usize,
+    ) -> Option<&Summary> {
         self.summaries.iter().find(|s| {
-            s.combo.method == method && s.combo.k == k && s.combo.sigma == sigma && s.combo.horizon == horizon
+            s.combo.method == method
+                && s.combo.k == k
+                && s.combo.sigma == sigma
+                && s.combo.horizon == horizon
         })
     }
 
@@ -291,7 +313,9 @@ impl SweepResult {
                 o.failure.unwrap_or("")
             ));
         }
-        f.write_all(text.as_bytes()).and_then(|_| f.flush()).map_err(io(&path))?;
+        f.write_all(text.as_bytes())
+            .and_then(|_| f.flush())
+            .map_err(io(&path))?;
         let path = dir.join("summary.csv");
         let mut text = String::from(
             "method,k,sigma,T,reps,frac_stabilized,frac_exploded,error_q1,error_median,error_q3\n",
@@ -336,7 +360,8 @@ impl SweepResult {
         for &m in &cfg.methods {
             for &k in &cfg.ks {
                 for &sigma in &cfg.sigmas {
-                    let mut line = format!("{:<4} {:>2} {:>8} |", m.name().to_uppercase(), k, sigma);
+                    let mut line =
+                        format!("{:<4} {:>2} {:>8} |", m.name().to_uppercase(), k, sigma);
                     for &t in &cfg.horizons {
                         let cell = match self.summary(m, k, sigma, t) {
                             Some(s) => format!(
@@ -359,7 +384,11 @@ impl SweepResult {
 }
 
 fn num(x: f64) -> String {
-    if x.is_finite() { format!("{x}") } else { "inf".into() }
+    if x.is_finite() {
+        format!("{x}")
+    } else {
+        "inf".into()
+    }
 }
 
 fn short(x: f64) -> String {

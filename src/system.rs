@@ -82,10 +82,26 @@ impl System {
     /// The system of the paper's section IV (its A0, B0, Q, R), unit noise,
     /// starting at zero.
     pub fn paper() -> Self {
-        let a = DMatrix::from_row_slice(3, 3, &[1.07, 0.0, -0.37, 0.48, -0.88, 0.85, 0.0, 0.03, -0.92]);
-        let b = DMatrix::from_row_slice(3, 3, &[-0.48, 0.44, -0.29, -0.51, 0.59, 0.26, 0.29, 0.0, -0.74]);
-        let q = DMatrix::from_row_slice(3, 3, &[1.31, -0.17, -0.28, -0.17, 1.14, 0.51, -0.28, 0.51, 5.01]);
-        let r = DMatrix::from_row_slice(3, 3, &[2.01, 0.54, 0.77, 0.54, 1.38, 0.42, 0.77, 0.42, 2.38]);
+        let a = DMatrix::from_row_slice(
+            3,
+            3,
+            &[1.07, 0.0, -0.37, 0.48, -0.88, 0.85, 0.0, 0.03, -0.92],
+        );
+        let b = DMatrix::from_row_slice(
+            3,
+            3,
+            &[-0.48, 0.44, -0.29, -0.51, 0.59, 0.26, 0.29, 0.0, -0.74],
+        );
+        let q = DMatrix::from_row_slice(
+            3,
+            3,
+            &[1.31, -0.17, -0.28, -0.17, 1.14, 0.51, -0.28, 0.51, 5.01],
+        );
+        let r = DMatrix::from_row_slice(
+            3,
+            3,
+            &[2.01, 0.54, 0.77, 0.54, 1.38, 0.42, 0.77, 0.42, 2.38],
+        );
         System {
             a,
             b,
@@ -166,7 +182,10 @@ impl System {
                 if v.len() != p {
                     return Err(SystemError::Shape {
                         key: "x0",
-                        message: format!("has {} entries but the system has p = {p} states", v.len()),
+                        message: format!(
+                            "has {} entries but the system has p = {p} states",
+                            v.len()
+                        ),
                     });
                 }
                 if let Some((i, &x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
@@ -195,7 +214,8 @@ impl System {
         fn rows(m: &DMatrix<f64>) -> String {
             let rows: Vec<String> = (0..m.nrows())
                 .map(|i| {
-                    let cells: Vec<String> = (0..m.ncols()).map(|j| format!("{:?}", m[(i, j)])).collect();
+                    let cells: Vec<String> =
+                        (0..m.ncols()).map(|j| format!("{:?}", m[(i, j)])).collect();
                     format!("  [{}]", cells.join(", "))
                 })
                 .collect();
@@ -223,7 +243,8 @@ fn matrix(
     if rows.is_empty() || rows[0].is_empty() {
         return Err(SystemError::Shape {
             key,
-            message: "is empty; give a non-empty array of rows, e.g. [[1.0, 0.0], [0.0, 1.0]]".into(),
+            message: "is empty; give a non-empty array of rows, e.g. [[1.0, 0.0], [0.0, 1.0]]"
+                .into(),
         });
     }
     let cols = rows[0].len();
@@ -316,14 +337,26 @@ mod tests {
     fn errors_name_the_key() {
         let good = System::paper().to_toml();
         let cases: Vec<(String, &str)> = vec![
-            (good.replace("noise_std = 1.0", "noise_std = -1.0"), "noise_std"),
+            (
+                good.replace("noise_std = 1.0", "noise_std = -1.0"),
+                "noise_std",
+            ),
             (format!("{good}\nfoo = 3\n"), "foo"),
-            (good.replace("x0 = [0.0, 0.0, 0.0]", "x0 = [0.0, 0.0]"), "x0"),
-            (good.replace("x0 = [0.0, 0.0, 0.0]", "x0 = [0.0, nan, 0.0]"), "x0"),
+            (
+                good.replace("x0 = [0.0, 0.0, 0.0]", "x0 = [0.0, 0.0]"),
+                "x0",
+            ),
+            (
+                good.replace("x0 = [0.0, 0.0, 0.0]", "x0 = [0.0, nan, 0.0]"),
+                "x0",
+            ),
         ];
         for (text, key) in cases {
             let err = System::from_toml_str(&text).expect_err("malformed file must be rejected");
-            assert!(err.to_string().contains(key), "error {err} should name {key}");
+            assert!(
+                err.to_string().contains(key),
+                "error {err} should name {key}"
+            );
         }
     }
 
@@ -331,12 +364,18 @@ mod tests {
     fn rejects_asymmetric_and_indefinite_costs() {
         let base = "a = [[1.1]]\nb = [[1.0]]\nr = [[1.0]]\n";
         let e = System::from_toml_str(&format!("{base}q = [[-1.0]]\n")).unwrap_err();
-        assert!(matches!(e, SystemError::NotPositiveDefinite { key: "q" }), "{e}");
+        assert!(
+            matches!(e, SystemError::NotPositiveDefinite { key: "q" }),
+            "{e}"
+        );
         let e = System::from_toml_str(
             "a = [[1.1, 0.0], [0.0, 1.0]]\nb = [[1.0], [0.0]]\nr = [[1.0]]\nq = [[1.0, 0.5], [0.0, 1.0]]\n",
         )
         .unwrap_err();
-        assert!(matches!(e, SystemError::NotSymmetric { key: "q", .. }), "{e}");
+        assert!(
+            matches!(e, SystemError::NotSymmetric { key: "q", .. }),
+            "{e}"
+        );
         let e = System::from_toml_str(
             "a = [[1.1, 0.0], [0.0, 1.0]]\nb = [[1.0]]\nr = [[1.0]]\nq = [[1.0, 0.0], [0.0, 1.0]]\n",
         )

@@ -33,7 +33,9 @@ pub const GAIN_HISTORY: usize = 8;
 pub enum TransportError {
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
-    #[error("cannot create the iceoryx2 node `{name}`: {message}; is /dev/shm writable and not full?")]
+    #[error(
+        "cannot create the iceoryx2 node `{name}`: {message}; is /dev/shm writable and not full?"
+    )]
     Node { name: String, message: String },
     #[error("cannot open service `{service}`: {message}")]
     Service { service: String, message: String },
@@ -346,10 +348,13 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Publisher<T> {
             service: self.service.clone(),
             message: format!("{e:?}"),
         })?;
-        sample.write_payload(*msg).send().map_err(|e| TransportError::Send {
-            service: self.service.clone(),
-            message: format!("{e:?}"),
-        })
+        sample
+            .write_payload(*msg)
+            .send()
+            .map_err(|e| TransportError::Send {
+                service: self.service.clone(),
+                message: format!("{e:?}"),
+            })
     }
 
     /// Delivers the history to subscribers that connected since the last send.
@@ -401,10 +406,13 @@ impl Notifier {
     }
 
     pub fn notify(&self) -> Result<(), TransportError> {
-        self.inner.notify().map(|_| ()).map_err(|e| TransportError::Send {
-            service: self.service.clone(),
-            message: format!("{e:?}"),
-        })
+        self.inner
+            .notify()
+            .map(|_| ())
+            .map_err(|e| TransportError::Send {
+                service: self.service.clone(),
+                message: format!("{e:?}"),
+            })
     }
 }
 

@@ -20,7 +20,8 @@ fn text(b: &[u8]) -> String {
 fn lqr_json_is_one_object_with_k_l_and_spectral_radius() {
     let out = stabilizer(&["lqr", "--json"], None);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is exactly one JSON value");
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("stdout is exactly one JSON value");
     let k = v["k"].as_array().unwrap();
     let l = v["l"].as_array().unwrap();
     assert_eq!(k.len(), 3);
@@ -36,12 +37,36 @@ fn lqr_json_is_one_object_with_k_l_and_spectral_radius() {
 fn bad_system_files_fail_with_the_key_named() {
     let dir = tempfile::tempdir().unwrap();
     let cases = [
-        ("unknown.toml", "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\nbogus = 1\n", "bogus"),
-        ("shape.toml", "a = [[1.1, 0.0]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\n", "`a`"),
-        ("asym.toml", "a = [[1.1, 0.0], [0.0, 0.5]]\nb = [[1.0], [0.0]]\nq = [[1.0, 0.2], [0.0, 1.0]]\nr = [[1.0]]\n", "not symmetric"),
-        ("pd.toml", "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[0.0]]\n", "`r`"),
-        ("nan.toml", "a = [[nan]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\n", "finite"),
-        ("missing.toml", "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\n", "`r`"),
+        (
+            "unknown.toml",
+            "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\nbogus = 1\n",
+            "bogus",
+        ),
+        (
+            "shape.toml",
+            "a = [[1.1, 0.0]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\n",
+            "`a`",
+        ),
+        (
+            "asym.toml",
+            "a = [[1.1, 0.0], [0.0, 0.5]]\nb = [[1.0], [0.0]]\nq = [[1.0, 0.2], [0.0, 1.0]]\nr = [[1.0]]\n",
+            "not symmetric",
+        ),
+        (
+            "pd.toml",
+            "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[0.0]]\n",
+            "`r`",
+        ),
+        (
+            "nan.toml",
+            "a = [[nan]]\nb = [[1.0]]\nq = [[1.0]]\nr = [[1.0]]\n",
+            "finite",
+        ),
+        (
+            "missing.toml",
+            "a = [[1.1]]\nb = [[1.0]]\nq = [[1.0]]\n",
+            "`r`",
+        ),
         ("syntax.toml", "a = [[1.1]\n", "not valid"),
     ];
     for (name, body, needle) in cases {
@@ -50,7 +75,10 @@ fn bad_system_files_fail_with_the_key_named() {
         let out = stabilizer(&["lqr", "--system", path.to_str().unwrap()], None);
         assert_eq!(out.status.code(), Some(1), "{name} must fail");
         let err = text(&out.stderr);
-        assert!(err.contains(needle), "{name}: {err:?} should mention {needle}");
+        assert!(
+            err.contains(needle),
+            "{name}: {err:?} should mention {needle}"
+        );
         assert!(!err.contains("panicked"), "{name}: {err}");
     }
     let out = stabilizer(&["lqr", "--system", "/nonexistent/system.toml"], None);
@@ -65,21 +93,53 @@ fn unstabilizable_system_is_a_clear_error() {
     std::fs::write(&path, "a = [[0.5, 0.0], [0.0, 1.5]]\nb = [[1.0], [0.0]]\nq = [[1.0, 0.0], [0.0, 1.0]]\nr = [[1.0]]\n").unwrap();
     let out = stabilizer(&["lqr", "--system", path.to_str().unwrap()], None);
     assert_eq!(out.status.code(), Some(1));
-    assert!(text(&out.stderr).contains("stabiliz"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("stabiliz"),
+        "{}",
+        text(&out.stderr)
+    );
 }
 
 #[test]
 fn sweep_rejects_too_few_episodes() {
-    let out = stabilizer(&["sweep", "--k", "1,4", "--reps", "1", "--out", "/tmp/never-written"], None);
+    let out = stabilizer(
+        &[
+            "sweep",
+            "--k",
+            "1,4",
+            "--reps",
+            "1",
+            "--out",
+            "/tmp/never-written",
+        ],
+        None,
+    );
     assert_eq!(out.status.code(), Some(1));
-    assert!(text(&out.stderr).contains("k >= 1 + ceil(r/p)"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("k >= 1 + ceil(r/p)"),
+        "{}",
+        text(&out.stderr)
+    );
 }
 
 fn run_small_sweep(dir: &Path, threads: &str) -> String {
     let out = stabilizer(
         &[
-            "sweep", "--methods", "sf,sp", "--k", "2,3,4,5", "--sigma", "0.1,1", "--horizons", "20,100",
-            "--reps", "8", "--seed", "42", "--out", dir.to_str().unwrap(),
+            "sweep",
+            "--methods",
+            "sf,sp",
+            "--k",
+            "2,3,4,5",
+            "--sigma",
+            "0.1,1",
+            "--horizons",
+            "20,100",
+            "--reps",
+            "8",
+            "--seed",
+            "42",
+            "--out",
+            dir.to_str().unwrap(),
         ],
         Some(threads),
     );
@@ -112,6 +172,9 @@ fn sweep_writes_csvs_and_figures_deterministically_for_any_thread_count() {
         "fig5_sp_stabilized.png",
     ] {
         let bytes = std::fs::read(a.path().join(f)).unwrap();
-        assert!(bytes.len() > 10_000 && bytes.starts_with(b"\x89PNG"), "{f} is a real PNG");
+        assert!(
+            bytes.len() > 10_000 && bytes.starts_with(b"\x89PNG"),
+            "{f} is a real PNG"
+        );
     }
 }

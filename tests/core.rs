@@ -30,7 +30,11 @@ fn paper_riccati_solution_gain_and_spectral_radius() {
     let s = System::paper();
     let sol = solve_dare(&s.a, &s.b, &s.q, &s.r).expect("the paper's system is stabilizable");
     let k_paper = [[2.83, 0.0, -0.87], [0.0, 2.20, -0.32], [-0.87, -0.32, 7.31]];
-    let l_paper = [[0.45, -0.19, 0.5], [-0.62, 0.35, -0.04], [0.13, 0.06, -0.77]];
+    let l_paper = [
+        [0.45, -0.19, 0.5],
+        [-0.62, 0.35, -0.04],
+        [0.13, 0.06, -0.77],
+    ];
     for i in 0..3 {
         for j in 0..3 {
             assert_printed(&format!("K[{i}][{j}]"), sol.k[(i, j)], k_paper[i][j]);
@@ -53,7 +57,12 @@ fn random_matrix(rng: &mut ChaCha8Rng, rows: usize, cols: usize, scale: f64) -> 
 
 /// A random stabilizable system: A with spectral radius `rho_a`, random B,
 /// Q = I + W W' / p, R = I + V V' / r.
-fn random_system(seed: u64, p: usize, r: usize, rho_a: f64) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
+fn random_system(
+    seed: u64,
+    p: usize,
+    r: usize,
+    rho_a: f64,
+) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut a = random_matrix(&mut rng, p, p, 1.0);
     let rho = spectral_radius(&a).unwrap().max(1e-9);
@@ -114,7 +123,12 @@ fn dare_refuses_systems_without_stabilizing_solution() {
     }
     let err = solve_dare(&a, &b, &q, &r).expect_err("unstabilizable");
     assert!(
-        matches!(err, DareError::Breakdown { .. } | DareError::NoConvergence { .. } | DareError::NotStabilizing { .. }),
+        matches!(
+            err,
+            DareError::Breakdown { .. }
+                | DareError::NoConvergence { .. }
+                | DareError::NotStabilizing { .. }
+        ),
         "{err:?}"
     );
     // A mode exactly on the unit circle that the input cannot move.
@@ -178,7 +192,11 @@ fn simulation_of_an_explosive_closed_loop_stays_finite_beyond_f64_range() {
     }
     let s: &ScaledVec = plant.state();
     assert!(s.is_finite());
-    assert!(s.log2_norm() > 1500.0, "state should be ~2^1585, is 2^{}", s.log2_norm());
+    assert!(
+        s.log2_norm() > 1500.0,
+        "state should be ~2^1585, is 2^{}",
+        s.log2_norm()
+    );
     assert!(s.to_plain().is_none(), "does not fit in f64");
 }
 
@@ -196,7 +214,15 @@ fn too_few_episodes_are_rejected_with_the_paper_condition() {
     };
     // p = 2, r = 3: k >= 1 + ceil(3/2) = 3.
     let err = Learner::new(cfg, &q, &r, &mut rng).unwrap_err();
-    assert_eq!(err, AlgorithmError::TooFewEpisodes { k: 2, p: 2, r: 3, min_k: 3 });
+    assert_eq!(
+        err,
+        AlgorithmError::TooFewEpisodes {
+            k: 2,
+            p: 2,
+            r: 3,
+            min_k: 3
+        }
+    );
     assert!(err.to_string().contains("k >= 1 + ceil(r/p) = 3"), "{err}");
     assert!(Learner::new(LearnerConfig { episodes: 3, ..cfg }, &q, &r, &mut rng).is_ok());
 }
@@ -241,11 +267,29 @@ fn sf_and_sp_stabilize_the_paper_system_and_k2_is_worse() {
     for m in [Method::Sf, Method::Sp] {
         let k4 = res.summary(m, 4, 1.0, 200).unwrap();
         let k2 = res.summary(m, 2, 1.0, 200).unwrap();
-        assert!(k4.frac_stabilized >= 0.97, "{m} k=4: {:.3} stabilized", k4.frac_stabilized);
-        assert!(k4.error_median < 0.15, "{m} k=4: median error {}", k4.error_median);
+        assert!(
+            k4.frac_stabilized >= 0.97,
+            "{m} k=4: {:.3} stabilized",
+            k4.frac_stabilized
+        );
+        assert!(
+            k4.error_median < 0.15,
+            "{m} k=4: median error {}",
+            k4.error_median
+        );
         // The paper: k = 2 is clearly slower and less accurate.
-        assert!(k2.error_median > 2.0 * k4.error_median, "{m}: k=2 {} vs k=4 {}", k2.error_median, k4.error_median);
-        assert!(k2.frac_stabilized < k4.frac_stabilized, "{m}: k=2 {} vs k=4 {}", k2.frac_stabilized, k4.frac_stabilized);
+        assert!(
+            k2.error_median > 2.0 * k4.error_median,
+            "{m}: k=2 {} vs k=4 {}",
+            k2.error_median,
+            k4.error_median
+        );
+        assert!(
+            k2.frac_stabilized < k4.frac_stabilized,
+            "{m}: k=2 {} vs k=4 {}",
+            k2.frac_stabilized,
+            k4.frac_stabilized
+        );
     }
 }
 
@@ -254,8 +298,14 @@ fn median_error_falls_as_the_horizon_grows() {
     let hs = vec![20, 50, 100, 200];
     let res = study(hs.clone(), vec![4]);
     for m in [Method::Sf, Method::Sp] {
-        let meds: Vec<f64> = hs.iter().map(|&t| res.summary(m, 4, 1.0, t).unwrap().error_median).collect();
-        assert!(meds.windows(2).all(|w| w[1] < w[0]), "{m}: medians {meds:?} should fall with T");
+        let meds: Vec<f64> = hs
+            .iter()
+            .map(|&t| res.summary(m, 4, 1.0, t).unwrap().error_median)
+            .collect();
+        assert!(
+            meds.windows(2).all(|w| w[1] < w[0]),
+            "{m}: medians {meds:?} should fall with T"
+        );
     }
 }
 

@@ -12,7 +12,12 @@ use serde_json::Value;
 /// Files iceoryx2 keeps on purpose (a global counter) are ignored.
 fn ipc_files() -> BTreeSet<String> {
     let mut out = BTreeSet::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+    for dir in [
+        "/dev/shm",
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/nodes",
+        "/tmp/iceoryx2/services",
+    ] {
         if let Ok(rd) = std::fs::read_dir(dir) {
             for e in rd.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();
@@ -40,7 +45,11 @@ fn run_json(args: &[&str]) -> (Value, String) {
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     let v: Value = serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
-    assert!(out.status.success(), "run failed: {}\n{stderr}", v["outcome"]);
+    assert!(
+        out.status.success(),
+        "run failed: {}\n{stderr}",
+        v["outcome"]
+    );
     (v, stderr)
 }
 
@@ -54,18 +63,28 @@ fn assert_learned_run(v: &Value, stderr: &str) {
     let count = v["latency_ns"]["count"].as_u64().unwrap();
     let misses = v["deadline_misses"].as_u64().unwrap();
     assert!(steps > 700, "steps {steps}");
-    assert_eq!(count + misses, steps, "every step has a latency sample or a counted miss");
+    assert_eq!(
+        count + misses,
+        steps,
+        "every step has a latency sample or a counted miss"
+    );
     for k in ["p50", "p99", "p999", "max"] {
         assert!(v["latency_ns"][k].as_u64().unwrap() > 0, "{k}");
     }
     assert!(v["gain_switch_latency_ns"].as_u64().is_some());
     // Exploration gains switch at exactly their scheduled steps; the learned one too.
     assert_eq!(v["switches_on_schedule"], true, "{stderr}");
-    assert_eq!(v["learned_applied_step"], v["learned_scheduled_step"], "{stderr}");
+    assert_eq!(
+        v["learned_applied_step"], v["learned_scheduled_step"],
+        "{stderr}"
+    );
     // The state settled after the switch.
     let settled = v["settled_rms_norm"].as_f64().unwrap();
     let explo = v["exploration_rms_norm"].as_f64().unwrap();
-    assert!(settled < 10.0 && settled < explo, "settled {settled}, exploration {explo}");
+    assert!(
+        settled < 10.0 && settled < explo,
+        "settled {settled}, exploration {explo}"
+    );
     // Three distinct processes, all exited 0.
     let pids: BTreeSet<u64> = ["plant", "controller", "estimator"]
         .iter()
@@ -82,29 +101,64 @@ fn assert_learned_run(v: &Value, stderr: &str) {
 fn sf_run_learns_a_stabilizing_gain_and_leaves_nothing_behind() {
     let before = ipc_files();
     let name = unique("sf");
-    let (v, stderr) = run_json(&["--loop", &name, "--rate-hz", "2000", "--settle-steps", "800", "--method", "sf"]);
+    let (v, stderr) = run_json(&[
+        "--loop",
+        &name,
+        "--rate-hz",
+        "2000",
+        "--settle-steps",
+        "800",
+        "--method",
+        "sf",
+    ]);
     assert_learned_run(&v, &stderr);
     assert_eq!(v["method"], "sf");
     let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
-    assert!(leftover.is_empty(), "left behind in shared memory: {leftover:?}");
+    assert!(
+        leftover.is_empty(),
+        "left behind in shared memory: {leftover:?}"
+    );
 }
 
 #[test]
 fn sp_run_learns_a_stabilizing_gain() {
     let before = ipc_files();
     let name = unique("sp");
-    let (v, stderr) = run_json(&["--loop", &name, "--rate-hz", "2000", "--settle-steps", "800", "--method", "sp"]);
+    let (v, stderr) = run_json(&[
+        "--loop",
+        &name,
+        "--rate-hz",
+        "2000",
+        "--settle-steps",
+        "800",
+        "--method",
+        "sp",
+    ]);
     assert_learned_run(&v, &stderr);
     assert_eq!(v["method"], "sp");
     let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
-    assert!(leftover.is_empty(), "left behind in shared memory: {leftover:?}");
+    assert!(
+        leftover.is_empty(),
+        "left behind in shared memory: {leftover:?}"
+    );
 }
 
 #[test]
 fn two_loops_with_different_names_run_side_by_side() {
     let spawn = |name: &str, seed: &str| {
         Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-            .args(["run", "--json", "--loop", name, "--rate-hz", "1000", "--settle-steps", "800", "--seed", seed])
+            .args([
+                "run",
+                "--json",
+                "--loop",
+                name,
+                "--rate-hz",
+                "1000",
+                "--settle-steps",
+                "800",
+                "--seed",
+                seed,
+            ])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -116,7 +170,8 @@ fn two_loops_with_different_names_run_side_by_side() {
     for child in [a, b] {
         let out = child.wait_with_output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-        let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+        let v: Value =
+            serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
         assert!(out.status.success(), "{stderr}");
         assert_learned_run(&v, &stderr);
         reports.push(v);
@@ -125,10 +180,17 @@ fn two_loops_with_different_names_run_side_by_side() {
     for v in &reports {
         let samples = v["estimator"]["samples"].as_u64().unwrap();
         let steps = v["steps"].as_u64().unwrap();
-        assert_eq!(samples, steps + 1, "estimator samples = plant states (incl. the final one)");
+        assert_eq!(
+            samples,
+            steps + 1,
+            "estimator samples = plant states (incl. the final one)"
+        );
         assert_eq!(v["lost_samples"], 0);
     }
-    assert_ne!(reports[0]["learned_gain"], reports[1]["learned_gain"], "different seeds, different loops");
+    assert_ne!(
+        reports[0]["learned_gain"], reports[1]["learned_gain"],
+        "different seeds, different loops"
+    );
 }
 
 fn bin(name: &str) -> std::path::PathBuf {
@@ -140,7 +202,14 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
     let dir = tempfile::tempdir().unwrap();
     let name = unique("hand");
     let report = |r: &str| dir.path().join(format!("{r}.json"));
-    let common = ["--loop", name.as_str(), "--rate-hz", "2000", "--settle-steps", "800"];
+    let common = [
+        "--loop",
+        name.as_str(),
+        "--rate-hz",
+        "2000",
+        "--settle-steps",
+        "800",
+    ];
     let start = |b: &str, role: &str| {
         Command::new(bin(b))
             .args(common)
@@ -166,7 +235,9 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-    let read = |r: &str| -> Value { serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap() };
+    let read = |r: &str| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap()
+    };
     let (p, c, e) = (read("plant"), read("controller"), read("estimator"));
     assert_eq!(p["outcome"], "finished");
     assert_eq!(c["outcome"], "finished");
@@ -195,7 +266,10 @@ fn a_second_controller_on_the_same_loop_is_refused() {
     // SAFETY: terminating our own child with SIGTERM (a clean stop).
     unsafe { libc::kill(first.id() as i32, libc::SIGTERM) };
     let s = first.wait().unwrap();
-    assert!(s.success(), "the first controller stops cleanly on SIGTERM: {s}");
+    assert!(
+        s.success(),
+        "the first controller stops cleanly on SIGTERM: {s}"
+    );
     // Another loop name is independent.
     let other = Command::new(bin("stabilizer-controller"))
         .args(["--loop", &format!("{name}x"), "--connect-timeout", "0.5"])

@@ -68,6 +68,8 @@ impl OnlineLs {
     }
 
     /// Adds the row `2^exp [x, y]` (regressor `x`, target `y`).
+    // Givens rotations update R, Z and the work row in place, index by index.
+    #[allow(clippy::needless_range_loop)]
     pub fn add_row(&mut self, x: &[f64], y: &[f64], exp: i32) -> Result<(), LsError> {
         let (n, m) = (self.n, self.m);
         if x.len() != n {
@@ -141,10 +143,14 @@ impl OnlineLs {
         let r = DMatrix::from_row_slice(n, n, &self.r);
         let sv = super::singular_values(&r).ok_or(LsError::NonFinite)?;
         let (smax, smin) = (sv[0], sv[n - 1]);
-        if !(smin > smax * RANK_TOL * n as f64) {
+        if smin.is_nan() || smin <= smax * RANK_TOL * n as f64 {
             return Err(LsError::RankDeficient {
                 unknowns: n,
-                condition: if smin > 0.0 { smax / smin } else { f64::INFINITY },
+                condition: if smin > 0.0 {
+                    smax / smin
+                } else {
+                    f64::INFINITY
+                },
             });
         }
         // Back substitution R W = Z, W = D' (n x m).
@@ -181,7 +187,12 @@ mod tests {
     fn exact_data_is_recovered() {
         let d = DMatrix::from_row_slice(2, 3, &[1.0, 2.0, -1.0, 0.5, 0.0, 3.0]);
         let mut ls = OnlineLs::new(3, 2);
-        let xs = [[1.0, 0.0, 2.0], [0.0, 1.0, 1.0], [3.0, -1.0, 0.0], [1.0, 1.0, 1.0]];
+        let xs = [
+            [1.0, 0.0, 2.0],
+            [0.0, 1.0, 1.0],
+            [3.0, -1.0, 0.0],
+            [1.0, 1.0, 1.0],
+        ];
         for x in xs {
             let y = &d * nalgebra::DVector::from_row_slice(&x);
             ls.add_row(&x, y.as_slice(), 0).unwrap();
@@ -193,7 +204,11 @@ mod tests {
     #[test]
     fn common_scale_does_not_change_the_estimate() {
         // The same rows at scale 2^0 and with huge exponents give one answer.
-        let rows = [([1.0, 2.0], [3.0]), ([2.0, -1.0], [0.5]), ([0.3, 0.7], [1.1])];
+        let rows = [
+            ([1.0, 2.0], [3.0]),
+            ([2.0, -1.0], [0.5]),
+            ([0.3, 0.7], [1.1]),
+        ];
         let mut plain = OnlineLs::new(2, 1);
         let mut scaled = OnlineLs::new(2, 1);
         for (i, (x, y)) in rows.iter().enumerate() {
@@ -219,7 +234,10 @@ mod tests {
         assert!(matches!(ls.solve(), Err(LsError::RankDeficient { .. })));
         let mut few = OnlineLs::new(3, 1);
         few.add_row(&[1.0, 0.0, 0.0], &[1.0], 0).unwrap();
-        assert!(matches!(few.solve(), Err(LsError::TooFewRows { rows: 1, .. })));
+        assert!(matches!(
+            few.solve(),
+            Err(LsError::TooFewRows { rows: 1, .. })
+        ));
     }
 
     #[test]

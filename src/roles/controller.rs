@@ -12,8 +12,8 @@ use super::{RateLimitedLog, RoleError, log};
 use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns};
 use crate::config::WaitStrategy;
 use crate::protocol::{
-    GAIN_KIND_LEARNED, GainMsg, Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, INPUT_FLAG_NO_GAIN, InputMsg,
-    MAX_INPUTS, STATE_FLAG_STOP, StateMsg,
+    GAIN_KIND_LEARNED, GainMsg, Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, INPUT_FLAG_NO_GAIN,
+    InputMsg, MAX_INPUTS, STATE_FLAG_STOP, StateMsg,
 };
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::transport::{Role, Transport};
@@ -39,7 +39,11 @@ impl GainKernel {
             }
             GainKernel::Small { l: m, r }
         } else {
-            GainKernel::Dense { l: l.to_vec(), p, r }
+            GainKernel::Dense {
+                l: l.to_vec(),
+                p,
+                r,
+            }
         }
     }
 
@@ -148,7 +152,14 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         cleaned_dead_nodes: transport.cleaned_dead_nodes(),
         ..ControllerReport::default()
     };
-    log("controller", &format!("loop `{}`: waiting for states ({})", opts.loop_name, opts.wait.name()));
+    log(
+        "controller",
+        &format!(
+            "loop `{}`: waiting for states ({})",
+            opts.loop_name,
+            opts.wait.name()
+        ),
+    );
     let mut rejects = RateLimitedLog::default();
     let mut pending: Vec<Gain> = Vec::new();
     let mut current: Option<Gain> = None;
@@ -180,7 +191,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             } else if seen_plant {
                 let since = *plant_gone_since.get_or_insert_with(now_ns);
                 if now_ns() - since > 1_000_000_000 {
-                    log("controller", "the plant is gone (no state publisher for 1 s): stopping");
+                    log(
+                        "controller",
+                        "the plant is gone (no state publisher for 1 s): stopping",
+                    );
                     report.outcome = "plant_lost".into();
                     break 'run;
                 }
@@ -216,7 +230,11 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             Ok(x) => x,
             Err(e) => {
                 report.rejected_states += 1;
-                rejects.log("controller", "invalid_state", &format!("refused state {}: {e}", state.header.step));
+                rejects.log(
+                    "controller",
+                    "invalid_state",
+                    &format!("refused state {}: {e}", state.header.step),
+                );
                 continue;
             }
         };
@@ -226,7 +244,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             rejects.log(
                 "controller",
                 "step_not_increasing",
-                &format!("refused state for step {step}: not after step {}", last_step.unwrap_or(0)),
+                &format!(
+                    "refused state for step {step}: not after step {}",
+                    last_step.unwrap_or(0)
+                ),
             );
             continue;
         }
@@ -251,7 +272,11 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             let g = pending.remove(0);
             report.switches.push(SwitchRecord {
                 gain_id: g.id,
-                kind: if g.kind == GAIN_KIND_LEARNED { "learned".into() } else { "exploration".into() },
+                kind: if g.kind == GAIN_KIND_LEARNED {
+                    "learned".into()
+                } else {
+                    "exploration".into()
+                },
                 episode: g.episode,
                 scheduled_step: g.apply_from,
                 applied_step: step,
@@ -263,7 +288,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 stop_after = Some(step + g.settle_steps);
                 log(
                     "controller",
-                    &format!("learned gain {} applied at step {step} (scheduled {})", g.id, g.apply_from),
+                    &format!(
+                        "learned gain {} applied at step {step} (scheduled {})",
+                        g.id, g.apply_from
+                    ),
                 );
             }
             current = Some(g);
@@ -276,7 +304,14 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 if g.kind == GAIN_KIND_LEARNED {
                     out_flags |= INPUT_FLAG_LEARNED;
                 }
-                (g.id, if g.kind == GAIN_KIND_LEARNED { u32::MAX } else { g.episode })
+                (
+                    g.id,
+                    if g.kind == GAIN_KIND_LEARNED {
+                        u32::MAX
+                    } else {
+                        g.episode
+                    },
+                )
             }
             None => {
                 u[..r].iter_mut().for_each(|v| *v = 0.0);
@@ -290,7 +325,13 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             report.final_step = Some(step);
         }
         let ts = now_ns();
-        let msg = InputMsg::new(Header::new(p, r, step, ts, out_flags), state.header.timestamp_ns, gain_id, episode, &u[..r]);
+        let msg = InputMsg::new(
+            Header::new(p, r, step, ts, out_flags),
+            state.header.timestamp_ns,
+            gain_id,
+            episode,
+            &u[..r],
+        );
         input_pub.send(&msg)?;
         compute.record(ts - recv);
         if opts.wait != WaitStrategy::Spin {
@@ -349,11 +390,17 @@ fn poll_gains(
             Ok(l) => l,
             Err(e) => {
                 report.rejected_gains += 1;
-                rejects.log("controller", "invalid_gain", &format!("refused gain {}: {e}", g.gain_id));
+                rejects.log(
+                    "controller",
+                    "invalid_gain",
+                    &format!("refused gain {}: {e}", g.gain_id),
+                );
                 continue;
             }
         };
-        if pending.iter().any(|p| p.id == g.gain_id) || report.switches.iter().any(|s| s.gain_id == g.gain_id) {
+        if pending.iter().any(|p| p.id == g.gain_id)
+            || report.switches.iter().any(|s| s.gain_id == g.gain_id)
+        {
             continue; // history replay of a gain already known
         }
         let (p, r) = (g.header.p as usize, g.header.r as usize);
@@ -382,7 +429,11 @@ mod tests {
         let l: Vec<f64> = (0..12).map(|i| i as f64 * 0.25 - 1.0).collect(); // 3 x 4
         let x = [1.0, -2.0, 0.5, 3.0];
         let small = GainKernel::new(&l, 4, 3);
-        let dense = GainKernel::Dense { l: l.clone(), p: 4, r: 3 };
+        let dense = GainKernel::Dense {
+            l: l.clone(),
+            p: 4,
+            r: 3,
+        };
         let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
         small.apply(&x, &mut a);
         dense.apply(&x, &mut b);

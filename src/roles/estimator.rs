@@ -17,7 +17,8 @@ use crate::algorithm::{Learner, LearnerConfig, Method, Observation};
 use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::math::scaled::ScaledVec;
 use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT,
+    STATE_FLAG_STOP, StateMsg,
 };
 use crate::report::matrix_rows;
 use crate::report::write_json_atomic;
@@ -170,7 +171,10 @@ fn estimate(
                 Ok(_) => break *s,
                 Err(e) => {
                     report.rejected_states += 1;
-                    log("estimator", &format!("refused state {}: {e}", s.header.step));
+                    log(
+                        "estimator",
+                        &format!("refused state {}: {e}", s.header.step),
+                    );
                     continue;
                 }
             }
@@ -278,7 +282,11 @@ fn estimate(
             }
             if let Err(e) = msg.validate(Some((p, r))) {
                 report.rejected_states += 1;
-                rejects.log("estimator", "invalid_state", &format!("refused state {}: {e}", msg.header.step));
+                rejects.log(
+                    "estimator",
+                    "invalid_state",
+                    &format!("refused state {}: {e}", msg.header.step),
+                );
                 continue;
             }
             let s = msg.header.step;
@@ -289,7 +297,11 @@ fn estimate(
                 if s <= ps {
                     if !stop {
                         report.out_of_order += 1;
-                        rejects.log("estimator", "out_of_order", &format!("state {s} after {ps}: ignored"));
+                        rejects.log(
+                            "estimator",
+                            "out_of_order",
+                            &format!("state {s} after {ps}: ignored"),
+                        );
                     }
                     continue;
                 }
@@ -298,14 +310,20 @@ fn estimate(
                     rejects.log(
                         "estimator",
                         "lost_samples",
-                        &format!("states {}..{} never arrived (gap not fitted)", ps + 1, s - 1),
+                        &format!(
+                            "states {}..{} never arrived (gap not fitted)",
+                            ps + 1,
+                            s - 1
+                        ),
                     );
                 } else if ps >= s0 && ps < last_step {
                     // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
                     let t = ps - s0;
                     let episode = learner.episode_of(t).unwrap_or(0);
                     let expected_gain = episode as u64 + 1;
-                    if msg.applied_gain_id != expected_gain || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0 {
+                    if msg.applied_gain_id != expected_gain
+                        || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
+                    {
                         report.off_schedule_pairs += 1;
                         rejects.log(
                             "estimator",
@@ -319,7 +337,11 @@ fn estimate(
                         let xa = ScaledVec::from_plain(&pv.x[..p]);
                         let xb = ScaledVec::from_plain(&msg.x[..p]);
                         if learner.observe(t, &xa, &xb) == Observation::DroppedNonFinite {
-                            rejects.log("estimator", "non_finite", &format!("step {ps}: non-finite pair dropped"));
+                            rejects.log(
+                                "estimator",
+                                "non_finite",
+                                &format!("step {ps}: non-finite pair dropped"),
+                            );
                         }
                     }
                 }
@@ -334,7 +356,14 @@ fn estimate(
                 learned = true;
                 report.last_sample_seen_ns = Some(now_ns());
                 report.last_sample_ns = Some(msg.header.timestamp_ns);
-                finish_learning(opts, &learner, gain_pub, (p, r), last_step + switch_delay, report)?;
+                finish_learning(
+                    opts,
+                    &learner,
+                    gain_pub,
+                    (p, r),
+                    last_step + switch_delay,
+                    report,
+                )?;
             }
         }
         if stop {
@@ -342,7 +371,10 @@ fn estimate(
                 let summaries = learner.episode_summaries();
                 report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
                 report.outcome = "stopped".into();
-                log("estimator", "the plant stopped before the exploration ended");
+                log(
+                    "estimator",
+                    "the plant stopped before the exploration ended",
+                );
             } else if report.outcome.is_empty() {
                 report.outcome = "finished".into();
             }
@@ -373,7 +405,10 @@ fn estimate(
     }
     let summaries = learner.episode_summaries();
     report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
-    report.dropped_rows = summaries.iter().map(|e| e.dropped_growth + e.dropped_nonfinite).sum();
+    report.dropped_rows = summaries
+        .iter()
+        .map(|e| e.dropped_growth + e.dropped_nonfinite)
+        .sum();
     report.rejections = rejects.counts();
     Ok(())
 }
@@ -421,7 +456,10 @@ fn finish_learning(
         Err(e) => {
             report.outcome = "fit_failed".into();
             report.error = Some(e.to_string());
-            log("estimator", &format!("the fit failed: {e}; the controller keeps the last exploration gain"));
+            log(
+                "estimator",
+                &format!("the fit failed: {e}; the controller keeps the last exploration gain"),
+            );
             Ok(())
         }
     }

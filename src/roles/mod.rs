@@ -52,11 +52,17 @@ impl RateLimitedLog {
         if *n <= 5 {
             log(role, msg);
         } else if *n == 6 {
-            log(role, &format!("(further `{kind}` messages suppressed; counted in the report)"));
+            log(
+                role,
+                &format!("(further `{kind}` messages suppressed; counted in the report)"),
+            );
         }
     }
 
     pub fn counts(&self) -> std::collections::BTreeMap<String, u64> {
-        self.counts.iter().map(|(k, v)| (k.to_string(), *v)).collect()
+        self.counts
+            .iter()
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect()
     }
 }

@@ -15,7 +15,8 @@ use super::{RateLimitedLog, RoleError, log};
 use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
 use crate::config::{MissPolicy, WaitStrategy};
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT,
+    STATE_FLAG_STOP, StateMsg,
 };
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::sim::SimPlant;
@@ -123,7 +124,12 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             let mut w = std::io::BufWriter::new(f);
             let xs: Vec<String> = (0..p).map(|i| format!("x{i}")).collect();
             let us: Vec<String> = (0..r).map(|i| format!("u{i}")).collect();
-            let _ = writeln!(w, "step,time_ns,{},{},gain_id,episode,latency_ns,missed", xs.join(","), us.join(","));
+            let _ = writeln!(
+                w,
+                "step,time_ns,{},{},gain_id,episode,latency_ns,missed",
+                xs.join(","),
+                us.join(",")
+            );
             Some((w, path.clone()))
         }
         None => None,
@@ -159,10 +165,14 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     }
     log(
         "plant",
-        &format!("peers connected; ticking at {:.0} Hz, wait strategy {}", report.rate_hz, opts.wait.name()),
+        &format!(
+            "peers connected; ticking at {:.0} Hz, wait strategy {}",
+            report.rate_hz,
+            opts.wait.name()
+        ),
     );
 
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x706c_616e_74);
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0070_6c61_6e74);
     let mut plant = SimPlant::new(system);
     let mut x = system.x0.as_slice().to_vec();
     let mut u = vec![0.0; r];
@@ -188,7 +198,12 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             flags |= STATE_FLAG_MISSED_INPUT;
         }
         let pub_ts = now_ns();
-        let msg = StateMsg::new(Header::new(p, r, step, pub_ts, flags), period, applied_gain_id, &x);
+        let msg = StateMsg::new(
+            Header::new(p, r, step, pub_ts, flags),
+            period,
+            applied_gain_id,
+            &x,
+        );
         state_pub.send(&msg)?;
         if opts.wait == WaitStrategy::Event {
             state_notifier.notify()?;
@@ -223,7 +238,17 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                     final_input = true;
                 }
                 if let Some((w, _)) = recorder.as_mut() {
-                    record_row(w, step, pub_ts - t0, &x, &u, input.gain_id, input.episode, lat_ns, false);
+                    record_row(
+                        w,
+                        step,
+                        pub_ts - t0,
+                        &x,
+                        &u,
+                        input.gain_id,
+                        input.episode,
+                        lat_ns,
+                        false,
+                    );
                 }
             }
             None => {
@@ -234,7 +259,13 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                 applied_gain_id = 0;
                 missed_prev = true;
                 if report.deadline_misses <= 5 {
-                    log("plant", &format!("deadline miss at step {step} ({:?} policy)", opts.miss_policy));
+                    log(
+                        "plant",
+                        &format!(
+                            "deadline miss at step {step} ({:?} policy)",
+                            opts.miss_policy
+                        ),
+                    );
                 }
                 if let Some((w, _)) = recorder.as_mut() {
                     record_row(w, step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, true);
@@ -249,7 +280,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         }
         step += 1;
         let n = norm(&x);
-        let stop_reason = if !(n <= opts.safety_bound) {
+        let stop_reason = if n.is_nan() || n > opts.safety_bound {
             Some("diverged")
         } else if final_input {
             Some("finished")
@@ -272,7 +303,11 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                 );
             }
             // The final state; its values are only sent when finite.
-            let xs: Vec<f64> = if x.iter().all(|v| v.is_finite()) { x.clone() } else { vec![0.0; p] };
+            let xs: Vec<f64> = if x.iter().all(|v| v.is_finite()) {
+                x.clone()
+            } else {
+                vec![0.0; p]
+            };
             let stop = StateMsg::new(
                 Header::new(p, r, step, now_ns(), STATE_FLAG_STOP),
                 period,
@@ -334,7 +369,11 @@ fn record_row(
     for v in x.iter().chain(u) {
         line.push_str(&format!(",{v}"));
     }
-    let ep = if episode == u32::MAX { String::from("learned_or_none") } else { episode.to_string() };
+    let ep = if episode == u32::MAX {
+        String::from("learned_or_none")
+    } else {
+        episode.to_string()
+    };
     line.push_str(&format!(",{gain_id},{ep},{lat},{}\n", missed as u8));
     let _ = w.write_all(line.as_bytes());
 }
@@ -351,7 +390,10 @@ fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
         let after = &norms[s..];
         let settled = rms(&after[after.len() * 3 / 4..]);
         report.settled_rms_norm = Some(settled);
-        report.steps_to_settle = after.iter().position(|n| *n <= 3.0 * settled).map(|i| i as u64);
+        report.steps_to_settle = after
+            .iter()
+            .position(|n| *n <= 3.0 * settled)
+            .map(|i| i as u64);
     }
 }
 
@@ -381,7 +423,11 @@ fn wait_input(
             drop(sample);
             if let Err(e) = msg.validate(Some(dims)) {
                 report.rejected_inputs += 1;
-                rejects.log("plant", "invalid_input", &format!("refused input for step {}: {e}", msg.header.step));
+                rejects.log(
+                    "plant",
+                    "invalid_input",
+                    &format!("refused input for step {}: {e}", msg.header.step),
+                );
                 continue;
             }
             if msg.header.step == step {
@@ -394,7 +440,10 @@ fn wait_input(
                 rejects.log(
                     "plant",
                     "future_input",
-                    &format!("refused input for future step {} (now at {step})", msg.header.step),
+                    &format!(
+                        "refused input for future step {} (now at {step})",
+                        msg.header.step
+                    ),
                 );
             }
         }

@@ -1,0 +1,147 @@
+//! The three role processes' entry points, shared by the thin binaries
+//! (`stabilizer-plant`, ...) and the `stabilizer plant|controller|estimator`
+//! subcommands (included with `#[path]`; not a binary of its own).
+
+use std::time::Duration;
+
+use anyhow::Context;
+
+use stabilizer::cli::{ControllerArgs, EstimatorArgs, PlantArgs};
+use stabilizer::roles::controller::{ControllerOptions, run_controller};
+use stabilizer::roles::estimator::{EstimatorOptions, run_estimator};
+use stabilizer::roles::plant::{PlantOptions, run_plant};
+
+/// Runs the plant process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+pub fn plant_main(args: PlantArgs) -> i32 {
+    match (|| -> anyhow::Result<i32> {
+        let cfg = args
+            .common
+            .resolve()
+            .context("reading the loop configuration")?;
+        if let Some(cpu) = args.cpu {
+            stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
+        }
+        let system = cfg.system().context("loading the plant's system")?;
+        let opts = PlantOptions {
+            loop_name: cfg.loop_name.clone(),
+            period_ns: cfg.period_ns(),
+            wait: cfg.wait,
+            miss_policy: cfg.miss_policy,
+            max_steps: args.max_steps,
+            min_subscribers: args.min_subscribers,
+            connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
+            seed: cfg.seed,
+            safety_bound: cfg.safety_bound,
+            record: args.record,
+            report: args.report,
+            wake_margin_ns: args.wake_margin_us * 1000,
+            spin_budget_ns: args.spin_budget_us * 1000,
+        };
+        let report = run_plant(&system, &opts)?;
+        eprintln!(
+            "[plant] {}: {} steps, {} deadline misses, latency {}",
+            report.outcome,
+            report.steps,
+            report.deadline_misses,
+            report.latency_ns.render()
+        );
+        if report.outcome == "diverged" {
+            return Ok(2);
+        }
+        Ok(0)
+    })() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("[plant] error: {e:#}");
+            1
+        }
+    }
+}
+
+/// Runs the controller process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+pub fn controller_main(args: ControllerArgs) -> i32 {
+    match (|| -> anyhow::Result<i32> {
+        let cfg = args
+            .common
+            .resolve()
+            .context("reading the loop configuration")?;
+        if let Some(cpu) = args.cpu {
+            stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
+        }
+        let opts = ControllerOptions {
+            loop_name: cfg.loop_name.clone(),
+            wait: cfg.wait,
+            report: args.report,
+            connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
+            wake_margin_ns: args.wake_margin_us * 1000,
+            late_budget_ns: args.late_budget_us * 1000,
+        };
+        let report = run_controller(&opts)?;
+        eprintln!(
+            "[controller] {}: {} steps, {} gain switches, compute {}",
+            report.outcome,
+            report.steps,
+            report.switches.len(),
+            report.compute_ns.render()
+        );
+        Ok(0)
+    })() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("[controller] error: {e:#}");
+            1
+        }
+    }
+}
+
+/// Runs the estimator process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+pub fn estimator_main(args: EstimatorArgs) -> i32 {
+    match (|| -> anyhow::Result<i32> {
+        let cfg = args
+            .common
+            .resolve()
+            .context("reading the loop configuration")?;
+        if let Some(cpu) = args.cpu {
+            stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
+        }
+        let system = cfg.system().context("loading the system (for Q and R)")?;
+        let opts = EstimatorOptions {
+            loop_name: cfg.loop_name.clone(),
+            method: cfg.estimator.method,
+            episodes: cfg.estimator.episodes,
+            sigma: cfg.estimator.sigma,
+            horizon: cfg.estimator.horizon,
+            seed: cfg.seed,
+            settle_steps: cfg.settle_steps,
+            lead_steps: cfg.estimator.lead_steps,
+            switch_delay_steps: cfg.estimator.switch_delay_steps,
+            noise_floor: system.noise_std,
+            q: system.q.clone(),
+            r: system.r.clone(),
+            poll: Duration::from_secs_f64(args.poll_ms.max(0.01) / 1e3),
+            connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
+            report: args.report,
+        };
+        let report = run_estimator(&opts)?;
+        eprintln!(
+            "[estimator] {}: {} samples, {} lost, estimated closed-loop rho {}",
+            report.outcome,
+            report.samples,
+            report.lost_samples,
+            report
+                .estimated_rho
+                .map(|r| format!("{r:.3}"))
+                .unwrap_or_else(|| "-".into())
+        );
+        if report.outcome == "fit_failed" {
+            return Ok(3);
+        }
+        Ok(0)
+    })() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("[estimator] error: {e:#}");
+            1
+        }
+    }
+}
