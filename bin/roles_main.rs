@@ -75,6 +75,9 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
             wake_margin_ns: args.wake_margin_us * 1000,
             late_budget_ns: args.late_budget_us * 1000,
+        silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
+        plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
+        safety_bound: cfg.safety_bound,
         };
         let report = run_controller(&opts)?;
         eprintln!(
@@ -116,8 +119,10 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
             lead_steps: cfg.estimator.lead_steps,
             switch_delay_steps: cfg.estimator.switch_delay_steps,
             noise_floor: system.noise_std,
-            q: system.q.clone(),
-            r: system.r.clone(),
+            cost: (system.q.clone(), system.r.clone()),
+            explicit_cost: cfg.has_explicit_system(),
+            silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
+            plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
             poll: Duration::from_secs_f64(args.poll_ms.max(0.01) / 1e3),
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
             report: args.report,

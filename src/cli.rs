@@ -51,6 +51,9 @@ pub struct LoopArgs {
     /// Seconds to wait for peers.
     #[arg(long)]
     pub connect_timeout: Option<f64>,
+    /// Seconds the controller and estimator wait for a silent plant to return.
+    #[arg(long)]
+    pub plant_timeout: Option<f64>,
 }
 
 impl LoopArgs {
@@ -96,6 +99,9 @@ impl LoopArgs {
         }
         if let Some(v) = self.connect_timeout {
             c.connect_timeout_s = v;
+        }
+        if let Some(v) = self.plant_timeout {
+            c.plant_timeout_s = v;
         }
         c.validate()?;
         Ok(c)

@@ -103,6 +103,10 @@ pub struct LoopConfig {
     pub safety_bound: f64,
     /// Seconds a process waits for its peers before giving up.
     pub connect_timeout_s: f64,
+    /// A plant that sends nothing for this many milliseconds is reported silent.
+    pub silence_ms: f64,
+    /// Seconds the controller and estimator wait for a silent plant to return.
+    pub plant_timeout_s: f64,
     pub system_file: Option<PathBuf>,
     pub estimator: EstimatorSection,
     /// Inline system (same keys as a system file).
@@ -120,6 +124,8 @@ impl Default for LoopConfig {
             seed: 1,
             safety_bound: 1e100,
             connect_timeout_s: 10.0,
+            silence_ms: 200.0,
+            plant_timeout_s: 30.0,
             system_file: None,
             estimator: EstimatorSection::default(),
             system: None,
@@ -189,6 +195,11 @@ impl LoopConfig {
                 self.connect_timeout_s
             )));
         }
+        for (name, v) in [("silence_ms", self.silence_ms), ("plant_timeout_s", self.plant_timeout_s)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ConfigError::Invalid(format!("{name} = {v} must be > 0")));
+            }
+        }
         if self.system.is_some() && self.system_file.is_some() {
             return Err(ConfigError::Invalid(
                 "give either [system] or system_file, not both".into(),
@@ -204,6 +215,12 @@ impl LoopConfig {
             return Ok(System::from_toml_str(&text)?);
         }
         Ok(System::load_or_paper(self.system_file.as_deref())?)
+    }
+
+    /// Whether a system was configured (inline or as a file), as opposed to
+    /// the built-in paper system used by default.
+    pub fn has_explicit_system(&self) -> bool {
+        self.system.is_some() || self.system_file.is_some()
     }
 
     /// Tick period in nanoseconds.

@@ -64,6 +64,9 @@ pub struct StateMsg {
     /// (`u(step - 1)`); 0 when that input was missing (deadline miss) or
     /// carried no gain. The estimator fits only pairs whose input it scheduled.
     pub applied_gain_id: u64,
+    /// Random nonzero id of this plant process run: a new value means the
+    /// plant restarted (its steps start over).
+    pub session: u64,
     /// `x[0..p]`; the rest is zero.
     pub x: [f64; MAX_STATES],
 }
@@ -101,6 +104,8 @@ pub struct GainMsg {
     pub episode: u32,
     /// Learned gain only: steps to keep running after it is applied.
     pub settle_steps: u64,
+    /// The plant session whose step numbers `header.step` refers to.
+    pub session: u64,
     /// `L[i][j]` at `l[i * p + j]`, i < r, j < p.
     pub l: [f64; MAX_STATES * MAX_INPUTS],
 }
@@ -225,11 +230,12 @@ fn check_finite(what: &'static str, v: &[f64]) -> Result<(), ProtocolError> {
 }
 
 impl StateMsg {
-    pub fn new(header: Header, period_ns: u64, applied_gain_id: u64, x: &[f64]) -> Self {
+    pub fn new(header: Header, period_ns: u64, applied_gain_id: u64, session: u64, x: &[f64]) -> Self {
         let mut m = StateMsg {
             header,
             period_ns,
             applied_gain_id,
+            session,
             x: [0.0; MAX_STATES],
         };
         m.x[..x.len()].copy_from_slice(x);
@@ -282,6 +288,7 @@ impl GainMsg {
         kind: u32,
         episode: u32,
         settle_steps: u64,
+        session: u64,
         l: &[f64],
     ) -> Self {
         let mut m = GainMsg {
@@ -290,6 +297,7 @@ impl GainMsg {
             kind,
             episode,
             settle_steps,
+            session,
             l: [0.0; MAX_STATES * MAX_INPUTS],
         };
         m.l[..l.len()].copy_from_slice(l);
@@ -342,22 +350,22 @@ mod tests {
     fn layout_is_what_protocol_md_documents() {
         use std::mem::{align_of, size_of};
         assert_eq!(size_of::<Header>(), 32);
-        assert_eq!(size_of::<StateMsg>(), 32 + 16 + 8 * MAX_STATES);
+        assert_eq!(size_of::<StateMsg>(), 32 + 24 + 8 * MAX_STATES);
         assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
         assert_eq!(
             size_of::<GainMsg>(),
             32 + 8 + 4 + 4 + 8 + 8 * MAX_STATES * MAX_INPUTS
         );
         assert_eq!(align_of::<StateMsg>(), 8);
-        assert_eq!(std::mem::offset_of!(StateMsg, x), 48);
+        assert_eq!(std::mem::offset_of!(StateMsg, x), 56);
         assert_eq!(std::mem::offset_of!(InputMsg, u), 56);
-        assert_eq!(std::mem::offset_of!(GainMsg, l), 56);
+        assert_eq!(std::mem::offset_of!(GainMsg, l), 64);
     }
 
     #[test]
     fn validation_rejects_bad_samples() {
         let h = Header::new(3, 2, 7, 1, 0);
-        let mut s = StateMsg::new(h, 1000, 0, &[1.0, 2.0, 3.0]);
+        let mut s = StateMsg::new(h, 1000, 0, 1, &[1.0, 2.0, 3.0]);
         assert_eq!(s.validate(Some((3, 2))).unwrap(), &[1.0, 2.0, 3.0]);
         assert!(matches!(
             s.validate(Some((4, 2))),
@@ -372,7 +380,7 @@ mod tests {
                 ..
             })
         ));
-        let mut bad = StateMsg::new(h, 1000, 0, &[0.0; 3]);
+        let mut bad = StateMsg::new(h, 1000, 0, 1, &[0.0; 3]);
         bad.header.version = 9;
         assert_eq!(
             bad.validate(None).unwrap_err(),
@@ -383,7 +391,7 @@ mod tests {
             bad.validate(None),
             Err(ProtocolError::DimensionRange { .. })
         ));
-        let g = GainMsg::new(Header::new(3, 2, 0, 0, 0), 1, 7, 0, 0, &[0.0; 6]);
+        let g = GainMsg::new(Header::new(3, 2, 0, 0, 0), 1, 7, 0, 0, 1, &[0.0; 6]);
         assert_eq!(g.validate(None).unwrap_err(), ProtocolError::GainKind(7));
     }
 
@@ -398,7 +406,7 @@ mod tests {
 
     #[test]
     fn bytes_round_trip() {
-        let s = StateMsg::new(Header::new(2, 1, 5, 9, 0), 10, 0, &[1.5, -2.0]);
+        let s = StateMsg::new(Header::new(2, 1, 5, 9, 0), 10, 0, 1, &[1.5, -2.0]);
         let bytes: Vec<u8> = unsafe {
             std::slice::from_raw_parts(
                 (&s as *const StateMsg).cast::<u8>(),

@@ -76,6 +76,7 @@ struct Gain {
     settle_steps: u64,
     kernel: GainKernel,
     dims: (usize, usize),
+    session: u64,
     received_ns: u64,
     published_ns: u64,
 }
@@ -110,13 +111,20 @@ pub struct ControllerOptions {
     pub wake_margin_ns: u64,
     /// Adaptive: spin this long past the due time before an event wait.
     pub late_budget_ns: u64,
+    /// A plant that published before and sends nothing for this long is
+    /// reported silent (its dead iceoryx2 node, if any, is cleaned up).
+    pub silence: Duration,
+    /// Stop ("plant_lost") when a silent plant has not returned after this long.
+    pub plant_timeout: Duration,
+    /// Stop ("diverged", sending a final input) when ||x|| exceeds this.
+    pub safety_bound: f64,
 }
 
 /// What the controller did; written as JSON.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct ControllerReport {
     pub pid: u32,
-    /// finished | stopped | plant_lost | error
+    /// finished | stopped | plant_lost | diverged | error
     pub outcome: String,
     pub error: Option<String>,
     pub wait: String,
@@ -132,6 +140,9 @@ pub struct ControllerReport {
     pub compute_ns: LatencySummary,
     pub switches: Vec<SwitchRecord>,
     pub final_step: Option<u64>,
+    /// Times the plant went silent (stopped publishing) / came back as a new session.
+    pub plant_silences: u64,
+    pub plant_restarts: u64,
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
     pub cleaned_dead_nodes: u64,
@@ -167,8 +178,9 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let mut compute = LatencyHistogram::new();
     let mut u = [0.0; MAX_INPUTS];
     let mut expected_next: Option<u64> = None;
-    let mut seen_plant = false;
-    let mut plant_gone_since: Option<u64> = None;
+    let mut last_state_ns: Option<u64> = None;
+    let mut silent = false;
+    let mut session: Option<u64> = None;
     let mut stop_after: Option<u64> = None;
     let start = now_ns();
     let cpu0 = crate::clock::cpu_time_ns();
@@ -184,29 +196,39 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 report.outcome = "stopped".into();
                 break 'run;
             }
-            // Plant liveness: once seen, its publisher must stay.
-            if transport.state_publishers() > 0 {
-                seen_plant = true;
-                plant_gone_since = None;
-            } else if seen_plant {
-                let since = *plant_gone_since.get_or_insert_with(now_ns);
-                if now_ns() - since > 1_000_000_000 {
+            // Plant liveness: a plant that published before and is silent
+            // for `silence` is reported; after `plant_timeout` we give up.
+            let now = now_ns();
+            if let Some(last) = last_state_ns {
+                let quiet = now.saturating_sub(last);
+                if quiet > opts.silence.as_nanos() as u64 && !silent {
+                    silent = true;
+                    report.plant_silences += 1;
                     log(
                         "controller",
-                        "the plant is gone (no state publisher for 1 s): stopping",
+                        &format!(
+                            "the plant is silent (no state for {:.0} ms after step {}): holding the current gain, waiting up to {:.0} s for it to return",
+                            quiet as f64 / 1e6,
+                            last_step.unwrap_or(0),
+                            opts.plant_timeout.as_secs_f64()
+                        ),
                     );
+                    transport.cleanup_dead_nodes();
+                }
+                if quiet > opts.plant_timeout.as_nanos() as u64 {
+                    log("controller", "the plant did not return: stopping (plant_lost)");
                     report.outcome = "plant_lost".into();
                     break 'run;
                 }
-            } else if now_ns() - start > opts.connect_timeout.as_nanos() as u64 {
+            } else if now - start > opts.connect_timeout.as_nanos() as u64 {
                 return Err(RoleError::Timeout(format!(
-                    "no plant published on loop `{}` within {:.0} s; start stabilizer-plant with --loop {}",
+                    "no plant published on loop `{}` within {:.0} s; start stabilizer-plant (or your own plant) with --loop {}",
                     opts.loop_name,
                     opts.connect_timeout.as_secs_f64(),
                     opts.loop_name
                 )));
             }
-            poll_gains(&gain_sub, dims, &mut pending, &mut report, &mut rejects)?;
+            poll_gains(&gain_sub, dims, session, &mut pending, &mut report, &mut rejects)?;
             match opts.wait {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Event => {
@@ -224,8 +246,27 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
         };
         let recv = now_ns();
-        seen_plant = true;
+        last_state_ns = Some(recv);
+        if silent {
+            silent = false;
+            log("controller", &format!("the plant is back (state {})", state.header.step));
+        }
         let flags = state.header.flags;
+        if session != Some(state.session) {
+            if let Some(old) = session {
+                report.plant_restarts += 1;
+                log(
+                    "controller",
+                    &format!(
+                        "plant restarted (session {old:x} -> {:x}, step {}): keeping the current gain until the estimator reschedules",
+                        state.session, state.header.step
+                    ),
+                );
+                last_step = None;
+            }
+            session = Some(state.session);
+            pending.retain(|g| g.session == state.session);
+        }
         let x = match state.validate(dims) {
             Ok(x) => x,
             Err(e) => {
@@ -266,6 +307,23 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             break;
         }
         expected_next = Some(state.header.timestamp_ns + state.period_ns);
+        let xnorm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if xnorm.is_nan() || xnorm > opts.safety_bound {
+            log(
+                "controller",
+                &format!(
+                    "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}: final input sent, stopping (diverged)",
+                    opts.safety_bound
+                ),
+            );
+            let msg = InputMsg::new(Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL), state.header.timestamp_ns, 0, u32::MAX, &[0.0; MAX_INPUTS][..r]);
+            input_pub.send(&msg)?;
+            if opts.wait != WaitStrategy::Spin {
+                input_notifier.notify()?;
+            }
+            report.outcome = "diverged".into();
+            break;
+        }
         // 2. The gain for this step (gains arrive ahead of time: they are
         // polled while waiting and right after each input is sent).
         while pending.first().is_some_and(|g| g.apply_from <= step) {
@@ -337,7 +395,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         if opts.wait != WaitStrategy::Spin {
             input_notifier.notify()?;
         }
-        poll_gains(&gain_sub, dims, &mut pending, &mut report, &mut rejects)?;
+        poll_gains(&gain_sub, dims, session, &mut pending, &mut report, &mut rejects)?;
         if let Some(last) = report.switches.last_mut() {
             if last.applied_ns == 0 {
                 last.applied_ns = ts;
@@ -379,6 +437,7 @@ fn latest_state(
 fn poll_gains(
     sub: &crate::transport::Subscriber<GainMsg>,
     dims: Option<(usize, usize)>,
+    session: Option<u64>,
     pending: &mut Vec<Gain>,
     report: &mut ControllerReport,
     rejects: &mut RateLimitedLog,
@@ -403,6 +462,9 @@ fn poll_gains(
         {
             continue; // history replay of a gain already known
         }
+        if session.is_some_and(|s| g.session != s) {
+            continue; // scheduled for another plant session (history of an earlier run)
+        }
         let (p, r) = (g.header.p as usize, g.header.r as usize);
         pending.push(Gain {
             id: g.gain_id,
@@ -412,6 +474,7 @@ fn poll_gains(
             settle_steps: g.settle_steps,
             kernel: GainKernel::new(l, p, r),
             dims: (p, r),
+            session: g.session,
             received_ns: received,
             published_ns: g.header.timestamp_ns,
         });

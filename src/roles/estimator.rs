@@ -41,12 +41,18 @@ pub struct EstimatorOptions {
     /// so the fit has time to finish and the switch lands on schedule.
     pub switch_delay_steps: u64,
     pub noise_floor: f64,
-    /// LQR cost of the learned gain (its size must match the plant's).
-    pub q: DMatrix<f64>,
-    pub r: DMatrix<f64>,
+    /// LQR cost `(Q, R)` of the learned gain. `explicit_cost`: it was
+    /// configured, and a plant of other dimensions is an error; otherwise a
+    /// mismatch falls back to `Q = I, R = I` of the plant's dimensions.
+    pub cost: (DMatrix<f64>, DMatrix<f64>),
+    pub explicit_cost: bool,
     /// Sleep between polls of the state buffer.
     pub poll: Duration,
     pub connect_timeout: Duration,
+    /// A plant silent this long is reported; after `plant_timeout` the
+    /// estimator gives up ("plant_lost"). Its data is kept meanwhile.
+    pub silence: Duration,
+    pub plant_timeout: Duration,
     pub report: Option<std::path::PathBuf>,
 }
 
@@ -54,7 +60,7 @@ pub struct EstimatorOptions {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct EstimatorReport {
     pub pid: u32,
-    /// finished | stopped | fit_failed | error
+    /// finished | stopped | fit_failed | plant_lost | error
     pub outcome: String,
     pub error: Option<String>,
     pub method: String,
@@ -63,8 +69,10 @@ pub struct EstimatorReport {
     pub horizon: usize,
     pub p: usize,
     pub r: usize,
+    /// "configured" or "identity" (Q = I, R = I).
+    pub cost: String,
     pub episode_len: usize,
-    /// Plant step at which episode 0 starts.
+    /// Plant step at which episode 0 starts (first plant session).
     pub schedule_start: u64,
     /// Exploration gains L_i (r x p each, row-major rows).
     pub exploration_gains: Vec<Vec<Vec<f64>>>,
@@ -86,7 +94,10 @@ pub struct EstimatorReport {
     pub off_schedule_pairs: u64,
     pub rejected_states: u64,
     pub rejections: std::collections::BTreeMap<String, u64>,
-    /// Step the learned gain was scheduled to apply from.
+    /// Times the plant went silent; times it came back as a new session.
+    pub plant_silences: u64,
+    pub plant_restarts: u64,
+    /// Step the learned gain was scheduled to apply from (last session).
     pub learned_scheduled_step: Option<u64>,
     /// Publication time of the last exploration sample x(S + k n).
     pub last_sample_ns: Option<u64>,
@@ -96,6 +107,13 @@ pub struct EstimatorReport {
     pub learned_published_ns: Option<u64>,
     /// Time to fit theta and solve the Riccati equation.
     pub fit_ns: Option<u64>,
+    /// State norm after the switch, measured from the states the plant
+    /// published with the learned gain applied.
+    pub switch_step: Option<u64>,
+    pub norm_at_switch: Option<f64>,
+    pub exploration_rms_norm: Option<f64>,
+    pub settled_rms_norm: Option<f64>,
+    pub steps_to_settle: Option<u64>,
     pub samples: u64,
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
@@ -145,6 +163,48 @@ fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
     v
 }
 
+fn norm(x: &[f64]) -> f64 {
+    let m = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    if m == 0.0 || !m.is_finite() {
+        return m;
+    }
+    m * x.iter().map(|v| (v / m) * (v / m)).sum::<f64>().sqrt()
+}
+
+/// The schedule of one plant session: learner time `t = step - base`.
+struct Session {
+    id: u64,
+    base: i64,
+    /// Pairs with learner time below this were covered by an earlier
+    /// session (or its lead-in) and are not fitted.
+    t_floor: u64,
+    /// Gain id of episode 0 in this session (episode e has `first_id + e`,
+    /// the learned gain `first_id + k`).
+    first_id: u64,
+    /// Exploration episodes whose gain was published in this session.
+    sent: usize,
+    learned_sent: bool,
+}
+
+impl Session {
+    fn t_of(&self, step: u64) -> Option<u64> {
+        let t = step as i64 - self.base;
+        (t >= 0).then_some(t as u64)
+    }
+
+    fn step_of(&self, t: u64) -> u64 {
+        (self.base + t as i64).max(0) as u64
+    }
+}
+
+/// Post-switch decay of the state norm, from the states the estimator sees.
+#[derive(Default)]
+struct Decay {
+    explo_sq: f64,
+    explo_n: u64,
+    after: Vec<f64>,
+}
+
 fn estimate(
     opts: &EstimatorOptions,
     transport: &Transport,
@@ -155,12 +215,13 @@ fn estimate(
     log(
         "estimator",
         &format!(
-            "loop `{}`: {} with k = {}, sigma = {}, T = {}; waiting for the plant",
+            "loop `{}`: {} with k = {}, sigma = {}, T = {}; waiting up to {:.0} s for the plant",
             opts.loop_name,
             opts.method.name().to_uppercase(),
             opts.episodes,
             opts.sigma,
-            opts.horizon
+            opts.horizon,
+            opts.connect_timeout.as_secs_f64()
         ),
     );
     // The first state gives the dimensions and the time base.
@@ -168,20 +229,18 @@ fn estimate(
     let first: StateMsg = loop {
         if let Some(s) = state_sub.receive()? {
             match s.validate(None) {
-                Ok(_) => break *s,
+                Ok(_) if s.header.flags & STATE_FLAG_STOP == 0 => break *s,
+                Ok(_) => continue,
                 Err(e) => {
                     report.rejected_states += 1;
-                    log(
-                        "estimator",
-                        &format!("refused state {}: {e}", s.header.step),
-                    );
+                    log("estimator", &format!("refused state {}: {e}", s.header.step));
                     continue;
                 }
             }
         }
         if now_ns() > give_up {
             return Err(RoleError::Timeout(format!(
-                "no state arrived on loop `{}` within {:.0} s; start stabilizer-plant with --loop {}",
+                "no state arrived on loop `{}` within {:.0} s; start stabilizer-plant (or your own plant) with --loop {}",
                 opts.loop_name,
                 opts.connect_timeout.as_secs_f64(),
                 opts.loop_name
@@ -195,15 +254,22 @@ fn estimate(
     let (p, r) = (first.header.p as usize, first.header.r as usize);
     report.p = p;
     report.r = r;
-    if opts.q.nrows() != p || opts.r.nrows() != r {
+    let (q_cost, r_cost) = if opts.cost.0.nrows() == p && opts.cost.1.nrows() == r {
+        report.cost = "configured".into();
+        opts.cost.clone()
+    } else if opts.explicit_cost {
         return Err(RoleError::Invalid(format!(
-            "the plant has p = {p} states and r = {r} inputs but the configured cost has Q {}x{} and R {}x{}; give a [system] whose dimensions match the plant",
-            opts.q.nrows(),
-            opts.q.ncols(),
-            opts.r.nrows(),
-            opts.r.ncols()
+            "the plant announces p = {p} states and r = {r} inputs but the configured system has Q {}x{} and R {}x{}; give a system whose dimensions match the plant, or none (then Q = I, R = I)",
+            opts.cost.0.nrows(),
+            opts.cost.0.ncols(),
+            opts.cost.1.nrows(),
+            opts.cost.1.ncols()
         )));
-    }
+    } else {
+        report.cost = "identity".into();
+        log("estimator", &format!("no cost configured for a {p}-state, {r}-input plant: Q = I, R = I"));
+        (DMatrix::identity(p, p), DMatrix::identity(r, r))
+    };
     let cfg = LearnerConfig {
         method: opts.method,
         episodes: opts.episodes,
@@ -212,21 +278,22 @@ fn estimate(
         noise_floor: opts.noise_floor,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut learner = Learner::new(cfg, &opts.q, &opts.r, &mut rng)?;
+    let mut learner = Learner::new(cfg, &q_cost, &r_cost, &mut rng)?;
     let n = learner.episode_len() as u64;
     let k = opts.episodes as u64;
+    let total = k * n;
     let period = first.period_ns.max(1);
     let lead = if opts.lead_steps > 0 {
         opts.lead_steps
     } else {
         (20_000_000 / period).max(10)
     };
-    let s0 = first.header.step + lead;
     let switch_delay = if opts.switch_delay_steps > 0 {
         opts.switch_delay_steps
     } else {
         2_000_000_u64.div_ceil(period).max(1)
     };
+    let s0 = first.header.step + lead;
     report.episode_len = n as usize;
     report.schedule_start = s0;
     report.sp_redraws = learner.redraws();
@@ -235,38 +302,46 @@ fn estimate(
         "estimator",
         &format!(
             "plant has p = {p}, r = {r}; episodes of {n} steps from step {s0} (learned gain scheduled at step {})",
-            s0 + k * n + switch_delay
+            s0 + total + switch_delay
         ),
     );
     let gains: Vec<Vec<f64>> = learner.gains().iter().map(row_major).collect();
-    let send_gain = |i: usize| -> Result<(), RoleError> {
-        let l = &gains[i];
+    let send_gain = |sess: &Session, episode: usize, apply: u64| -> Result<(), RoleError> {
         let msg = GainMsg::new(
-            Header::new(p, r, s0 + i as u64 * n, now_ns(), 0),
-            i as u64 + 1,
+            Header::new(p, r, apply, now_ns(), 0),
+            sess.first_id + episode as u64,
             GAIN_KIND_EXPLORATION,
-            i as u32,
+            episode as u32,
             0,
-            l,
+            sess.id,
+            &gains[episode],
         );
         gain_pub.send(&msg)?;
         Ok(())
     };
-    send_gain(0)?;
-    let mut sent = 1usize;
-    if opts.episodes > 1 {
-        send_gain(1)?;
-        sent = 2;
+    let mut sess = Session {
+        id: first.session,
+        base: s0 as i64,
+        t_floor: 0,
+        first_id: 1,
+        sent: 0,
+        learned_sent: false,
+    };
+    // Episodes 0 and 1 at once, each later one an episode ahead.
+    while sess.sent < opts.episodes.min(2) {
+        send_gain(&sess, sess.sent, sess.step_of(sess.sent as u64 * n))?;
+        sess.sent += 1;
     }
-    let last_step = s0 + k * n;
+    let mut learned: Option<Vec<f64>> = None;
     let mut rejects = RateLimitedLog::default();
     let mut prev: Option<StateMsg> = None;
     let mut pending_first = Some(first);
-    let mut learned = false;
     let mut latest_ts = first.header.timestamp_ns;
     let mut latest_step = first.header.step;
+    let mut last_rx = now_ns();
+    let mut silent = false;
+    let mut decay = Decay::default();
     loop {
-        // Drain the buffer (the first state is processed like any other).
         let mut stop = false;
         loop {
             let msg = match pending_first.take() {
@@ -277,32 +352,73 @@ fn estimate(
                 },
             };
             report.samples += 1;
-            if msg.header.flags & STATE_FLAG_STOP != 0 {
-                stop = true;
+            last_rx = now_ns();
+            if silent {
+                silent = false;
+                log("estimator", &format!("the plant is back (state {})", msg.header.step));
             }
             if let Err(e) = msg.validate(Some((p, r))) {
                 report.rejected_states += 1;
-                rejects.log(
-                    "estimator",
-                    "invalid_state",
-                    &format!("refused state {}: {e}", msg.header.step),
-                );
+                rejects.log("estimator", "invalid_state", &format!("refused state {}: {e}", msg.header.step));
+                continue;
+            }
+            if msg.header.flags & STATE_FLAG_STOP != 0 {
+                stop = true;
                 continue;
             }
             let s = msg.header.step;
+            if msg.session != sess.id {
+                // The plant restarted: its steps start over. Keep every
+                // fitted row; resume the schedule where the data stopped.
+                report.plant_restarts += 1;
+                let t_resume = prev
+                    .as_ref()
+                    .and_then(|pv| sess.t_of(pv.header.step))
+                    .map_or(sess.t_floor, |t| (t + 1).max(sess.t_floor));
+                let new_first_id = sess.first_id + k + 1;
+                sess = Session {
+                    id: msg.session,
+                    base: (s + lead) as i64 - t_resume as i64,
+                    t_floor: t_resume,
+                    first_id: new_first_id,
+                    sent: 0,
+                    learned_sent: false,
+                };
+                prev = None;
+                log(
+                    "estimator",
+                    &format!(
+                        "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {t_resume} from plant step {}",
+                        learner.episode_summaries().iter().map(|e| e.used_rows).sum::<usize>(),
+                        s + lead
+                    ),
+                );
+                if let Some(l) = &learned {
+                    let msg = GainMsg::new(
+                        Header::new(p, r, s + 1, now_ns(), 0),
+                        sess.first_id + k,
+                        GAIN_KIND_LEARNED,
+                        u32::MAX,
+                        opts.settle_steps,
+                        sess.id,
+                        l,
+                    );
+                    gain_pub.send(&msg)?;
+                    sess.learned_sent = true;
+                } else if t_resume < total {
+                    let e = (t_resume / n) as usize;
+                    send_gain(&sess, e, s + lead)?;
+                    sess.sent = e + 1;
+                }
+            }
             latest_ts = msg.header.timestamp_ns;
             latest_step = s;
+            let xnorm = norm(&msg.x[..p]);
             if let Some(pv) = &prev {
                 let ps = pv.header.step;
                 if s <= ps {
-                    if !stop {
-                        report.out_of_order += 1;
-                        rejects.log(
-                            "estimator",
-                            "out_of_order",
-                            &format!("state {s} after {ps}: ignored"),
-                        );
-                    }
+                    report.out_of_order += 1;
+                    rejects.log("estimator", "out_of_order", &format!("state {s} after {ps}: ignored"));
                     continue;
                 }
                 if s > ps + 1 {
@@ -310,20 +426,13 @@ fn estimate(
                     rejects.log(
                         "estimator",
                         "lost_samples",
-                        &format!(
-                            "states {}..{} never arrived (gap not fitted)",
-                            ps + 1,
-                            s - 1
-                        ),
+                        &format!("states {}..{} never arrived (gap not fitted)", ps + 1, s - 1),
                     );
-                } else if ps >= s0 && ps < last_step {
+                } else if let Some(t) = sess.t_of(ps).filter(|t| *t >= sess.t_floor && *t < total) {
                     // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
-                    let t = ps - s0;
-                    let episode = learner.episode_of(t).unwrap_or(0);
-                    let expected_gain = episode as u64 + 1;
-                    if msg.applied_gain_id != expected_gain
-                        || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
-                    {
+                    let episode = (t / n) as u64;
+                    let expected_gain = sess.first_id + episode;
+                    if msg.applied_gain_id != expected_gain || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0 {
                         report.off_schedule_pairs += 1;
                         rejects.log(
                             "estimator",
@@ -337,44 +446,48 @@ fn estimate(
                         let xa = ScaledVec::from_plain(&pv.x[..p]);
                         let xb = ScaledVec::from_plain(&msg.x[..p]);
                         if learner.observe(t, &xa, &xb) == Observation::DroppedNonFinite {
-                            rejects.log(
-                                "estimator",
-                                "non_finite",
-                                &format!("step {ps}: non-finite pair dropped"),
-                            );
+                            rejects.log("estimator", "non_finite", &format!("step {ps}: non-finite pair dropped"));
                         }
                     }
                 }
             }
+            // Norms for the report: during exploration and after the switch.
+            let learned_id = sess.first_id + k;
+            if learned.is_some() && msg.applied_gain_id == learned_id {
+                if report.switch_step.is_none() {
+                    report.switch_step = Some(s);
+                }
+                decay.after.push(xnorm);
+            } else if sess.t_of(s).is_some_and(|t| t < total) && learned.is_none() {
+                decay.explo_sq += xnorm * xnorm;
+                decay.explo_n += 1;
+            }
             prev = Some(msg);
             // Send the next exploration gain one episode ahead.
-            while sent < opts.episodes && s + n >= s0 + sent as u64 * n {
-                send_gain(sent)?;
-                sent += 1;
-            }
-            if !learned && s >= last_step && !stop {
-                learned = true;
-                report.last_sample_seen_ns = Some(now_ns());
-                report.last_sample_ns = Some(msg.header.timestamp_ns);
-                finish_learning(
-                    opts,
-                    &learner,
-                    gain_pub,
-                    (p, r),
-                    last_step + switch_delay,
-                    report,
-                )?;
+            if let Some(t) = sess.t_of(s) {
+                while sess.sent < opts.episodes && t + n >= sess.sent as u64 * n {
+                    let apply = sess.step_of(sess.sent as u64 * n);
+                    send_gain(&sess, sess.sent, apply)?;
+                    sess.sent += 1;
+                }
+                if learned.is_none() && t >= total {
+                    report.last_sample_seen_ns = Some(now_ns());
+                    report.last_sample_ns = Some(msg.header.timestamp_ns);
+                    let apply = s + switch_delay;
+                    if let Some(l) = finish_learning(opts, &learner, gain_pub, (p, r), apply, &sess, report)? {
+                        learned = Some(l);
+                        sess.learned_sent = true;
+                    } else {
+                        // The fit failed: keep the last exploration gain; stop learning.
+                        learned = Some(Vec::new());
+                    }
+                }
             }
         }
         if stop {
-            if !learned {
-                let summaries = learner.episode_summaries();
-                report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
+            if learned.is_none() {
                 report.outcome = "stopped".into();
-                log(
-                    "estimator",
-                    "the plant stopped before the exploration ended",
-                );
+                log("estimator", "the plant stopped before the exploration ended");
             } else if report.outcome.is_empty() {
                 report.outcome = "finished".into();
             }
@@ -384,12 +497,33 @@ fn estimate(
             report.outcome = "stopped".into();
             break;
         }
+        // A plant that published before and has gone quiet.
+        let quiet = now_ns().saturating_sub(last_rx);
+        if quiet > opts.silence.as_nanos() as u64 && !silent {
+            silent = true;
+            report.plant_silences += 1;
+            log(
+                "estimator",
+                &format!(
+                    "the plant is silent (no state for {:.0} ms after step {latest_step}): keeping the fitted data, waiting up to {:.0} s for it to return",
+                    quiet as f64 / 1e6,
+                    opts.plant_timeout.as_secs_f64()
+                ),
+            );
+            transport.cleanup_dead_nodes();
+        }
+        if quiet > opts.plant_timeout.as_nanos() as u64 {
+            log("estimator", "the plant did not return: stopping (plant_lost)");
+            report.outcome = "plant_lost".into();
+            break;
+        }
         gain_pub.update_connections();
         // Sleep; close to the last exploration sample, in short naps so the
         // learned gain follows it quickly.
         let now = now_ns();
-        let nap = if !learned {
-            let due = latest_ts + last_step.saturating_sub(latest_step) * period;
+        let nap = if learned.is_none() && !silent {
+            let due_t = sess.step_of(total);
+            let due = latest_ts + due_t.saturating_sub(latest_step) * period;
             if due > now + 3_000_000 {
                 opts.poll.min(Duration::from_nanos(due - now - 2_000_000))
             } else {
@@ -405,32 +539,44 @@ fn estimate(
     }
     let summaries = learner.episode_summaries();
     report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
-    report.dropped_rows = summaries
-        .iter()
-        .map(|e| e.dropped_growth + e.dropped_nonfinite)
-        .sum();
+    report.dropped_rows = summaries.iter().map(|e| e.dropped_growth + e.dropped_nonfinite).sum();
     report.rejections = rejects.counts();
+    if decay.explo_n > 0 {
+        report.exploration_rms_norm = Some((decay.explo_sq / decay.explo_n as f64).sqrt());
+    }
+    if let Some(&first_after) = decay.after.first() {
+        report.norm_at_switch = Some(first_after);
+        if decay.after.len() > 4 {
+            let tail = &decay.after[decay.after.len() * 3 / 4..];
+            let settled = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt();
+            report.settled_rms_norm = Some(settled);
+            report.steps_to_settle = decay.after.iter().position(|x| *x <= 3.0 * settled).map(|i| i as u64);
+        }
+    }
     Ok(())
 }
 
+/// Fits theta and publishes `L(theta_hat)`; the gain (row-major) on success.
 fn finish_learning(
     opts: &EstimatorOptions,
     learner: &Learner,
     gain_pub: &Publisher<GainMsg>,
     (p, r): (usize, usize),
     apply_from: u64,
+    sess: &Session,
     report: &mut EstimatorReport,
-) -> Result<(), RoleError> {
+) -> Result<Option<Vec<f64>>, RoleError> {
     let t = now_ns();
     match learner.finish() {
         Ok(learned) => {
             let l = row_major(learned.gain());
             let msg = GainMsg::new(
                 Header::new(p, r, apply_from, now_ns(), 0),
-                opts.episodes as u64 + 1,
+                sess.first_id + opts.episodes as u64,
                 GAIN_KIND_LEARNED,
                 u32::MAX,
                 opts.settle_steps,
+                sess.id,
                 &l,
             );
             gain_pub.send(&msg)?;
@@ -451,7 +597,7 @@ fn finish_learning(
                     (published - t) as f64 / 1e3
                 ),
             );
-            Ok(())
+            Ok(Some(l))
         }
         Err(e) => {
             report.outcome = "fit_failed".into();
@@ -460,7 +606,7 @@ fn finish_learning(
                 "estimator",
                 &format!("the fit failed: {e}; the controller keeps the last exploration gain"),
             );
-            Ok(())
+            Ok(None)
         }
     }
 }

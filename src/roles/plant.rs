@@ -183,6 +183,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     let mut rejects = RateLimitedLog::default();
     let mut norms: Vec<f64> = Vec::new();
     let period = opts.period_ns;
+    let session = new_session_id();
     let cpu0 = crate::clock::cpu_time_ns();
     let t0 = now_ns() + 2 * period.max(1_000_000);
     report.start_ns = t0;
@@ -202,6 +203,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             Header::new(p, r, step, pub_ts, flags),
             period,
             applied_gain_id,
+            session,
             &x,
         );
         state_pub.send(&msg)?;
@@ -312,6 +314,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                 Header::new(p, r, step, now_ns(), STATE_FLAG_STOP),
                 period,
                 applied_gain_id,
+                session,
                 &xs,
             );
             state_pub.send(&stop)?;
@@ -332,6 +335,14 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         w.flush().map_err(|source| RoleError::Io { path, source })?;
     }
     finish(report, opts)
+}
+
+/// A random nonzero id for this plant run (time and pid mixed).
+pub fn new_session_id() -> u64 {
+    let mut z = now_ns() ^ (u64::from(std::process::id()) << 32);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (z ^ (z >> 31)) | 1
 }
 
 fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
