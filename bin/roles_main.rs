@@ -75,9 +75,9 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
             wake_margin_ns: args.wake_margin_us * 1000,
             late_budget_ns: args.late_budget_us * 1000,
-        silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
-        plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
-        safety_bound: cfg.safety_bound,
+            silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
+            plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
+            safety_bound: cfg.safety_bound,
         };
         let report = run_controller(&opts)?;
         eprintln!(

@@ -195,7 +195,10 @@ impl LoopConfig {
                 self.connect_timeout_s
             )));
         }
-        for (name, v) in [("silence_ms", self.silence_ms), ("plant_timeout_s", self.plant_timeout_s)] {
+        for (name, v) in [
+            ("silence_ms", self.silence_ms),
+            ("plant_timeout_s", self.plant_timeout_s),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ConfigError::Invalid(format!("{name} = {v} must be > 0")));
             }

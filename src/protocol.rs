@@ -230,7 +230,13 @@ fn check_finite(what: &'static str, v: &[f64]) -> Result<(), ProtocolError> {
 }
 
 impl StateMsg {
-    pub fn new(header: Header, period_ns: u64, applied_gain_id: u64, session: u64, x: &[f64]) -> Self {
+    pub fn new(
+        header: Header,
+        period_ns: u64,
+        applied_gain_id: u64,
+        session: u64,
+        x: &[f64],
+    ) -> Self {
         let mut m = StateMsg {
             header,
             period_ns,

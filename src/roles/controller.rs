@@ -216,7 +216,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                     transport.cleanup_dead_nodes();
                 }
                 if quiet > opts.plant_timeout.as_nanos() as u64 {
-                    log("controller", "the plant did not return: stopping (plant_lost)");
+                    log(
+                        "controller",
+                        "the plant did not return: stopping (plant_lost)",
+                    );
                     report.outcome = "plant_lost".into();
                     break 'run;
                 }
@@ -228,7 +231,14 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                     opts.loop_name
                 )));
             }
-            poll_gains(&gain_sub, dims, session, &mut pending, &mut report, &mut rejects)?;
+            poll_gains(
+                &gain_sub,
+                dims,
+                session,
+                &mut pending,
+                &mut report,
+                &mut rejects,
+            )?;
             match opts.wait {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Event => {
@@ -249,7 +259,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         last_state_ns = Some(recv);
         if silent {
             silent = false;
-            log("controller", &format!("the plant is back (state {})", state.header.step));
+            log(
+                "controller",
+                &format!("the plant is back (state {})", state.header.step),
+            );
         }
         let flags = state.header.flags;
         if session != Some(state.session) {
@@ -316,7 +329,13 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                     opts.safety_bound
                 ),
             );
-            let msg = InputMsg::new(Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL), state.header.timestamp_ns, 0, u32::MAX, &[0.0; MAX_INPUTS][..r]);
+            let msg = InputMsg::new(
+                Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
+                state.header.timestamp_ns,
+                0,
+                u32::MAX,
+                &[0.0; MAX_INPUTS][..r],
+            );
             input_pub.send(&msg)?;
             if opts.wait != WaitStrategy::Spin {
                 input_notifier.notify()?;
@@ -395,7 +414,14 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         if opts.wait != WaitStrategy::Spin {
             input_notifier.notify()?;
         }
-        poll_gains(&gain_sub, dims, session, &mut pending, &mut report, &mut rejects)?;
+        poll_gains(
+            &gain_sub,
+            dims,
+            session,
+            &mut pending,
+            &mut report,
+            &mut rejects,
+        )?;
         if let Some(last) = report.switches.last_mut() {
             if last.applied_ns == 0 {
                 last.applied_ns = ts;

@@ -233,7 +233,10 @@ fn estimate(
                 Ok(_) => continue,
                 Err(e) => {
                     report.rejected_states += 1;
-                    log("estimator", &format!("refused state {}: {e}", s.header.step));
+                    log(
+                        "estimator",
+                        &format!("refused state {}: {e}", s.header.step),
+                    );
                     continue;
                 }
             }
@@ -267,7 +270,10 @@ fn estimate(
         )));
     } else {
         report.cost = "identity".into();
-        log("estimator", &format!("no cost configured for a {p}-state, {r}-input plant: Q = I, R = I"));
+        log(
+            "estimator",
+            &format!("no cost configured for a {p}-state, {r}-input plant: Q = I, R = I"),
+        );
         (DMatrix::identity(p, p), DMatrix::identity(r, r))
     };
     let cfg = LearnerConfig {
@@ -355,11 +361,18 @@ fn estimate(
             last_rx = now_ns();
             if silent {
                 silent = false;
-                log("estimator", &format!("the plant is back (state {})", msg.header.step));
+                log(
+                    "estimator",
+                    &format!("the plant is back (state {})", msg.header.step),
+                );
             }
             if let Err(e) = msg.validate(Some((p, r))) {
                 report.rejected_states += 1;
-                rejects.log("estimator", "invalid_state", &format!("refused state {}: {e}", msg.header.step));
+                rejects.log(
+                    "estimator",
+                    "invalid_state",
+                    &format!("refused state {}: {e}", msg.header.step),
+                );
                 continue;
             }
             if msg.header.flags & STATE_FLAG_STOP != 0 {
@@ -389,7 +402,11 @@ fn estimate(
                     "estimator",
                     &format!(
                         "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {t_resume} from plant step {}",
-                        learner.episode_summaries().iter().map(|e| e.used_rows).sum::<usize>(),
+                        learner
+                            .episode_summaries()
+                            .iter()
+                            .map(|e| e.used_rows)
+                            .sum::<usize>(),
                         s + lead
                     ),
                 );
@@ -418,7 +435,11 @@ fn estimate(
                 let ps = pv.header.step;
                 if s <= ps {
                     report.out_of_order += 1;
-                    rejects.log("estimator", "out_of_order", &format!("state {s} after {ps}: ignored"));
+                    rejects.log(
+                        "estimator",
+                        "out_of_order",
+                        &format!("state {s} after {ps}: ignored"),
+                    );
                     continue;
                 }
                 if s > ps + 1 {
@@ -426,13 +447,19 @@ fn estimate(
                     rejects.log(
                         "estimator",
                         "lost_samples",
-                        &format!("states {}..{} never arrived (gap not fitted)", ps + 1, s - 1),
+                        &format!(
+                            "states {}..{} never arrived (gap not fitted)",
+                            ps + 1,
+                            s - 1
+                        ),
                     );
                 } else if let Some(t) = sess.t_of(ps).filter(|t| *t >= sess.t_floor && *t < total) {
                     // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
                     let episode = (t / n) as u64;
                     let expected_gain = sess.first_id + episode;
-                    if msg.applied_gain_id != expected_gain || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0 {
+                    if msg.applied_gain_id != expected_gain
+                        || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
+                    {
                         report.off_schedule_pairs += 1;
                         rejects.log(
                             "estimator",
@@ -446,7 +473,11 @@ fn estimate(
                         let xa = ScaledVec::from_plain(&pv.x[..p]);
                         let xb = ScaledVec::from_plain(&msg.x[..p]);
                         if learner.observe(t, &xa, &xb) == Observation::DroppedNonFinite {
-                            rejects.log("estimator", "non_finite", &format!("step {ps}: non-finite pair dropped"));
+                            rejects.log(
+                                "estimator",
+                                "non_finite",
+                                &format!("step {ps}: non-finite pair dropped"),
+                            );
                         }
                     }
                 }
@@ -474,7 +505,9 @@ fn estimate(
                     report.last_sample_seen_ns = Some(now_ns());
                     report.last_sample_ns = Some(msg.header.timestamp_ns);
                     let apply = s + switch_delay;
-                    if let Some(l) = finish_learning(opts, &learner, gain_pub, (p, r), apply, &sess, report)? {
+                    if let Some(l) =
+                        finish_learning(opts, &learner, gain_pub, (p, r), apply, &sess, report)?
+                    {
                         learned = Some(l);
                         sess.learned_sent = true;
                     } else {
@@ -487,7 +520,10 @@ fn estimate(
         if stop {
             if learned.is_none() {
                 report.outcome = "stopped".into();
-                log("estimator", "the plant stopped before the exploration ended");
+                log(
+                    "estimator",
+                    "the plant stopped before the exploration ended",
+                );
             } else if report.outcome.is_empty() {
                 report.outcome = "finished".into();
             }
@@ -513,7 +549,10 @@ fn estimate(
             transport.cleanup_dead_nodes();
         }
         if quiet > opts.plant_timeout.as_nanos() as u64 {
-            log("estimator", "the plant did not return: stopping (plant_lost)");
+            log(
+                "estimator",
+                "the plant did not return: stopping (plant_lost)",
+            );
             report.outcome = "plant_lost".into();
             break;
         }
@@ -539,7 +578,10 @@ fn estimate(
     }
     let summaries = learner.episode_summaries();
     report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
-    report.dropped_rows = summaries.iter().map(|e| e.dropped_growth + e.dropped_nonfinite).sum();
+    report.dropped_rows = summaries
+        .iter()
+        .map(|e| e.dropped_growth + e.dropped_nonfinite)
+        .sum();
     report.rejections = rejects.counts();
     if decay.explo_n > 0 {
         report.exploration_rms_norm = Some((decay.explo_sq / decay.explo_n as f64).sqrt());
@@ -550,7 +592,11 @@ fn estimate(
             let tail = &decay.after[decay.after.len() * 3 / 4..];
             let settled = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt();
             report.settled_rms_norm = Some(settled);
-            report.steps_to_settle = decay.after.iter().position(|x| *x <= 3.0 * settled).map(|i| i as u64);
+            report.steps_to_settle = decay
+                .after
+                .iter()
+                .position(|x| *x <= 3.0 * settled)
+                .map(|i| i as u64);
         }
     }
     Ok(())
