@@ -11,7 +11,7 @@ use stabilizer::roles::controller::{ControllerOptions, run_controller};
 use stabilizer::roles::estimator::{EstimatorOptions, run_estimator};
 use stabilizer::roles::plant::{PlantOptions, run_plant};
 
-/// Runs the plant process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+/// Runs the plant process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed, 4 plant lost).
 pub fn plant_main(args: PlantArgs) -> i32 {
     match (|| -> anyhow::Result<i32> {
         let cfg = args
@@ -58,7 +58,7 @@ pub fn plant_main(args: PlantArgs) -> i32 {
     }
 }
 
-/// Runs the controller process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+/// Runs the controller process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed, 4 plant lost).
 pub fn controller_main(args: ControllerArgs) -> i32 {
     match (|| -> anyhow::Result<i32> {
         let cfg = args
@@ -87,7 +87,11 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             report.switches.len(),
             report.compute_ns.render()
         );
-        Ok(0)
+        Ok(match report.outcome.as_str() {
+            "diverged" => 2,
+            "plant_lost" => 4,
+            _ => 0,
+        })
     })() {
         Ok(code) => code,
         Err(e) => {
@@ -97,7 +101,7 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
     }
 }
 
-/// Runs the estimator process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed).
+/// Runs the estimator process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed, 4 plant lost).
 pub fn estimator_main(args: EstimatorArgs) -> i32 {
     match (|| -> anyhow::Result<i32> {
         let cfg = args
@@ -123,6 +127,7 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
             explicit_cost: cfg.has_explicit_system(),
             silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
             plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
+            safety_bound: cfg.safety_bound,
             poll: Duration::from_secs_f64(args.poll_ms.max(0.01) / 1e3),
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
             report: args.report,
@@ -138,6 +143,12 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
                 .map(|r| format!("{r:.3}"))
                 .unwrap_or_else(|| "-".into())
         );
+        if report.outcome == "diverged" {
+            return Ok(2);
+        }
+        if report.outcome == "plant_lost" {
+            return Ok(4);
+        }
         if report.outcome == "fit_failed" {
             return Ok(3);
         }

@@ -103,7 +103,17 @@ enum Command {
         /// Pin the plant to CPU 0 and the controller to CPU 1.
         #[arg(long)]
         pin: bool,
+        /// builtin: simulate the plant; external: start only the controller and
+        /// estimator and wait for your own plant process (docs/PROTOCOL.md).
+        #[arg(long, value_enum, default_value = "builtin")]
+        plant: PlantKind,
     },
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PlantKind {
+    Builtin,
+    External,
 }
 
 fn main() {
@@ -150,7 +160,18 @@ fn real_main() -> Result<()> {
             timeout,
             bin_dir,
             pin,
-        } => run_loop(common, json, plot, record, run_dir, timeout, bin_dir, pin),
+            plant,
+        } => run_loop(
+            common,
+            json,
+            plot,
+            record,
+            run_dir,
+            timeout,
+            bin_dir,
+            pin,
+            plant == PlantKind::External,
+        ),
     }
 }
 
@@ -164,8 +185,13 @@ fn run_loop(
     timeout: f64,
     bin_dir: Option<PathBuf>,
     pin: bool,
+    external_plant: bool,
 ) -> Result<()> {
-    let config = common.resolve().context("reading the loop configuration")?;
+    let mut config = common.resolve().context("reading the loop configuration")?;
+    if external_plant && common.connect_timeout.is_none() {
+        // A person starts the external plant by hand: give them time.
+        config.connect_timeout_s = config.connect_timeout_s.max(120.0);
+    }
     let run_dir = run_dir.unwrap_or_else(|| {
         std::env::temp_dir().join(format!(
             "stabilizer-run-{}-{}",
@@ -173,7 +199,16 @@ fn run_loop(
             std::process::id()
         ))
     });
-    if !json {
+    if external_plant {
+        eprintln!(
+            "loop `{}`: starting the controller and estimator; waiting up to {:.0} s for an external plant on services stabilizer/{}/state and stabilizer/{}/input (docs/PROTOCOL.md), e.g.\n    python examples/external_plant.py --loop {}",
+            config.loop_name,
+            config.connect_timeout_s,
+            config.loop_name,
+            config.loop_name,
+            config.loop_name
+        );
+    } else if !json {
         eprintln!(
             "starting loop `{}`: plant, controller and estimator as separate processes (reports in {})",
             config.loop_name,
@@ -188,6 +223,7 @@ fn run_loop(
         plot,
         timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
         pin,
+        external_plant,
     };
     let report = launch::run(&opts)?;
     if json {

@@ -5,6 +5,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# The Python external plant's test needs the iceoryx2 package from PyPI, at
+# the same 0.10 release as the Rust crate, in a local venv.
+if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
+  echo "== creating .venv with iceoryx2 (PyPI)"
+  python3 -m venv .venv
+  .venv/bin/pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*"
+fi
+export STABILIZER_PYTHON="$PWD/.venv/bin/python"
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 

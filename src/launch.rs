@@ -60,6 +60,9 @@ pub struct RunOptions {
     pub timeout: Duration,
     /// Pin the plant to CPU 0 and the controller to CPU 1.
     pub pin: bool,
+    /// Start only the controller and estimator; an external plant process
+    /// (any language, docs/PROTOCOL.md) joins the loop.
+    pub external_plant: bool,
 }
 
 /// Exit status of one child.
@@ -87,7 +90,7 @@ pub struct RunReport {
     pub horizon: usize,
     pub rate_hz: f64,
     pub wait: String,
-    /// finished | interrupted | diverged | fit_failed | timeout | error
+    /// finished | interrupted | diverged | fit_failed | plant_lost | timeout | error
     pub outcome: String,
     /// The learned gain stabilizes the plant: rho(A0 + B0 L_hat) < 1 when
     /// the plant's truth is known, else the estimated rho < 1 and the state
@@ -215,11 +218,17 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     std::fs::create_dir_all(&opts.run_dir).map_err(io(&opts.run_dir))?;
     // One config file for all three children: the same loop, system and seed.
     let mut child_cfg = cfg.clone();
-    child_cfg.system = Some(
-        toml::from_str(&system.to_toml())
-            .map_err(|e| crate::config::ConfigError::Invalid(e.to_string()))?,
-    );
     child_cfg.system_file = None;
+    child_cfg.system = if opts.external_plant && !cfg.has_explicit_system() {
+        // The external plant's dimensions decide; the estimator uses Q = I, R = I.
+        None
+    } else {
+        Some(
+            toml::from_str(&system.to_toml())
+                .map_err(|e| crate::config::ConfigError::Invalid(e.to_string()))?,
+        )
+    };
+    let truth_known = !opts.external_plant;
     let cfg_path = opts.run_dir.join("loop.toml");
     std::fs::write(&cfg_path, child_cfg.to_toml()).map_err(io(&cfg_path))?;
     let report_path = |role: &str| opts.run_dir.join(format!("{role}.json"));
@@ -252,23 +261,30 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         plant_extra.push("--record".into());
         plant_extra.push(r.display().to_string());
     }
-    let bins = [
-        role_command(&opts.bin_dir, "estimator")?,
-        role_command(&opts.bin_dir, "controller")?,
-        role_command(&opts.bin_dir, "plant")?,
+    type Role = (&'static str, (PathBuf, Vec<String>), Vec<String>);
+    let mut roles: Vec<Role> = vec![
+        (
+            "estimator",
+            role_command(&opts.bin_dir, "estimator")?,
+            Vec::new(),
+        ),
+        (
+            "controller",
+            role_command(&opts.bin_dir, "controller")?,
+            controller_extra,
+        ),
     ];
+    if !opts.external_plant {
+        roles.push(("plant", role_command(&opts.bin_dir, "plant")?, plant_extra));
+    }
     INTERRUPTED.store(false, Ordering::SeqCst);
     // SAFETY: installs a handler that only stores to an atomic.
     unsafe {
         libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
     }
     let mut children: Vec<(&'static str, Child)> = Vec::new();
-    for (role, bin, extra) in [
-        ("estimator", &bins[0], Vec::new()),
-        ("controller", &bins[1], controller_extra),
-        ("plant", &bins[2], plant_extra),
-    ] {
-        match spawn(&bin.0, &with(&bin.1, role, &extra)) {
+    for (role, bin, extra) in &roles {
+        match spawn(&bin.0, &with(&bin.1, role, extra)) {
             Ok(c) => children.push((role, c)),
             Err(e) => {
                 terminate(&mut children);
@@ -279,10 +295,11 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     let pids = Pids {
         estimator: children[0].1.id(),
         controller: children[1].1.id(),
-        plant: children[2].1.id(),
+        plant: children.get(2).map_or(0, |c| c.1.id()),
     };
+    let n = children.len();
     let started = Instant::now();
-    let mut statuses: [Option<ExitStatus>; 3] = [None, None, None];
+    let mut statuses: Vec<Option<ExitStatus>> = vec![None; n];
     let mut outcome_override = None;
     let mut term_sent = false;
     let mut plant_done_at: Option<Instant> = None;
@@ -297,7 +314,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         if statuses.iter().all(Option::is_some) {
             break;
         }
-        if statuses[2].is_some() && plant_done_at.is_none() {
+        if n == 3 && statuses[2].is_some() && plant_done_at.is_none() {
             plant_done_at = Some(Instant::now());
         }
         let interrupted = INTERRUPTED.load(Ordering::SeqCst);
@@ -333,13 +350,17 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     unsafe {
         libc::signal(libc::SIGINT, libc::SIG_DFL);
     }
-    let code = |i: usize| statuses[i].and_then(|s| s.code());
+    let code = |i: usize| statuses.get(i).copied().flatten().and_then(|s| s.code());
     let exit_codes = ExitCodes {
         estimator: code(0),
         controller: code(1),
         plant: code(2),
     };
-    let plant: Option<PlantReport> = read_report("plant", &report_path("plant")).ok();
+    let plant: Option<PlantReport> = if opts.external_plant {
+        None
+    } else {
+        read_report("plant", &report_path("plant")).ok()
+    };
     let controller: Option<ControllerReport> =
         read_report("controller", &report_path("controller")).ok();
     let estimator: Option<EstimatorReport> =
@@ -369,6 +390,18 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         rep.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
         rep.learned_applied_step = p.switch_step;
     }
+    if let (None, Some(e)) = (&plant, &estimator) {
+        // External plant: the decay as the estimator saw it.
+        rep.steps = e.samples.saturating_sub(1);
+        rep.norm_at_switch = e.norm_at_switch;
+        rep.settled_rms_norm = e.settled_rms_norm;
+        rep.exploration_rms_norm = e.exploration_rms_norm;
+        rep.steps_to_settle = e.steps_to_settle;
+        rep.learned_applied_step = e.switch_step;
+        if e.plant_period_ns > 0 {
+            rep.rate_hz = 1e9 / e.plant_period_ns as f64;
+        }
+    }
     if let Some(e) = &estimator {
         rep.estimated_rho = e.estimated_rho;
         rep.learned_gain = e.learned_gain.clone();
@@ -380,11 +413,11 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         if let (Some(a), Some(b)) = (e.last_sample_ns, e.learned_published_ns) {
             rep.gain_switch_latency_ns = Some(b.saturating_sub(a));
         }
-        if let Some(theta) = &e.theta_hat {
+        if let Some(theta) = e.theta_hat.as_ref().filter(|_| truth_known) {
             let th = rows_to_matrix(theta);
             rep.theta_error = spectral_norm(&(th - system.theta()));
         }
-        if let Some(l) = &e.learned_gain {
+        if let Some(l) = e.learned_gain.as_ref().filter(|_| truth_known) {
             let l = rows_to_matrix(l);
             if l.shape() == (system.r_dim(), system.p()) {
                 rep.true_rho = spectral_radius(&(&system.a + &system.b * l));
@@ -415,21 +448,31 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     };
     rep.outcome = if let Some(o) = outcome_override {
         o.into()
-    } else if plant.as_ref().is_some_and(|p| p.outcome == "diverged") {
+    } else if plant.as_ref().is_some_and(|p| p.outcome == "diverged")
+        || controller.as_ref().is_some_and(|c| c.outcome == "diverged")
+        || estimator.as_ref().is_some_and(|e| e.outcome == "diverged")
+    {
         "diverged".into()
+    } else if estimator
+        .as_ref()
+        .is_some_and(|e| e.outcome == "plant_lost")
+        || controller
+            .as_ref()
+            .is_some_and(|c| c.outcome == "plant_lost")
+    {
+        "plant_lost".into()
     } else if estimator
         .as_ref()
         .is_some_and(|e| e.outcome == "fit_failed")
     {
         "fit_failed".into()
-    } else if [
-        rep.exit_codes.plant,
-        rep.exit_codes.controller,
-        rep.exit_codes.estimator,
-    ]
-    .iter()
-    .all(|c| *c == Some(0))
-        && plant.as_ref().is_some_and(|p| p.outcome == "finished")
+    } else if [rep.exit_codes.controller, rep.exit_codes.estimator]
+        .iter()
+        .all(|c| *c == Some(0))
+        && (plant
+            .as_ref()
+            .is_some_and(|p| p.outcome == "finished" && rep.exit_codes.plant == Some(0))
+            || (opts.external_plant && estimator.as_ref().is_some_and(|e| e.outcome == "finished")))
     {
         "finished".into()
     } else {
@@ -500,11 +543,23 @@ impl RunReport {
             "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
         ));
-        s.push_str(&format!(
-            "step latency (x published -> u received): {}\n",
-            self.latency_ns.render()
-        ));
-        s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
+        if self.plant.is_some() {
+            s.push_str(&format!(
+                "step latency (x published -> u received): {}\n",
+                self.latency_ns.render()
+            ));
+            s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
+        } else {
+            s.push_str(
+                "step latency: measured by the external plant (not reported to this service)\n",
+            );
+            if let Some(c) = &self.controller {
+                s.push_str(&format!(
+                    "controller compute (state in -> input out): {}\n",
+                    c.compute_ns.render()
+                ));
+            }
+        }
         s.push_str(&format!(
             "gain switch: scheduled step {}, applied step {}; exploration switches on schedule: {}\n",
             self.learned_scheduled_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
@@ -524,7 +579,11 @@ impl RunReport {
         ));
         s.push_str(&format!(
             "pids: plant {}  controller {}  estimator {}   exit codes: {:?} {:?} {:?}\n",
-            self.pids.plant,
+            if self.pids.plant == 0 {
+                "external".to_string()
+            } else {
+                self.pids.plant.to_string()
+            },
             self.pids.controller,
             self.pids.estimator,
             self.exit_codes.plant,

@@ -178,6 +178,9 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let mut compute = LatencyHistogram::new();
     let mut u = [0.0; MAX_INPUTS];
     let mut expected_next: Option<u64> = None;
+    // The plant's tick grid as (step, time): samples are published at or
+    // after their tick, never before, so the earliest phase seen is the grid.
+    let mut grid: Option<(u64, u64)> = None;
     let mut last_state_ns: Option<u64> = None;
     let mut silent = false;
     let mut session: Option<u64> = None;
@@ -279,6 +282,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
             session = Some(state.session);
             pending.retain(|g| g.session == state.session);
+            grid = None;
         }
         let x = match state.validate(dims) {
             Ok(x) => x,
@@ -319,7 +323,16 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             report.outcome = "finished".into();
             break;
         }
-        expected_next = Some(state.header.timestamp_ns + state.period_ns);
+        let period = state.period_ns.max(1);
+        let ts = state.header.timestamp_ns;
+        grid = match grid {
+            Some((gs, gt)) if step > gs => {
+                let on_grid = gt + (step - gs) * period;
+                Some((step, on_grid.min(ts)))
+            }
+            _ => Some((step, ts)),
+        };
+        expected_next = grid.map(|(_, t)| t + period);
         let xnorm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
         if xnorm.is_nan() || xnorm > opts.safety_bound {
             log(

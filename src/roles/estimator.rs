@@ -53,6 +53,8 @@ pub struct EstimatorOptions {
     /// estimator gives up ("plant_lost"). Its data is kept meanwhile.
     pub silence: Duration,
     pub plant_timeout: Duration,
+    /// Stop ("diverged") when a state's norm exceeds this.
+    pub safety_bound: f64,
     pub report: Option<std::path::PathBuf>,
 }
 
@@ -60,7 +62,7 @@ pub struct EstimatorOptions {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct EstimatorReport {
     pub pid: u32,
-    /// finished | stopped | fit_failed | plant_lost | error
+    /// finished | stopped | fit_failed | plant_lost | diverged | error
     pub outcome: String,
     pub error: Option<String>,
     pub method: String,
@@ -114,6 +116,8 @@ pub struct EstimatorReport {
     pub exploration_rms_norm: Option<f64>,
     pub settled_rms_norm: Option<f64>,
     pub steps_to_settle: Option<u64>,
+    /// The plant's tick period, from its samples.
+    pub plant_period_ns: u64,
     pub samples: u64,
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
@@ -289,6 +293,7 @@ fn estimate(
     let k = opts.episodes as u64;
     let total = k * n;
     let period = first.period_ns.max(1);
+    report.plant_period_ns = period;
     let lead = if opts.lead_steps > 0 {
         opts.lead_steps
     } else {
@@ -431,6 +436,18 @@ fn estimate(
             latest_ts = msg.header.timestamp_ns;
             latest_step = s;
             let xnorm = norm(&msg.x[..p]);
+            if xnorm > opts.safety_bound {
+                log(
+                    "estimator",
+                    &format!(
+                        "state norm {xnorm:.3e} at step {s} exceeds the safety bound {:.1e}: stopping (diverged)",
+                        opts.safety_bound
+                    ),
+                );
+                report.outcome = "diverged".into();
+                stop = true;
+                break;
+            }
             if let Some(pv) = &prev {
                 let ps = pv.header.step;
                 if s <= ps {
@@ -455,7 +472,7 @@ fn estimate(
                     );
                 } else if let Some(t) = sess.t_of(ps).filter(|t| *t >= sess.t_floor && *t < total) {
                     // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
-                    let episode = (t / n) as u64;
+                    let episode = t / n;
                     let expected_gain = sess.first_id + episode;
                     if msg.applied_gain_id != expected_gain
                         || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
@@ -518,7 +535,9 @@ fn estimate(
             }
         }
         if stop {
-            if learned.is_none() {
+            if report.outcome == "diverged" {
+                // Reported above.
+            } else if learned.is_none() {
                 report.outcome = "stopped".into();
                 log(
                     "estimator",
@@ -589,7 +608,7 @@ fn estimate(
     if let Some(&first_after) = decay.after.first() {
         report.norm_at_switch = Some(first_after);
         if decay.after.len() > 4 {
-            let tail = &decay.after[decay.after.len() * 3 / 4..];
+            let tail = &decay.after[decay.after.len() - (decay.after.len() / 10).max(4)..];
             let settled = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt();
             report.settled_rms_norm = Some(settled);
             report.steps_to_settle = decay

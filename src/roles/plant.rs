@@ -74,7 +74,7 @@ pub struct PlantReport {
     /// First step whose input carried the learned gain.
     pub switch_step: Option<u64>,
     pub norm_at_switch: Option<f64>,
-    /// RMS of ||x|| over the last quarter of the steps after the switch.
+    /// RMS of ||x|| over the last tenth of the steps after the switch.
     pub settled_rms_norm: Option<f64>,
     /// RMS of ||x|| over the exploration (before the switch).
     pub exploration_rms_norm: Option<f64>,
@@ -399,7 +399,7 @@ fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
     }
     if norms.len() > s + 2 {
         let after = &norms[s..];
-        let settled = rms(&after[after.len() * 3 / 4..]);
+        let settled = rms(&after[after.len() - (after.len() / 10).max(2)..]);
         report.settled_rms_norm = Some(settled);
         report.steps_to_settle = after
             .iter()

@@ -1,0 +1,269 @@
+//! External plants: the Python plant (examples/external_plant.py, PyPI
+//! iceoryx2) and a deliberately misbehaving Rust plant
+//! (examples/external_plant.rs) against the real controller and estimator,
+//! started by `stabilizer run --plant external`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn unique(tag: &str) -> String {
+    format!("x{}-{tag}", std::process::id())
+}
+
+fn example_plant() -> PathBuf {
+    let p = Path::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .parent()
+        .unwrap()
+        .join("examples")
+        .join("external_plant");
+    assert!(
+        p.is_file(),
+        "{} is built by `cargo test` (examples)",
+        p.display()
+    );
+    p
+}
+
+/// `stabilizer run --plant external` in the background.
+fn start_service(name: &str, extra: &[&str]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args([
+            "run",
+            "--plant",
+            "external",
+            "--json",
+            "--loop",
+            name,
+            "--connect-timeout",
+            "30",
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("stabilizer run starts")
+}
+
+fn finish_service(child: Child) -> (Value, String) {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
+    (v, stderr)
+}
+
+fn run_plant(cmd: &mut Command, timeout: Duration) {
+    let mut child = cmd.stderr(Stdio::null()).spawn().expect("plant starts");
+    let end = Instant::now() + timeout;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            assert!(s.success(), "plant exit status {s}");
+            return;
+        }
+        if Instant::now() > end {
+            let _ = child.kill();
+            panic!("plant did not finish within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn python() -> PathBuf {
+    if let Ok(p) = std::env::var("STABILIZER_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(
+        venv.is_file(),
+        "the Python plant test needs the iceoryx2 package: run `bash scripts/test.sh` (it creates .venv), or set STABILIZER_PYTHON"
+    );
+    venv
+}
+
+#[test]
+fn the_rust_service_stabilizes_the_python_plant() {
+    let name = unique("py");
+    let service = start_service(
+        &name,
+        &[
+            "--episodes",
+            "5",
+            "--horizon",
+            "200",
+            "--settle-steps",
+            "1500",
+            "--seed",
+            "1",
+        ],
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("pyplant.json");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/external_plant.py");
+    run_plant(
+        Command::new(python())
+            .arg(&script)
+            .args(["--loop", &name, "--rate-hz", "250", "--report"])
+            .arg(&report),
+        Duration::from_secs(90),
+    );
+    let (v, stderr) = finish_service(service);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["stabilized"], true, "{stderr}");
+    assert_eq!(v["estimator"]["p"], 4);
+    assert_eq!(v["estimator"]["r"], 2);
+    assert_eq!(v["estimator"]["cost"], "identity");
+    assert!(
+        v["true_rho"].is_null(),
+        "the truth of an external plant is unknown"
+    );
+    assert!(v["estimated_rho"].as_f64().unwrap() < 1.0);
+    let py: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(py["finished"], true);
+    // After the switch the state norm falls back to the noise level
+    // (noise 0.01 per state: a stationary norm of a few hundredths).
+    let fin = py["final_norm"].as_f64().unwrap();
+    let peak = py["peak_norm"].as_f64().unwrap();
+    assert!(fin < 0.5, "final norm {fin}");
+    assert!(
+        peak > 1e3 * fin,
+        "exploration grew the state ({peak}) and the learned gain brought it down"
+    );
+    let settled = v["settled_rms_norm"].as_f64().unwrap();
+    assert!(settled < 0.5, "settled RMS {settled}");
+}
+
+/// Runs the service against the Rust example plant with `plant_args`.
+fn misbehaving(tag: &str, plant_args: &[&str]) -> (Value, String) {
+    let name = unique(tag);
+    let service = start_service(&name, &["--settle-steps", "1500", "--seed", "3"]);
+    let mut cmd = Command::new(example_plant());
+    cmd.args(["--loop", &name]).args(plant_args);
+    run_plant(&mut cmd, Duration::from_secs(60));
+    finish_service(service)
+}
+
+fn assert_stabilized(v: &Value, stderr: &str) {
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["stabilized"], true, "{stderr}");
+    let settled = v["settled_rms_norm"].as_f64().unwrap();
+    assert!(settled < 5.0, "settled RMS {settled}; {stderr}");
+}
+
+fn count(v: &Value, role: &str, kind: &str) -> u64 {
+    v[role]["rejections"][kind].as_u64().unwrap_or(0)
+}
+
+#[test]
+fn the_rust_example_plant_is_stabilized() {
+    let (v, stderr) = misbehaving("ok", &[]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["estimator"]["p"], 3);
+    assert_eq!(v["estimator"]["r"], 2);
+}
+
+#[test]
+fn non_finite_states_are_refused_and_counted() {
+    let (v, stderr) = misbehaving("nan", &["--misbehave", "nan", "--at", "100"]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(count(&v, "controller", "invalid_state"), 1);
+    assert_eq!(count(&v, "estimator", "invalid_state"), 1);
+    assert!(stderr.contains("x[1] is NaN"), "{stderr}");
+}
+
+#[test]
+fn a_dimension_change_mid_run_is_refused() {
+    let (v, stderr) = misbehaving("dims", &["--misbehave", "dims", "--at", "100"]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(count(&v, "controller", "invalid_state"), 1);
+    assert!(stderr.contains("dimensions changed"), "{stderr}");
+}
+
+#[test]
+fn an_unknown_protocol_version_is_refused() {
+    let (v, stderr) = misbehaving("ver", &["--misbehave", "version", "--at", "100"]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(count(&v, "estimator", "invalid_state"), 1);
+    assert!(
+        stderr.contains("protocol version 99 is not supported"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn repeated_and_backward_steps_are_ignored() {
+    let (v, stderr) = misbehaving("rep", &["--misbehave", "repeat", "--at", "100"]);
+    assert_stabilized(&v, &stderr);
+    assert!(
+        v["estimator"]["out_of_order"].as_u64().unwrap() >= 1,
+        "{stderr}"
+    );
+    let (v, stderr) = misbehaving("back", &["--misbehave", "backwards", "--at", "100"]);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert!(
+        v["estimator"]["out_of_order"].as_u64().unwrap() >= 1,
+        "{stderr}"
+    );
+    assert!(
+        count(&v, "controller", "step_not_increasing") >= 1,
+        "{stderr}"
+    );
+}
+
+#[test]
+fn skipped_steps_are_counted_as_lost_and_never_fitted_across() {
+    let (v, stderr) = misbehaving("skip", &["--misbehave", "skip", "--at", "100"]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["estimator"]["lost_samples"], 10, "{stderr}");
+    assert!(
+        stderr.contains("never arrived (gap not fitted)"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_silent_plant_is_detected_and_the_run_continues_when_it_returns() {
+    let (v, stderr) = misbehaving(
+        "silent",
+        &["--misbehave", "silent", "--at", "100", "--silent-ms", "800"],
+    );
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["controller"]["plant_silences"], 1, "{stderr}");
+    assert_eq!(v["estimator"]["plant_silences"], 1, "{stderr}");
+    assert!(stderr.contains("the plant is silent"), "{stderr}");
+}
+
+#[test]
+fn a_diverging_plant_stops_the_run_cleanly() {
+    let (v, stderr) = misbehaving("div", &["--misbehave", "diverge", "--at", "50"]);
+    assert_eq!(v["outcome"], "diverged", "{stderr}");
+    assert!(stderr.contains("exceeds the safety bound"), "{stderr}");
+    let text = v.to_string();
+    assert!(
+        !text.contains("NaN") && !text.contains("inf"),
+        "no NaN in the report"
+    );
+}
+
+#[test]
+fn a_crashed_plant_that_is_started_again_continues_the_run() {
+    let name = unique("crash");
+    let service = start_service(&name, &["--settle-steps", "1500", "--seed", "3"]);
+    // Dies without a word in the middle of the exploration (steps 20..220).
+    run_plant(
+        Command::new(example_plant()).args(["--loop", &name, "--misbehave", "exit", "--at", "120"]),
+        Duration::from_secs(30),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    run_plant(
+        Command::new(example_plant()).args(["--loop", &name, "--seed", "5"]),
+        Duration::from_secs(60),
+    );
+    let (v, stderr) = finish_service(service);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["estimator"]["plant_restarts"], 1, "{stderr}");
+    assert_eq!(v["controller"]["plant_restarts"], 1, "{stderr}");
+    assert!(stderr.contains("resuming the schedule"), "{stderr}");
+}
