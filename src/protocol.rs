@@ -360,12 +360,14 @@ mod tests {
         assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
         assert_eq!(
             size_of::<GainMsg>(),
-            32 + 8 + 4 + 4 + 8 + 8 * MAX_STATES * MAX_INPUTS
+            32 + 8 + 4 + 4 + 8 + 8 + 8 * MAX_STATES * MAX_INPUTS
         );
         assert_eq!(align_of::<StateMsg>(), 8);
         assert_eq!(std::mem::offset_of!(StateMsg, x), 56);
         assert_eq!(std::mem::offset_of!(InputMsg, u), 56);
         assert_eq!(std::mem::offset_of!(GainMsg, l), 64);
+        assert_eq!(std::mem::offset_of!(StateMsg, session), 48);
+        assert_eq!(std::mem::offset_of!(GainMsg, session), 56);
     }
 
     #[test]
