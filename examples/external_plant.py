@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""An external plant in Python for stabilizer: a cart-pole with two actuators
-(cart force and pivot torque), 4 states, 2 inputs, open-loop unstable,
+"""An external plant in Python for stabilizer: two inverted pendulums coupled
+by a spring, each with its own torque motor (examples/pendulums_model.py):
+4 states, 2 inputs, open-loop unstable,
 speaking the wire protocol of docs/PROTOCOL.md over iceoryx2 (PyPI package
 `iceoryx2`, the same 0.10 release as the Rust crate).
 
@@ -125,7 +126,7 @@ def main():
     state_evt = node.service_builder(iox2.ServiceName.new(f"{base}/state.event")).event().open_or_create()
     notifier = state_evt.notifier_builder().create()
 
-    print(f"[pyplant] cart-pole (p = {p}, r = {r}) on loop `{args.loop}`: waiting for a controller and an estimator", file=sys.stderr)
+    print(f"[pyplant] coupled inverted pendulums (p = {p}, r = {r}) on loop `{args.loop}`: waiting for a controller and an estimator", file=sys.stderr)
     give_up = time.monotonic() + args.connect_timeout
     try:
         while input_svc.dynamic_config.number_of_publishers < 1 or state_svc.dynamic_config.number_of_subscribers < 2:
@@ -136,7 +137,7 @@ def main():
     except iox2.NodeWaitFailure:
         return 0
 
-    x = [0.0, 0.0, 0.05, 0.0]
+    x = [0.05, 0.0, -0.03, 0.0]
     u = [0.0] * r
     applied_gain_id = 0
     missed_prev = False
