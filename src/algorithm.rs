@@ -76,7 +76,7 @@ impl std::str::FromStr for Method {
 }
 
 /// Parameters of one run of SF or SP.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LearnerConfig {
     pub method: Method,
     /// Number of episodes k.
@@ -152,7 +152,7 @@ pub enum Observation {
 }
 
 /// Bookkeeping of one episode's fit.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct Episode {
     ls: OnlineLs,
     ref_log2: Option<f64>,
@@ -193,8 +193,9 @@ impl Learned {
     }
 }
 
-/// SF or SP as an online state machine; see the module docs.
-#[derive(Debug, Clone)]
+/// SF or SP as an online state machine; see the module docs. Serializable,
+/// so the live estimator can checkpoint its progress and resume.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Learner {
     cfg: LearnerConfig,
     p: usize,

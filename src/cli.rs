@@ -166,6 +166,10 @@ pub struct EstimatorArgs {
     /// Pin this process to one CPU (default: let the scheduler place it).
     #[arg(long)]
     pub cpu: Option<usize>,
+    /// Checkpoint file to write progress to and resume from (default:
+    /// $TMPDIR/stabilizer-LOOP.estimator-state.json).
+    #[arg(long)]
+    pub state_file: Option<PathBuf>,
     /// Milliseconds between polls of the state buffer.
     #[arg(long, default_value_t = 1.0)]
     pub poll_ms: f64,

@@ -31,7 +31,7 @@ pub enum LsError {
 
 /// An online QR factorisation of `[X | Y]`: `R` (n x n upper triangular) and
 /// `Z = Q' Y` (n x m), both row-major, plus the residual sum of squares.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct OnlineLs {
     n: usize,
     m: usize,

@@ -185,6 +185,25 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let mut silent = false;
     let mut session: Option<u64> = None;
     let mut stop_after: Option<u64> = None;
+    // A controller (re)started while an estimator runs takes the gain
+    // schedule from the gain history before it answers its first state, so
+    // it never applies none or a stale one.
+    if transport.gain_publishers() > 0 {
+        let until = now_ns() + 200_000_000;
+        while pending.is_empty() && now_ns() < until {
+            poll_gains(
+                &gain_sub,
+                dims,
+                session,
+                &mut pending,
+                &mut report,
+                &mut rejects,
+            )?;
+            if !transport.sleep(Duration::from_millis(1)) {
+                break;
+            }
+        }
+    }
     let start = now_ns();
     let cpu0 = crate::clock::cpu_time_ns();
     let mut last_step: Option<u64> = None;

@@ -56,6 +56,33 @@ pub struct EstimatorOptions {
     /// Stop ("diverged") when a state's norm exceeds this.
     pub safety_bound: f64,
     pub report: Option<std::path::PathBuf>,
+    /// Checkpoint file: progress (schedule, gains drawn, the fits'
+    /// sufficient statistics) is written here atomically at every episode
+    /// boundary and every `checkpoint_every`; a restarted estimator resumes
+    /// from it if it is younger than `plant_timeout` and matches the run.
+    /// Removed when the run ends normally.
+    pub state_file: Option<std::path::PathBuf>,
+    pub checkpoint_every: Duration,
+}
+
+/// What a checkpoint holds (JSON).
+#[derive(Serialize, Deserialize)]
+struct Checkpoint {
+    loop_name: String,
+    method: Method,
+    episodes: usize,
+    sigma: f64,
+    horizon: usize,
+    seed: u64,
+    p: usize,
+    r: usize,
+    learner: Learner,
+    session: Session,
+    learned: Option<Vec<f64>>,
+    /// The last state processed: (step, session, applied gain, flags, x).
+    last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
+    report: EstimatorReport,
+    written_ns: u64,
 }
 
 /// What the estimator learned; written as JSON.
@@ -118,6 +145,10 @@ pub struct EstimatorReport {
     pub steps_to_settle: Option<u64>,
     /// The plant's tick period, from its samples.
     pub plant_period_ns: u64,
+    /// This estimator resumed a checkpoint (rows fitted before the restart).
+    pub resumed_from_checkpoint: bool,
+    pub resumed_rows: usize,
+    pub checkpoints_written: u64,
     pub samples: u64,
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
@@ -176,6 +207,7 @@ fn norm(x: &[f64]) -> f64 {
 }
 
 /// The schedule of one plant session: learner time `t = step - base`.
+#[derive(Clone, Serialize, Deserialize)]
 struct Session {
     id: u64,
     base: i64,
@@ -287,8 +319,14 @@ fn estimate(
         horizon: opts.horizon,
         noise_floor: opts.noise_floor,
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut learner = Learner::new(cfg, &q_cost, &r_cost, &mut rng)?;
+    let checkpoint = load_checkpoint(opts, (p, r));
+    let mut learner = match &checkpoint {
+        Some(ck) => ck.learner.clone(),
+        None => {
+            let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+            Learner::new(cfg, &q_cost, &r_cost, &mut rng)?
+        }
+    };
     let n = learner.episode_len() as u64;
     let k = opts.episodes as u64;
     let total = k * n;
@@ -307,6 +345,19 @@ fn estimate(
     let s0 = first.header.step + lead;
     report.episode_len = n as usize;
     report.schedule_start = s0;
+    if let Some(ck) = &checkpoint {
+        // Keep the counters of the run so far; this process's own fields stay.
+        let mine = (report.pid, report.cleaned_dead_nodes, report.cost.clone());
+        *report = ck.report.clone();
+        (report.pid, report.cleaned_dead_nodes, report.cost) = mine;
+        report.resumed_from_checkpoint = true;
+        report.resumed_rows = learner
+            .episode_summaries()
+            .iter()
+            .map(|e| e.used_rows)
+            .sum();
+        report.outcome = String::new();
+    }
     report.sp_redraws = learner.redraws();
     report.exploration_gains = learner.gains().iter().map(matrix_rows).collect();
     log(
@@ -330,22 +381,74 @@ fn estimate(
         gain_pub.send(&msg)?;
         Ok(())
     };
-    let mut sess = Session {
-        id: first.session,
-        base: s0 as i64,
-        t_floor: 0,
-        first_id: 1,
-        sent: 0,
-        learned_sent: false,
+    let mut learned: Option<Vec<f64>> = None;
+    let mut prev: Option<StateMsg> = None;
+    let mut sess = match checkpoint {
+        Some(ck) => {
+            learned = ck.learned;
+            prev = ck.last_state.map(|(step, session, gain, flags, x)| {
+                StateMsg::new(Header::new(p, r, step, 0, flags), period, gain, session, &x)
+            });
+            log(
+                "estimator",
+                &format!(
+                    "resumed from checkpoint {}: {} rows fitted, last step {}; states since then are lost and not fitted across",
+                    opts.state_file
+                        .as_ref()
+                        .map(|f| f.display().to_string())
+                        .unwrap_or_default(),
+                    report.resumed_rows,
+                    prev.as_ref().map(|m| m.header.step).unwrap_or(0)
+                ),
+            );
+            let sess = ck.session;
+            // Re-send the schedule of this session (same ids: the
+            // controller ignores what it already has).
+            if sess.id == first.session {
+                if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
+                    let apply = report
+                        .learned_scheduled_step
+                        .unwrap_or(first.header.step + 1);
+                    let msg = GainMsg::new(
+                        Header::new(p, r, apply, now_ns(), 0),
+                        sess.first_id + k,
+                        GAIN_KIND_LEARNED,
+                        u32::MAX,
+                        opts.settle_steps,
+                        sess.id,
+                        l,
+                    );
+                    gain_pub.send(&msg)?;
+                } else {
+                    let t_now = sess.t_of(first.header.step).unwrap_or(0);
+                    let from = ((t_now / n.max(1)) as usize).min(sess.sent.saturating_sub(1));
+                    for e in from..sess.sent {
+                        send_gain(&sess, e, sess.step_of(e as u64 * n))?;
+                    }
+                }
+            }
+            sess
+        }
+        None => Session {
+            id: first.session,
+            base: s0 as i64,
+            t_floor: 0,
+            first_id: 1,
+            sent: 0,
+            learned_sent: false,
+        },
     };
     // Episodes 0 and 1 at once, each later one an episode ahead.
     while sess.sent < opts.episodes.min(2) {
         send_gain(&sess, sess.sent, sess.step_of(sess.sent as u64 * n))?;
         sess.sent += 1;
     }
-    let mut learned: Option<Vec<f64>> = None;
     let mut rejects = RateLimitedLog::default();
-    let mut prev: Option<StateMsg> = None;
+    let mut last_checkpoint = now_ns();
+    let mut checkpoint_episode = prev
+        .as_ref()
+        .and_then(|m| sess.t_of(m.header.step))
+        .map(|t| t / n.max(1));
     let mut pending_first = Some(first);
     let mut latest_ts = first.header.timestamp_ns;
     let mut latest_step = first.header.step;
@@ -576,6 +679,51 @@ fn estimate(
             break;
         }
         gain_pub.update_connections();
+        // Checkpoint at every episode boundary and every `checkpoint_every`.
+        if let Some(path) = &opts.state_file {
+            let episode_now = prev
+                .as_ref()
+                .and_then(|m| sess.t_of(m.header.step))
+                .map(|t| t / n.max(1));
+            let due =
+                now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64;
+            if due || episode_now != checkpoint_episode {
+                let ck = Checkpoint {
+                    loop_name: opts.loop_name.clone(),
+                    method: opts.method,
+                    episodes: opts.episodes,
+                    sigma: opts.sigma,
+                    horizon: opts.horizon,
+                    seed: opts.seed,
+                    p,
+                    r,
+                    learner: learner.clone(),
+                    session: sess.clone(),
+                    learned: learned.clone(),
+                    last_state: prev.as_ref().map(|m| {
+                        (
+                            m.header.step,
+                            m.session,
+                            m.applied_gain_id,
+                            m.header.flags,
+                            m.x[..p].to_vec(),
+                        )
+                    }),
+                    report: report.clone(),
+                    written_ns: wall_ns(),
+                };
+                match write_json_atomic(path, &ck) {
+                    Ok(()) => report.checkpoints_written += 1,
+                    Err(e) => rejects.log(
+                        "estimator",
+                        "checkpoint",
+                        &format!("cannot write checkpoint {}: {e}", path.display()),
+                    ),
+                }
+                last_checkpoint = now_ns();
+                checkpoint_episode = episode_now;
+            }
+        }
         // Sleep; close to the last exploration sample, in short naps so the
         // learned gain follows it quickly.
         let now = now_ns();
@@ -602,6 +750,15 @@ fn estimate(
         .map(|e| e.dropped_growth + e.dropped_nonfinite)
         .sum();
     report.rejections = rejects.counts();
+    if let Some(path) = &opts.state_file {
+        // The run is over: nothing to resume.
+        if matches!(
+            report.outcome.as_str(),
+            "finished" | "diverged" | "fit_failed"
+        ) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
     if decay.explo_n > 0 {
         report.exploration_rms_norm = Some((decay.explo_sq / decay.explo_n as f64).sqrt());
     }
@@ -619,6 +776,60 @@ fn estimate(
         }
     }
     Ok(())
+}
+
+/// Wall-clock nanoseconds since the epoch (the checkpoint's age).
+fn wall_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// The checkpoint to resume, if one exists, is fresh and matches this run.
+fn load_checkpoint(opts: &EstimatorOptions, (p, r): (usize, usize)) -> Option<Checkpoint> {
+    let path = opts.state_file.as_ref()?;
+    let text = std::fs::read_to_string(path).ok()?;
+    let ck: Checkpoint = match serde_json::from_str(&text) {
+        Ok(ck) => ck,
+        Err(e) => {
+            log(
+                "estimator",
+                &format!("ignoring unreadable checkpoint {}: {e}", path.display()),
+            );
+            return None;
+        }
+    };
+    let age = wall_ns().saturating_sub(ck.written_ns);
+    let same = ck.loop_name == opts.loop_name
+        && ck.method == opts.method
+        && ck.episodes == opts.episodes
+        && ck.sigma == opts.sigma
+        && ck.horizon == opts.horizon
+        && ck.seed == opts.seed
+        && (ck.p, ck.r) == (p, r);
+    if !same {
+        log(
+            "estimator",
+            &format!(
+                "ignoring checkpoint {}: it belongs to another run configuration",
+                path.display()
+            ),
+        );
+        return None;
+    }
+    if age > opts.plant_timeout.as_nanos() as u64 {
+        log(
+            "estimator",
+            &format!(
+                "ignoring checkpoint {}: {:.0} s old (older than the plant timeout); starting over",
+                path.display(),
+                age as f64 / 1e9
+            ),
+        );
+        return None;
+    }
+    Some(ck)
 }
 
 /// Fits theta and publishes `L(theta_hat)`; the gain (row-major) on success.

@@ -1,0 +1,175 @@
+//! Fault injection with real processes: each of the three processes of a
+//! loop is killed with SIGKILL in the middle of the exploration and started
+//! again by hand; the run must still finish with a stabilizing gain, and
+//! the reports must say what happened.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn bin(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_BIN_EXE_stabilizer")).with_file_name(name)
+}
+
+struct Loop {
+    name: String,
+    dir: tempfile::TempDir,
+}
+
+impl Loop {
+    fn new(tag: &str) -> Self {
+        Loop {
+            name: format!("f{}-{tag}", std::process::id()),
+            dir: tempfile::tempdir().unwrap(),
+        }
+    }
+
+    fn report_path(&self, role: &str, n: usize) -> PathBuf {
+        self.dir.path().join(format!("{role}{n}.json"))
+    }
+
+    /// Starts `role` (its `n`-th incarnation) at 200 Hz.
+    fn start(&self, role: &str, n: usize) -> Child {
+        let mut cmd = Command::new(bin(&format!("stabilizer-{role}")));
+        cmd.args([
+            "--loop",
+            &self.name,
+            "--rate-hz",
+            "200",
+            "--settle-steps",
+            "400",
+            "--plant-timeout",
+            "20",
+        ])
+        .arg("--report")
+        .arg(self.report_path(role, n))
+        .stderr(Stdio::null());
+        if role == "estimator" {
+            cmd.arg("--state-file")
+                .arg(self.dir.path().join("estimator.state.json"));
+        }
+        cmd.spawn().unwrap()
+    }
+
+    fn report(&self, role: &str, n: usize) -> Value {
+        let text = std::fs::read_to_string(self.report_path(role, n))
+            .unwrap_or_else(|e| panic!("{role} report {n}: {e}"));
+        serde_json::from_str(&text).unwrap()
+    }
+}
+
+fn kill9(c: &mut Child) {
+    // SAFETY: SIGKILL to our own child.
+    unsafe { libc::kill(c.id() as i32, libc::SIGKILL) };
+    let _ = c.wait();
+}
+
+fn wait_ok(c: &mut Child, what: &str) {
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(s) = c.try_wait().unwrap() {
+            assert!(s.success(), "{what} exited with {s}");
+            return;
+        }
+        assert!(Instant::now() < end, "{what} did not finish");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn assert_settled(plant: &Value) {
+    assert_eq!(plant["outcome"], "finished", "{plant}");
+    assert!(
+        plant["switch_step"].as_u64().is_some(),
+        "the learned gain was applied"
+    );
+    let settled = plant["settled_rms_norm"].as_f64().unwrap();
+    assert!(settled < 10.0, "settled RMS {settled}");
+}
+
+/// The exploration at 200 Hz: steps 40..240 (lead 20 ms worth, at least 10... here 10 steps).
+const MID_EXPLORATION: Duration = Duration::from_millis(600);
+
+#[test]
+fn a_killed_estimator_resumes_from_its_checkpoint() {
+    let l = Loop::new("est");
+    let mut est = l.start("estimator", 0);
+    let mut ctl = l.start("controller", 0);
+    let mut plant = l.start("plant", 0);
+    std::thread::sleep(MID_EXPLORATION);
+    kill9(&mut est);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut est = l.start("estimator", 1);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    wait_ok(&mut est, "estimator");
+    let e = l.report("estimator", 1);
+    assert_eq!(e["outcome"], "finished", "{e}");
+    assert_eq!(e["resumed_from_checkpoint"], true, "{e}");
+    assert!(
+        e["resumed_rows"].as_u64().unwrap() > 20,
+        "resumed with the rows fitted before the kill"
+    );
+    assert!(
+        e["lost_samples"].as_u64().unwrap() > 0,
+        "the states missed while dead are reported lost"
+    );
+    assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
+    assert_settled(&l.report("plant", 0));
+    // The checkpoint of a finished run is removed.
+    assert!(!l.dir.path().join("estimator.state.json").exists());
+}
+
+#[test]
+fn a_killed_controller_is_replaced_and_picks_up_the_current_gain() {
+    let l = Loop::new("ctl");
+    let mut est = l.start("estimator", 0);
+    let mut ctl = l.start("controller", 0);
+    let mut plant = l.start("plant", 0);
+    std::thread::sleep(MID_EXPLORATION);
+    kill9(&mut ctl);
+    std::thread::sleep(Duration::from_millis(200));
+    let mut ctl = l.start("controller", 1);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    wait_ok(&mut est, "estimator");
+    let p = l.report("plant", 0);
+    assert_settled(&p);
+    assert!(
+        p["deadline_misses"].as_u64().unwrap() >= 10,
+        "the plant saw the missing inputs: {p}"
+    );
+    let c = l.report("controller", 1);
+    // The restarted controller applied the exploration gain of the running
+    // episode from its first state on (from the gain history), never none.
+    assert_eq!(c["steps_without_gain"], 0, "{c}");
+    let e = l.report("estimator", 0);
+    assert!(
+        e["off_schedule_pairs"].as_u64().unwrap() >= 10,
+        "pairs without a scheduled input are not fitted"
+    );
+    assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
+}
+
+#[test]
+fn a_killed_plant_is_detected_and_a_new_plant_continues_the_run() {
+    let l = Loop::new("plant");
+    let mut est = l.start("estimator", 0);
+    let mut ctl = l.start("controller", 0);
+    let mut plant = l.start("plant", 0);
+    std::thread::sleep(MID_EXPLORATION);
+    kill9(&mut plant);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut plant = l.start("plant", 1);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    wait_ok(&mut est, "estimator");
+    assert_settled(&l.report("plant", 1));
+    let e = l.report("estimator", 0);
+    assert_eq!(e["plant_silences"], 1, "{e}");
+    assert_eq!(e["plant_restarts"], 1, "{e}");
+    let c = l.report("controller", 0);
+    assert_eq!(c["plant_silences"], 1, "{c}");
+    assert_eq!(c["plant_restarts"], 1, "{c}");
+}
