@@ -107,6 +107,9 @@ enum Command {
         /// estimator and wait for your own plant process (docs/PROTOCOL.md).
         #[arg(long, value_enum, default_value = "builtin")]
         plant: PlantKind,
+        /// Supervise the children: restart one that dies (SIGKILL, crash).
+        #[arg(long)]
+        restart_on_crash: bool,
     },
 }
 
@@ -161,6 +164,7 @@ fn real_main() -> Result<()> {
             bin_dir,
             pin,
             plant,
+            restart_on_crash,
         } => run_loop(
             common,
             json,
@@ -171,6 +175,7 @@ fn real_main() -> Result<()> {
             bin_dir,
             pin,
             plant == PlantKind::External,
+            restart_on_crash,
         ),
     }
 }
@@ -186,6 +191,7 @@ fn run_loop(
     bin_dir: Option<PathBuf>,
     pin: bool,
     external_plant: bool,
+    restart_on_crash: bool,
 ) -> Result<()> {
     let mut config = common.resolve().context("reading the loop configuration")?;
     if external_plant && common.connect_timeout.is_none() {
@@ -224,6 +230,7 @@ fn run_loop(
         timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
         pin,
         external_plant,
+        restart_on_crash,
     };
     let report = launch::run(&opts)?;
     if json {

@@ -63,6 +63,24 @@ pub struct RunOptions {
     /// Start only the controller and estimator; an external plant process
     /// (any language, docs/PROTOCOL.md) joins the loop.
     pub external_plant: bool,
+    /// Restart a child that died (killed by a signal or exit code 1), at
+    /// most [`MAX_RESTARTS`] times per role; each restart is in the report.
+    pub restart_on_crash: bool,
+}
+
+/// Restarts per role at most with `restart_on_crash`.
+pub const MAX_RESTARTS: usize = 10;
+
+/// One supervised restart.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct RestartRecord {
+    pub role: String,
+    /// Milliseconds after the launch.
+    pub after_ms: u64,
+    /// Exit code of the dead child, or the signal that killed it.
+    pub exit_code: Option<i32>,
+    pub signal: Option<i32>,
+    pub new_pid: u32,
 }
 
 /// Exit status of one child.
@@ -130,6 +148,8 @@ pub struct RunReport {
     pub estimator: Option<EstimatorReport>,
     pub record: Option<PathBuf>,
     pub plot: Option<PathBuf>,
+    /// Children restarted by the launcher (`--restart-on-crash`).
+    pub restarts: Vec<RestartRecord>,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -266,7 +286,13 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         (
             "estimator",
             role_command(&opts.bin_dir, "estimator")?,
-            Vec::new(),
+            vec![
+                "--state-file".to_string(),
+                opts.run_dir
+                    .join("estimator.state.json")
+                    .display()
+                    .to_string(),
+            ],
         ),
         (
             "controller",
@@ -292,21 +318,47 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
             }
         }
     }
-    let pids = Pids {
-        estimator: children[0].1.id(),
-        controller: children[1].1.id(),
-        plant: children.get(2).map_or(0, |c| c.1.id()),
-    };
     let n = children.len();
     let started = Instant::now();
     let mut statuses: Vec<Option<ExitStatus>> = vec![None; n];
     let mut outcome_override = None;
     let mut term_sent = false;
     let mut plant_done_at: Option<Instant> = None;
+    let mut restarts: Vec<RestartRecord> = Vec::new();
     loop {
-        for (i, (_, c)) in children.iter_mut().enumerate() {
+        for (i, (role, c)) in children.iter_mut().enumerate() {
             if statuses[i].is_none() {
                 if let Ok(Some(s)) = c.try_wait() {
+                    use std::os::unix::process::ExitStatusExt;
+                    let crashed = s.signal().is_some() || s.code() == Some(1);
+                    let count = restarts.iter().filter(|r| r.role == *role).count();
+                    if opts.restart_on_crash && crashed && !term_sent && count < MAX_RESTARTS {
+                        let (_, bin, extra) = &roles[i];
+                        match spawn(&bin.0, &with(&bin.1, role, extra)) {
+                            Ok(new) => {
+                                eprintln!(
+                                    "[run] the {role} died ({}); restarted it as pid {} (restart {} of at most {MAX_RESTARTS})",
+                                    match (s.code(), s.signal()) {
+                                        (_, Some(sig)) => format!("signal {sig}"),
+                                        (Some(code), _) => format!("exit code {code}"),
+                                        _ => "unknown".into(),
+                                    },
+                                    new.id(),
+                                    count + 1
+                                );
+                                restarts.push(RestartRecord {
+                                    role: role.to_string(),
+                                    after_ms: started.elapsed().as_millis() as u64,
+                                    exit_code: s.code(),
+                                    signal: s.signal(),
+                                    new_pid: new.id(),
+                                });
+                                *c = new;
+                                continue;
+                            }
+                            Err(e) => eprintln!("[run] could not restart the {role}: {e}"),
+                        }
+                    }
                     statuses[i] = Some(s);
                 }
             }
@@ -351,6 +403,11 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         libc::signal(libc::SIGINT, libc::SIG_DFL);
     }
     let code = |i: usize| statuses.get(i).copied().flatten().and_then(|s| s.code());
+    let pids = Pids {
+        estimator: children[0].1.id(),
+        controller: children[1].1.id(),
+        plant: children.get(2).map_or(0, |c| c.1.id()),
+    };
     let exit_codes = ExitCodes {
         estimator: code(0),
         controller: code(1),
@@ -376,6 +433,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         pids,
         exit_codes,
         record: opts.record.clone(),
+        restarts,
         ..RunReport::default()
     };
     if let Some(p) = &plant {
@@ -590,6 +648,19 @@ impl RunReport {
             self.exit_codes.controller,
             self.exit_codes.estimator
         ));
+        for r in &self.restarts {
+            s.push_str(&format!(
+                "restarted: the {} after {} ms ({}), now pid {}\n",
+                r.role,
+                r.after_ms,
+                match (r.exit_code, r.signal) {
+                    (_, Some(sig)) => format!("killed by signal {sig}"),
+                    (Some(c), _) => format!("exit code {c}"),
+                    _ => "unknown".into(),
+                },
+                r.new_pid
+            ));
+        }
         if let Some(p) = &self.plot {
             s.push_str(&format!("plot: {}\n", p.display()));
         }

@@ -173,3 +173,62 @@ fn a_killed_plant_is_detected_and_a_new_plant_continues_the_run() {
     assert_eq!(c["plant_silences"], 1, "{c}");
     assert_eq!(c["plant_restarts"], 1, "{c}");
 }
+
+/// Pids of the processes whose command line mentions `needle`.
+fn pids_with(needle: &str, exe: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains(needle) && cmd.contains(exe) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+#[test]
+fn the_launcher_restarts_a_killed_child_and_reports_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let name = format!("f{}-sup", std::process::id());
+    let child = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args([
+            "run",
+            "--json",
+            "--restart-on-crash",
+            "--loop",
+            &name,
+            "--rate-hz",
+            "200",
+            "--settle-steps",
+            "400",
+        ])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(900));
+    let victims = pids_with(run_dir.to_str().unwrap(), "stabilizer-estimator");
+    assert_eq!(victims.len(), 1, "one estimator child: {victims:?}");
+    // SAFETY: SIGKILL to the estimator child of our launcher.
+    unsafe { libc::kill(victims[0], libc::SIGKILL) };
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["stabilized"], true, "{stderr}");
+    let restarts = v["restarts"].as_array().unwrap();
+    assert_eq!(restarts.len(), 1, "{stderr}");
+    assert_eq!(restarts[0]["role"], "estimator");
+    assert_eq!(restarts[0]["signal"], 9);
+    assert_eq!(v["estimator"]["resumed_from_checkpoint"], true, "{stderr}");
+    assert_eq!(v["pids"]["estimator"], restarts[0]["new_pid"]);
+}
