@@ -78,6 +78,7 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
             plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
             safety_bound: cfg.safety_bound,
+            input_bound: cfg.input_bound,
         };
         let report = run_controller(&opts)?;
         eprintln!(

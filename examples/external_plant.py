@@ -8,7 +8,7 @@ speaking the wire protocol of docs/PROTOCOL.md over iceoryx2 (PyPI package
     python examples/external_plant.py --loop lab            # in one terminal
     cargo run --release -- run --plant external --loop lab  # in another
 
-It ticks at its own rate (default 200 Hz), publishes its state, waits for the
+It ticks at its own rate (default 400 Hz), publishes its state, waits for the
 controller's input until the tick's deadline, and steps its own simulation
 with its own noise. Killed (Ctrl-C), it simply goes silent: the controller and
 estimator keep what they learned and continue when it is started again. After
@@ -102,7 +102,7 @@ def open_pubsub(node, name, payload, buffer, history):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--loop", default="default", help="loop name (namespace of the services)")
-    ap.add_argument("--rate-hz", type=float, default=200.0)
+    ap.add_argument("--rate-hz", type=float, default=400.0)
     ap.add_argument("--noise", type=float, default=0.01, help="process noise standard deviation")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--max-steps", type=int, default=100_000, help="stop after this many steps regardless")

@@ -48,6 +48,9 @@ pub struct LoopArgs {
     /// The plant stops ("diverged") when ||x|| exceeds this.
     #[arg(long)]
     pub safety_bound: Option<f64>,
+    /// The controller stops ("diverged") when ||u|| would exceed this.
+    #[arg(long)]
+    pub input_bound: Option<f64>,
     /// Seconds to wait for peers.
     #[arg(long)]
     pub connect_timeout: Option<f64>,
@@ -96,6 +99,9 @@ impl LoopArgs {
         }
         if let Some(v) = self.safety_bound {
             c.safety_bound = v;
+        }
+        if let Some(v) = self.input_bound {
+            c.input_bound = v;
         }
         if let Some(v) = self.connect_timeout {
             c.connect_timeout_s = v;

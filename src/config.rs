@@ -9,6 +9,7 @@
 //! settle_steps = 1000    # steps to keep running after the learned gain is applied
 //! seed = 1
 //! safety_bound = 1e100   # the plant stops ("diverged") when ||x|| exceeds it
+//! input_bound = 1e100    # the controller stops ("diverged") when ||u|| would exceed it
 //!
 //! [estimator]
 //! method = "sf"          # sf | sp
@@ -101,6 +102,8 @@ pub struct LoopConfig {
     pub settle_steps: u64,
     pub seed: u64,
     pub safety_bound: f64,
+    /// The controller stops ("diverged") when ||u|| would exceed it.
+    pub input_bound: f64,
     /// Seconds a process waits for its peers before giving up.
     pub connect_timeout_s: f64,
     /// A plant that sends nothing for this many milliseconds is reported silent.
@@ -123,6 +126,7 @@ impl Default for LoopConfig {
             settle_steps: 1000,
             seed: 1,
             safety_bound: 1e100,
+            input_bound: 1e100,
             connect_timeout_s: 10.0,
             silence_ms: 200.0,
             plant_timeout_s: 30.0,
@@ -181,6 +185,12 @@ impl LoopConfig {
             return Err(ConfigError::Invalid(format!(
                 "rate_hz = {} must be in (0, 1e6]",
                 self.rate_hz
+            )));
+        }
+        if !(self.input_bound.is_finite() && self.input_bound > 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "input_bound = {} must be a finite number > 0",
+                self.input_bound
             )));
         }
         if !(self.safety_bound.is_finite() && self.safety_bound > 0.0) {

@@ -150,6 +150,8 @@ pub struct RunReport {
     pub plot: Option<PathBuf>,
     /// Children restarted by the launcher (`--restart-on-crash`).
     pub restarts: Vec<RestartRecord>,
+    /// Why a safety bound stopped the run, if one did.
+    pub stop_reason: Option<String>,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -483,6 +485,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         }
     }
     if let Some(c) = &controller {
+        rep.stop_reason = c.stop_reason.clone();
         rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
         rep.switches_on_schedule = c
             .switches
@@ -578,6 +581,9 @@ impl RunReport {
             self.rate_hz,
             self.wait
         ));
+        if let Some(why) = &self.stop_reason {
+            s.push_str(&format!("stopped by the safety supervisor: {why}\n"));
+        }
         s.push_str(&format!(
             "outcome: {}   learned gain stabilizes: {}\n",
             self.outcome,

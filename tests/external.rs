@@ -105,7 +105,7 @@ fn the_rust_service_stabilizes_the_python_plant() {
     run_plant(
         Command::new(python())
             .arg(&script)
-            .args(["--loop", &name, "--rate-hz", "250", "--report"])
+            .args(["--loop", &name, "--rate-hz", "400", "--report"])
             .arg(&report),
         Duration::from_secs(90),
     );

@@ -278,3 +278,36 @@ fn a_second_controller_on_the_same_loop_is_refused() {
     let err = String::from_utf8_lossy(&other.stderr);
     assert!(err.contains("no plant published"), "{err}");
 }
+
+#[test]
+fn the_safety_supervisor_stops_exploration_at_the_input_bound() {
+    let before = ipc_files();
+    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args([
+            "run",
+            "--json",
+            "--loop",
+            &unique("bound"),
+            "--rate-hz",
+            "1000",
+            "--input-bound",
+            "50",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "a stopped run exits 2: {stderr}"
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["outcome"], "diverged", "{stderr}");
+    let why = v["stop_reason"].as_str().unwrap();
+    assert!(why.contains("input bound"), "{why}");
+    assert!(!v.to_string().contains("NaN"));
+    // The plant got the final input and stopped cleanly too.
+    assert_eq!(v["plant"]["outcome"], "finished", "{stderr}");
+    let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
+    assert!(leftover.is_empty(), "left behind: {leftover:?}");
+}

@@ -118,6 +118,8 @@ pub struct ControllerOptions {
     pub plant_timeout: Duration,
     /// Stop ("diverged", sending a final input) when ||x|| exceeds this.
     pub safety_bound: f64,
+    /// Stop ("diverged", sending a final zero input) when ||u|| would exceed this.
+    pub input_bound: f64,
 }
 
 /// What the controller did; written as JSON.
@@ -126,6 +128,8 @@ pub struct ControllerReport {
     pub pid: u32,
     /// finished | stopped | plant_lost | diverged | error
     pub outcome: String,
+    /// Why a safety bound stopped the run.
+    pub stop_reason: Option<String>,
     pub error: Option<String>,
     pub wait: String,
     pub steps: u64,
@@ -354,13 +358,12 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         expected_next = grid.map(|(_, t)| t + period);
         let xnorm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
         if xnorm.is_nan() || xnorm > opts.safety_bound {
-            log(
-                "controller",
-                &format!(
-                    "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}: final input sent, stopping (diverged)",
-                    opts.safety_bound
-                ),
+            let reason = format!(
+                "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
+                opts.safety_bound
             );
+            log("controller", &format!("{reason}: final input sent, stopping (diverged)"));
+            report.stop_reason = Some(reason);
             let msg = InputMsg::new(
                 Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
                 state.header.timestamp_ns,
@@ -429,6 +432,28 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 (0, u32::MAX)
             }
         };
+        let unorm = u[..r].iter().map(|v| v * v).sum::<f64>().sqrt();
+        if unorm.is_nan() || unorm > opts.input_bound {
+            let reason = format!(
+                "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
+                opts.input_bound
+            );
+            log("controller", &format!("{reason}: final zero input sent, stopping (diverged)"));
+            report.stop_reason = Some(reason);
+            let msg = InputMsg::new(
+                Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
+                state.header.timestamp_ns,
+                0,
+                u32::MAX,
+                &[0.0; MAX_INPUTS][..r],
+            );
+            input_pub.send(&msg)?;
+            if opts.wait != WaitStrategy::Spin {
+                input_notifier.notify()?;
+            }
+            report.outcome = "diverged".into();
+            break;
+        }
         if stop_after.is_some_and(|s| step >= s) {
             out_flags |= INPUT_FLAG_FINAL;
             report.final_step = Some(step);
