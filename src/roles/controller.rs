@@ -362,7 +362,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
                 opts.safety_bound
             );
-            log("controller", &format!("{reason}: final input sent, stopping (diverged)"));
+            log(
+                "controller",
+                &format!("{reason}: final input sent, stopping (diverged)"),
+            );
             report.stop_reason = Some(reason);
             let msg = InputMsg::new(
                 Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
@@ -438,7 +441,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
                 opts.input_bound
             );
-            log("controller", &format!("{reason}: final zero input sent, stopping (diverged)"));
+            log(
+                "controller",
+                &format!("{reason}: final zero input sent, stopping (diverged)"),
+            );
             report.stop_reason = Some(reason);
             let msg = InputMsg::new(
                 Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
