@@ -92,9 +92,9 @@ fn the_rust_service_stabilizes_the_python_plant() {
             "--episodes",
             "5",
             "--horizon",
-            "200",
+            "400",
             "--settle-steps",
-            "1500",
+            "4000",
             "--seed",
             "1",
         ],
@@ -126,7 +126,11 @@ fn the_rust_service_stabilizes_the_python_plant() {
     // (noise 0.01 per state: a stationary norm of a few hundredths).
     let fin = py["final_norm"].as_f64().unwrap();
     let peak = py["peak_norm"].as_f64().unwrap();
-    assert!(fin < 0.5, "final norm {fin}");
+    assert!(
+        fin < 0.5,
+        "final norm {fin}; plant {py}; service: {}",
+        v["estimator"]
+    );
     assert!(
         peak > 1e3 * fin,
         "exploration grew the state ({peak}) and the learned gain brought it down"

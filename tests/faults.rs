@@ -42,6 +42,9 @@ impl Loop {
             "400",
             "--plant-timeout",
             "20",
+            // Event waits: robust on a loaded 2-vCPU machine.
+            "--wait",
+            "event",
         ])
         .arg("--report")
         .arg(self.report_path(role, n))

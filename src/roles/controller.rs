@@ -18,8 +18,8 @@ use crate::protocol::{
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::transport::{Role, Transport};
 
-/// `u = L x`: glam's fixed 4x4 for p, r <= 4 (see the `latency` bench),
-/// a dense row-major loop otherwise.
+/// `u = L x`: a dense row-major loop (the default, fastest here) or glam's
+/// fixed 4x4 for p, r <= 4; the `latency` bench compares both with nalgebra.
 #[derive(Debug, Clone)]
 pub enum GainKernel {
     Small { l: DMat4, r: usize },
@@ -27,8 +27,20 @@ pub enum GainKernel {
 }
 
 impl GainKernel {
-    /// `l` is r x p row-major.
+    /// `l` is r x p row-major. The dense loop: on this machine it beats
+    /// glam's 4x4 (7.9 vs 17.8 ns for p = r = 3, `cargo bench --bench
+    /// latency`, BENCHMARKS.md), so it is the kernel the controller uses.
     pub fn new(l: &[f64], p: usize, r: usize) -> Self {
+        GainKernel::Dense {
+            l: l.to_vec(),
+            p,
+            r,
+        }
+    }
+
+    /// glam's fixed-size `DMat4` for p, r <= 4 (kept for the benchmark's
+    /// comparison), the dense loop otherwise.
+    pub fn glam(l: &[f64], p: usize, r: usize) -> Self {
         if p <= 4 && r <= 4 {
             let mut m = DMat4::ZERO;
             for i in 0..r {
@@ -214,9 +226,17 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
 
     'run: loop {
         // 1. Wait for the next state according to the strategy.
+        let mut idle: u32 = 0;
         let state: StateMsg = loop {
             if let Some(s) = latest_state(&state_sub, &mut report)? {
                 break s;
+            }
+            // The housekeeping below costs ~0.15 us: while spinning, do it
+            // every 64th idle iteration only (~10 us), not on every poll.
+            idle = idle.wrapping_add(1);
+            if opts.wait == WaitStrategy::Spin && idle % 64 != 1 {
+                std::hint::spin_loop();
+                continue;
             }
             if transport.stop_requested() {
                 report.outcome = "stopped".into();
@@ -580,7 +600,7 @@ mod tests {
     fn small_and_dense_kernels_agree() {
         let l: Vec<f64> = (0..12).map(|i| i as f64 * 0.25 - 1.0).collect(); // 3 x 4
         let x = [1.0, -2.0, 0.5, 3.0];
-        let small = GainKernel::new(&l, 4, 3);
+        let small = GainKernel::glam(&l, 4, 3);
         let dense = GainKernel::Dense {
             l: l.clone(),
             p: 4,

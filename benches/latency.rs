@@ -1,0 +1,699 @@
+//! Latency of the live loop against its physical floor and against the
+//! alternatives, in one run and one table.
+//!
+//! `cargo bench --bench latency` (full: about 15 minutes) or
+//! `cargo bench --bench latency -- --quick` (or STABILIZER_BENCH_QUICK=1;
+//! under a minute). Other flags: `--no-plot`, `--out DIR` (default
+//! target/latency), `--only a,b` (sections: noise, floor, sockets, live,
+//! rates, compute, gain). Results and the targets: BENCHMARKS.md, "## Latency".
+//!
+//! Rows (each pinned, two processes on CPUs 0 and 1, and unpinned):
+//! - shm floor: two processes ping-pong a sequence number through one cache
+//!   line of a /dev/shm mapping, both spinning;
+//! - iox2 loop WAIT: the real stabilizer-plant and stabilizer-controller at
+//!   1 kHz; the plant's latency_ns (x published -> u received);
+//! - uds / tcp blocking and iox2 slice spin: a 32-byte header plus p f64
+//!   and a reply of the same size, for p = 3, 64, 1024, 16384;
+//! - tick jitter: the plant's actual minus scheduled tick time;
+//! - compute per step and the gain switch of the live learning loop.
+//!
+//! Then the highest rate each wait strategy sustains without a deadline
+//! miss, and the targets (full mode) as PASS / MISS lines.
+//! Writes target/latency/latency.csv, rates.csv and latency_cdf.png.
+
+#[path = "latency/common.rs"]
+mod common;
+#[path = "latency/compute.rs"]
+mod compute;
+#[path = "latency/live.rs"]
+mod live;
+#[path = "latency/noise.rs"]
+mod noise;
+#[path = "latency/output.rs"]
+mod output;
+#[path = "latency/transports.rs"]
+mod transports;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use common::{Hist, Row, progress, scratch_dir, set_affinity};
+use live::{Live, LiveKey, STRATEGIES};
+use transports::SockKind;
+
+struct Opts {
+    quick: bool,
+    plot: bool,
+    out: PathBuf,
+    only: Option<Vec<String>>,
+}
+
+impl Opts {
+    fn wants(&self, section: &str) -> bool {
+        self.only
+            .as_ref()
+            .is_none_or(|o| o.iter().any(|s| s == section))
+    }
+}
+
+fn parse_args(args: &[String]) -> Result<Opts, String> {
+    let quick_env =
+        std::env::var("STABILIZER_BENCH_QUICK").is_ok_and(|v| !v.is_empty() && v != "0");
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target"));
+    let mut o = Opts {
+        quick: quick_env,
+        plot: true,
+        out: target.join("latency"),
+        only: None,
+    };
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--quick" => o.quick = true,
+            "--no-plot" => o.plot = false,
+            "--bench" => {} // added by `cargo bench`
+            "--out" => o.out = PathBuf::from(it.next().ok_or("--out needs a directory")?),
+            "--only" => {
+                let v = it.next().ok_or("--only needs a list")?;
+                o.only = Some(v.split(',').map(str::to_string).collect());
+            }
+            "-h" | "--help" => {
+                println!(
+                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,rates,compute,gain]"
+                );
+                std::process::exit(0);
+            }
+            other => return Err(format!("unknown argument `{other}` (see --help)")),
+        }
+    }
+    Ok(o)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("--child") {
+        if let Err(e) = transports::child_main(&args[1..]) {
+            eprintln!("[latency child] {e}");
+            std::process::exit(1);
+        }
+        return;
+    }
+    let opts = match parse_args(&args) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("latency bench: {e}");
+            std::process::exit(2);
+        }
+    };
+    if let Err(e) = std::fs::create_dir_all(&opts.out) {
+        eprintln!("latency bench: cannot create {}: {e}", opts.out.display());
+        std::process::exit(1);
+    }
+    let ok = run(&opts);
+    let _ = std::fs::remove_dir_all(scratch_dir());
+    if !ok {
+        std::process::exit(1);
+    }
+}
+
+/// (wait strategy, pinned, highest rate, every rate tried).
+type RateResult = (&'static str, bool, u64, Vec<(u64, live::Try)>);
+
+/// Sizes of the scaling rows, and the round trips measured per size.
+const SIZES: [usize; 4] = [3, 64, 1024, 16384];
+
+fn counts(quick: bool) -> impl Fn(usize) -> (usize, usize) {
+    move |p| {
+        let (w, n) = match p {
+            0..=64 => (2_000, 100_000),
+            65..=1024 => (1_000, 50_000),
+            _ => (500, 10_000),
+        };
+        if quick { (w / 4, n / 20) } else { (w, n) }
+    }
+}
+
+fn run(opts: &Opts) -> bool {
+    let start = Instant::now();
+    let log = |m: &str| progress(start, m);
+    let quick = opts.quick;
+    let errors = std::cell::Cell::new(0u32);
+    let mut rows: Vec<Row> = Vec::new();
+    let failed = |name: &str, pinned: bool, p: usize, e: &str, rows: &mut Vec<Row>| {
+        log(&format!(
+            "ERROR {name} ({}): {e}",
+            if pinned { "pinned" } else { "unpinned" }
+        ));
+        rows.push(Row {
+            name: name.into(),
+            pinned,
+            p,
+            q: [f64::NAN; 5],
+            samples: 0,
+        });
+        errors.set(errors.get() + 1);
+    };
+    let machine = machine_line();
+    log(&format!(
+        "{} mode on {machine}",
+        if quick { "quick" } else { "full" }
+    ));
+    // CDF curves (pinned only): label -> histogram.
+    let mut curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+
+    // 0. How much CPU a spinning process gets on this machine (again at the end).
+    let noise_secs = if quick { 1.0 } else { 5.0 };
+    let mut noise_lines: Vec<String> = Vec::new();
+    let probe_noise = |when: &str, lines: &mut Vec<String>| {
+        if !opts.wants("noise") {
+            return;
+        }
+        match noise::noise(noise_secs) {
+            Ok((one, two)) => {
+                lines.push(format!("{when}, one spinner:"));
+                lines.extend(one.iter().map(|g| format!("  {}", g.render())));
+                if !two.is_empty() {
+                    lines.push(format!("{when}, two spinners at once:"));
+                    lines.extend(two.iter().map(|g| format!("  {}", g.render())));
+                }
+            }
+            Err(e) => {
+                log(&format!("ERROR noise: {e}"));
+                errors.set(errors.get() + 1);
+            }
+        }
+        match noise::sleep_overshoot(common::cpu_b(), (noise_secs * 1000.0) as usize) {
+            Ok(l) => lines.push(format!("{when}, sleeping:\n    {l}")),
+            Err(e) => {
+                log(&format!("ERROR sleep overshoot: {e}"));
+                errors.set(errors.get() + 1);
+            }
+        }
+        log(&format!("noise probe ({when}) done"));
+    };
+    probe_noise("before", &mut noise_lines);
+
+    // 1. The floor.
+    if opts.wants("floor") {
+        for pinned in [true, false] {
+            let (w, n) = if quick {
+                (10_000, 100_000)
+            } else {
+                (20_000, 1_000_000)
+            };
+            match transports::floor(pinned, w, n) {
+                Ok(h) => {
+                    if pinned {
+                        curves.push(("shm floor (1 cache line)".into(), h.cdf()));
+                    }
+                    rows.push(Row::from_hist("shm floor (1 cache line)", pinned, 0, &h));
+                }
+                Err(e) => failed("shm floor (1 cache line)", pinned, 0, &e, &mut rows),
+            }
+        }
+        log("floor done");
+    }
+
+    // 2. Sockets and the bare iceoryx2 slice ping-pong, every size.
+    let mut scaling: Vec<Row> = Vec::new();
+    if opts.wants("sockets") {
+        let cnt = counts(quick);
+        for pinned in [true, false] {
+            for (name, kind) in [
+                ("uds blocking", Some(SockKind::Uds)),
+                ("tcp blocking", Some(SockKind::Tcp)),
+                ("iox2 slice spin", None),
+            ] {
+                let r = match kind {
+                    Some(k) => transports::sockets(k, pinned, &SIZES, &cnt),
+                    None => transports::iox2_slices(pinned, &SIZES, &cnt),
+                };
+                match r {
+                    Ok(hs) => {
+                        for (p, h) in hs {
+                            if pinned && p == 3 {
+                                curves.push((format!("{name} p=3"), h.cdf()));
+                            }
+                            scaling.push(Row::from_hist(name, pinned, p, &h));
+                        }
+                    }
+                    Err(e) => {
+                        for p in SIZES {
+                            failed(name, pinned, p, &e, &mut scaling);
+                        }
+                    }
+                }
+                log(&format!(
+                    "{name} ({}) done",
+                    if pinned { "pinned" } else { "unpinned" }
+                ));
+            }
+        }
+    }
+
+    // 3. The real loop at 1 kHz, every wait strategy.
+    let dir = scratch_dir();
+    let mut live = match Live::new(&dir) {
+        Ok(l) => l,
+        Err(e) => {
+            log(&format!("ERROR {e}"));
+            return false;
+        }
+    };
+    // A shared machine: in full mode, give other work up to 20 s to finish
+    // before each live run (the load seen meanwhile is reported per run).
+    live.quiet_wait = std::time::Duration::from_secs(if quick { 0 } else { 20 });
+    let main_steps: u64 = if quick { 2_000 } else { 100_000 };
+    let rate_steps: u64 = if quick { 5_000 } else { 100_000 };
+    let main_key = |wait: &'static str, pinned: bool| LiveKey {
+        wait,
+        rate_hz: 1000,
+        steps: main_steps,
+        pinned,
+    };
+    let mut live_rows: Vec<Row> = Vec::new();
+    let mut live_lines: Vec<String> = Vec::new();
+    if opts.wants("live") {
+        for wait in STRATEGIES {
+            for pinned in [true, false] {
+                let name = format!("iox2 loop {wait} 1kHz");
+                let t = Instant::now();
+                match live.run(main_key(wait, pinned), true) {
+                    Ok(r) => {
+                        log(&format!(
+                            "{name} ({}): {} steps, {} misses, p50 {:.0} ns, p99.9 {:.0} ns, other load {:.2} CPUs ({:.1} s)",
+                            if pinned { "pinned" } else { "unpinned" },
+                            r.steps(),
+                            r.misses(),
+                            r.lat("p50"),
+                            r.lat("p999"),
+                            r.foreign_cpus,
+                            t.elapsed().as_secs_f64()
+                        ));
+                        let (cp, cc) = r.cpu();
+                        live_lines.push(format!(
+                            "  {wait:<8} {:<8} {:>6} steps  {:>6} misses ({} in the first {} steps)  plant {:>5.1}% ctrl {:>5.1}% of a core  other load {:.2} CPUs",
+                            if pinned { "pinned" } else { "unpinned" },
+                            r.steps(),
+                            r.misses(),
+                            r.startup_misses.unwrap_or(0),
+                            live::STARTUP_STEPS,
+                            cp * 100.0,
+                            cc * 100.0,
+                            r.foreign_cpus
+                        ));
+                        if pinned {
+                            if let Some(h) = &r.record {
+                                curves.push((name.clone(), h.cdf()));
+                            }
+                        }
+                        live_rows.push(Row::from_summary(&name, pinned, 3, r.latency()));
+                    }
+                    Err(e) => failed(&name, pinned, 3, &e, &mut live_rows),
+                }
+            }
+        }
+    }
+
+    // 4. Highest rate without a miss, and the tick jitter at 1 and 10 kHz.
+    let ladder: Vec<u64> = if quick {
+        vec![2_000, 10_000, 50_000]
+    } else {
+        vec![1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000]
+    };
+    let mut rates: Vec<RateResult> = Vec::new();
+    let mut jitter_rows: Vec<Row> = Vec::new();
+    let mut jitter_spread: Vec<(&'static str, bool, u64, f64)> = Vec::new();
+    if opts.wants("rates") {
+        let pins: &[bool] = if quick { &[true] } else { &[true, false] };
+        for &pinned in pins {
+            for wait in STRATEGIES {
+                let (best, tried) =
+                    live::highest_rate(&mut live, wait, pinned, &ladder, rate_steps, &log);
+                rates.push((wait, pinned, best, tried));
+            }
+        }
+        for wait in STRATEGIES {
+            for pinned in [true, false] {
+                for rate in [1_000u64, 10_000] {
+                    let key = if rate == 1_000 {
+                        main_key(wait, pinned)
+                    } else {
+                        LiveKey {
+                            wait,
+                            rate_hz: rate,
+                            steps: rate_steps,
+                            pinned,
+                        }
+                    };
+                    let name = format!("tick jitter {wait} {}kHz", rate / 1000);
+                    let r = match live.cached(&key) {
+                        Some(r) => Ok(r.clone()),
+                        None => live.run(key, false),
+                    };
+                    match r {
+                        Ok(r) => {
+                            jitter_spread.push((wait, pinned, rate, r.jit("p999") - r.jit("p50")));
+                            jitter_rows.push(Row::from_summary(&name, pinned, 3, r.jitter()));
+                        }
+                        Err(e) => failed(&name, pinned, 3, &e, &mut jitter_rows),
+                    }
+                }
+            }
+        }
+        log("rates and jitter done");
+    }
+
+    // 5. Compute per step.
+    let mut compute_rows: Vec<Row> = Vec::new();
+    if opts.wants("compute") {
+        for pinned in [true, false] {
+            set_affinity(if pinned { Some(common::cpu_b()) } else { None });
+            match compute::compute_rows(quick) {
+                Ok(rs) => {
+                    for (name, h) in rs {
+                        compute_rows.push(Row::from_hist(name, pinned, 3, &h));
+                    }
+                }
+                Err(e) => failed("compute", pinned, 3, &e, &mut compute_rows),
+            }
+            match compute::poll_rows(quick) {
+                Ok(rs) => {
+                    for (name, h) in rs {
+                        compute_rows.push(Row::from_hist(name, pinned, 3, &h));
+                    }
+                }
+                Err(e) => failed("poll", pinned, 3, &e, &mut compute_rows),
+            }
+            set_affinity(None);
+        }
+        log("compute done");
+    }
+
+    // 6. The gain switch of the whole learning loop (`stabilizer run`).
+    let mut gain_rows: Vec<Row> = Vec::new();
+    if opts.wants("gain") {
+        let runs = if quick { 1 } else { 5 };
+        for pinned in [true, false] {
+            let (mut hs, mut ha) = (Hist::ns(), Hist::ns());
+            let mut err = None;
+            for _ in 0..runs {
+                match live.gain_switch(pinned) {
+                    Ok((g, a, v)) => match (g, a) {
+                        (Some(g), Some(a)) => {
+                            hs.record_ns(g as f64);
+                            ha.record_ns(a as f64);
+                        }
+                        _ => {
+                            err = Some(format!(
+                                "no gain switch in the run (outcome {})",
+                                v["outcome"]
+                            ))
+                        }
+                    },
+                    Err(e) => err = Some(e),
+                }
+            }
+            match err {
+                Some(e) if hs.len() == 0 => {
+                    failed("gain switch (estimator)", pinned, 3, &e, &mut gain_rows);
+                    failed("gain apply (first input)", pinned, 3, &e, &mut gain_rows);
+                }
+                e => {
+                    if let Some(e) = e {
+                        log(&format!("warning: a gain-switch run failed: {e}"));
+                    }
+                    gain_rows.push(Row::from_hist("gain switch (estimator)", pinned, 3, &hs));
+                    gain_rows.push(Row::from_hist("gain apply (first input)", pinned, 3, &ha));
+                }
+            }
+        }
+        log("gain switch done");
+    }
+
+    probe_noise("after", &mut noise_lines);
+
+    // The table: every row pinned then unpinned.
+    let mut ordered = rows.clone();
+    ordered.extend(live_rows.iter().cloned());
+    for p in SIZES {
+        for name in ["uds blocking", "tcp blocking", "iox2 slice spin"] {
+            ordered.extend(
+                scaling
+                    .iter()
+                    .filter(|r| r.name == name && r.p == p)
+                    .cloned(),
+            );
+        }
+    }
+    ordered.extend(jitter_rows.iter().cloned());
+    ordered.extend(compute_rows.iter().cloned());
+    ordered.extend(gain_rows.iter().cloned());
+    let floor_p50 = |pinned: bool| {
+        rows.iter()
+            .find(|r| r.pinned == pinned && r.name.starts_with("shm floor"))
+            .map_or(f64::NAN, |r| r.q[0])
+    };
+    let floors = (floor_p50(true), floor_p50(false));
+
+    println!();
+    println!(
+        "latency bench ({} mode), {machine}",
+        if quick { "quick" } else { "full" }
+    );
+    println!("iox2 loop rows: {main_steps} steps at 1 kHz; rates: {rate_steps} steps per rate");
+    output::print_table(&ordered, floors);
+
+    if !live_lines.is_empty() {
+        println!();
+        println!(
+            "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):"
+        );
+        for l in &live_lines {
+            println!("{l}");
+        }
+    }
+    if !rates.is_empty() {
+        println!();
+        println!(
+            "highest rate with zero deadline misses after the first {} steps ({rate_steps} steps per rate, searched downwards; a run stops at its first such miss):",
+            live::STARTUP_STEPS
+        );
+        println!(
+            "  (tried: `ok` = no miss, `ok+N startup` = N misses within the first {} steps only, `miss@S` = first miss at step S)",
+            live::STARTUP_STEPS
+        );
+        for (wait, pinned, best, tried) in &rates {
+            let t: Vec<String> = tried.iter().map(|(r, t)| t.render(*r)).collect();
+            println!(
+                "  {wait:<8} {:<8} {:>9}  strict (start-up included): {:>9}  ({})",
+                if *pinned { "pinned" } else { "unpinned" },
+                if *best == 0 {
+                    format!("< {}", ladder[0])
+                } else {
+                    format!("{best} Hz")
+                },
+                match strict_rate(tried) {
+                    Some(r) => format!("{r} Hz"),
+                    None => "none".to_string(),
+                },
+                t.join(", ")
+            );
+        }
+        println!("tick jitter spread (p99.9 - p50 of tick_jitter_ns):");
+        for (wait, pinned, rate, d) in &jitter_spread {
+            println!(
+                "  {wait:<8} {:<8} {:>3} kHz  {} us",
+                if *pinned { "pinned" } else { "unpinned" },
+                rate / 1000,
+                common::fmt_us(*d)
+            );
+        }
+    }
+
+    if !noise_lines.is_empty() {
+        println!("CPU available to a spinning process (gaps between consecutive clock reads):");
+        for l in &noise_lines {
+            println!("  {l}");
+        }
+    }
+
+    let csv = opts.out.join("latency.csv");
+    match output::write_csv(&csv, &ordered, floors) {
+        Ok(()) => println!("wrote {}", csv.display()),
+        Err(e) => {
+            eprintln!("cannot write {}: {e}", csv.display());
+            errors.set(errors.get() + 1);
+        }
+    }
+    if !rates.is_empty() {
+        let path = opts.out.join("rates.csv");
+        let mut text =
+            String::from("wait,pinned,steps,highest_rate_hz,highest_strict_rate_hz,tried\n");
+        for (wait, pinned, best, tried) in &rates {
+            let t: Vec<String> = tried.iter().map(|(r, t)| t.render(*r)).collect();
+            text.push_str(&format!(
+                "{wait},{pinned},{rate_steps},{best},{},{}\n",
+                strict_rate(tried).unwrap_or(0),
+                t.join("; ")
+            ));
+        }
+        if std::fs::write(&path, text).is_ok() {
+            println!("wrote {}", path.display());
+        }
+    }
+    if opts.plot && !curves.is_empty() {
+        let png = opts.out.join("latency_cdf.png");
+        let title = format!("Round-trip latency CDF, pinned (CPUs 0 and 1), {machine}");
+        match output::plot_cdf(&png, &title, &curves) {
+            Ok(()) => println!("wrote {}", png.display()),
+            Err(e) => {
+                eprintln!("cannot draw {}: {e}", png.display());
+                errors.set(errors.get() + 1);
+            }
+        }
+    }
+
+    // The targets.
+    println!();
+    if quick {
+        println!(
+            "targets: not evaluated in quick mode (they need 100 000 steps at 1 kHz; run without --quick)"
+        );
+    } else if opts.wants("live") && opts.wants("rates") {
+        print_targets(&live, &main_key, &rates);
+    }
+    log(&format!("{} live runs; done", live.runs));
+    errors.get() == 0
+}
+
+fn print_targets(live: &Live, key: &dyn Fn(&'static str, bool) -> LiveKey, rates: &[RateResult]) {
+    println!("targets (pinned runs, 100 000 steps at 1 kHz):");
+    let line = |what: &str, pass: bool, got: String| {
+        println!("  {} {what}: {got}", if pass { "PASS" } else { "MISS" });
+    };
+    let us = |ns: f64| format!("{} us", common::fmt_us(ns));
+    let spin = live.cached(&key("spin", true));
+    let adaptive = live.cached(&key("adaptive", true));
+    let event = live.cached(&key("event", true));
+    match spin {
+        Some(s) => {
+            let p50 = s.lat("p50");
+            let p999 = s.lat("p999");
+            line(
+                "spin p50 <= 1.5 us",
+                p50 <= 1500.0,
+                format!(
+                    "{} ({:+.0}% of the target)",
+                    us(p50),
+                    (p50 / 1500.0 - 1.0) * 100.0
+                ),
+            );
+            line(
+                "spin p99.9 <= 15 us",
+                p999 <= 15_000.0,
+                format!("{} ({:.2}x the target)", us(p999), p999 / 15_000.0),
+            );
+            line(
+                "spin zero deadline misses",
+                s.misses() == 0,
+                format!("{} misses in {} steps", s.misses(), s.steps()),
+            );
+        }
+        None => println!("  MISS spin: no run"),
+    }
+    match (adaptive, spin) {
+        (Some(a), Some(s)) => {
+            let (pa, ps) = (a.lat("p50"), s.lat("p50"));
+            line(
+                "adaptive p50 within 20% of spin",
+                pa <= 1.2 * ps,
+                format!(
+                    "{} vs spin {} ({:+.0}%)",
+                    us(pa),
+                    us(ps),
+                    (pa / ps - 1.0) * 100.0
+                ),
+            );
+            line(
+                "adaptive zero deadline misses",
+                a.misses() == 0,
+                format!("{} misses in {} steps", a.misses(), a.steps()),
+            );
+            let (cp, cc) = a.cpu();
+            line(
+                "adaptive plant <= 40% of a core",
+                cp <= 0.40,
+                format!("{:.1}%", cp * 100.0),
+            );
+            line(
+                "adaptive controller <= 40% of a core",
+                cc <= 0.40,
+                format!("{:.1}%", cc * 100.0),
+            );
+        }
+        _ => println!("  MISS adaptive: no run"),
+    }
+    match event {
+        Some(e) => line(
+            "event zero deadline misses",
+            e.misses() == 0,
+            format!("{} misses in {} steps", e.misses(), e.steps()),
+        ),
+        None => println!("  MISS event: no run"),
+    }
+    for (wait, r) in [("spin", spin), ("event", event), ("adaptive", adaptive)] {
+        if let Some(r) = r {
+            let j = r.jit("p999");
+            line(
+                &format!("plant tick jitter p99.9 < 5 us ({wait})"),
+                j < 5000.0,
+                format!("{} ({:.2}x)", us(j), j / 5000.0),
+            );
+        }
+    }
+    match rates.iter().find(|(w, p, _, _)| *w == "spin" && *p) {
+        Some((_, _, best, tried)) => {
+            let strict = strict_rate(tried).unwrap_or(0);
+            line(
+                "highest spin rate >= 50 kHz (zero misses after the start-up steps)",
+                *best >= 50_000,
+                format!("{best} Hz"),
+            );
+            line(
+                "highest spin rate >= 50 kHz (zero misses, start-up included)",
+                strict >= 50_000,
+                format!("{strict} Hz"),
+            );
+        }
+        None => println!("  MISS highest spin rate: not measured"),
+    }
+}
+
+/// The highest tried rate without a single miss (start-up included).
+fn strict_rate(tried: &[(u64, live::Try)]) -> Option<u64> {
+    tried
+        .iter()
+        .filter(|(_, t)| matches!(t, live::Try::Ok { startup: 0 }))
+        .map(|(r, _)| *r)
+        .max()
+}
+
+/// nproc, kernel and CPU model, for the header.
+fn machine_line() -> String {
+    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .unwrap_or_default()
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|| "unknown cpu".into());
+    format!(
+        "{} cpus, Linux {}, {model}",
+        common::online_cpus(),
+        kernel.trim()
+    )
+}
