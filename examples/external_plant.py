@@ -113,7 +113,9 @@ def main():
     a, b = model()
     p, r = len(a), len(b[0])
     rng = random.Random(args.seed)
-    session = rng.getrandbits(64) | 1
+    # A new id for every start (not from the seed): a restarted plant must be
+    # recognizable as a new session, whose steps start over.
+    session = int.from_bytes(os.urandom(8), "little") | 1
     period = int(round(1e9 / args.rate_hz))
 
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
