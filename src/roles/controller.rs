@@ -376,29 +376,36 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             _ => Some((step, ts)),
         };
         expected_next = grid.map(|(_, t)| t + period);
+        // The safety supervisor: past a bound, a final zero input stops the
+        // plant and this process ends with the reason.
+        let stop_diverged =
+            |reason: String, report: &mut ControllerReport| -> Result<(), RoleError> {
+                log(
+                    "controller",
+                    &format!("{reason}: final zero input sent, stopping (diverged)"),
+                );
+                report.stop_reason = Some(reason);
+                report.outcome = "diverged".into();
+                let msg = InputMsg::new(
+                    Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
+                    state.header.timestamp_ns,
+                    0,
+                    u32::MAX,
+                    &[0.0; MAX_INPUTS][..r],
+                );
+                input_pub.send(&msg)?;
+                if opts.wait != WaitStrategy::Spin {
+                    input_notifier.notify()?;
+                }
+                Ok(())
+            };
         let xnorm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
         if xnorm.is_nan() || xnorm > opts.safety_bound {
             let reason = format!(
                 "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
                 opts.safety_bound
             );
-            log(
-                "controller",
-                &format!("{reason}: final input sent, stopping (diverged)"),
-            );
-            report.stop_reason = Some(reason);
-            let msg = InputMsg::new(
-                Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
-                state.header.timestamp_ns,
-                0,
-                u32::MAX,
-                &[0.0; MAX_INPUTS][..r],
-            );
-            input_pub.send(&msg)?;
-            if opts.wait != WaitStrategy::Spin {
-                input_notifier.notify()?;
-            }
-            report.outcome = "diverged".into();
+            stop_diverged(reason, &mut report)?;
             break;
         }
         // 2. The gain for this step (gains arrive ahead of time: they are
@@ -461,23 +468,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
                 opts.input_bound
             );
-            log(
-                "controller",
-                &format!("{reason}: final zero input sent, stopping (diverged)"),
-            );
-            report.stop_reason = Some(reason);
-            let msg = InputMsg::new(
-                Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
-                state.header.timestamp_ns,
-                0,
-                u32::MAX,
-                &[0.0; MAX_INPUTS][..r],
-            );
-            input_pub.send(&msg)?;
-            if opts.wait != WaitStrategy::Spin {
-                input_notifier.notify()?;
-            }
-            report.outcome = "diverged".into();
+            stop_diverged(reason, &mut report)?;
             break;
         }
         if stop_after.is_some_and(|s| step >= s) {
