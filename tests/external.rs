@@ -39,6 +39,11 @@ fn start_service(name: &str, extra: &[&str]) -> Child {
             name,
             "--connect-timeout",
             "30",
+            // Event waits: robust on a loaded 2-vCPU machine, where a
+            // sleeping (adaptive) controller can oversleep a tick by
+            // milliseconds.
+            "--wait",
+            "event",
         ])
         .args(extra)
         .stdout(Stdio::piped())
