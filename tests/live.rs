@@ -35,11 +35,20 @@ fn unique(tag: &str) -> String {
     format!("t{}-{tag}", std::process::id())
 }
 
+/// `stabilizer run --json ARGS`; event waits unless ARGS choose: the exact
+/// switch steps asserted below must not depend on a sleeping process
+/// waking in time on a loaded 2-vCPU machine.
 fn run_json(args: &[&str]) -> (Value, String) {
+    let wait: &[&str] = if args.contains(&"--wait") {
+        &[]
+    } else {
+        &["--wait", "event"]
+    };
     let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
         .arg("run")
         .arg("--json")
         .args(args)
+        .args(wait)
         .output()
         .expect("stabilizer run starts");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -158,6 +167,8 @@ fn two_loops_with_different_names_run_side_by_side() {
                 "800",
                 "--seed",
                 seed,
+                "--wait",
+                "event",
             ])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -209,6 +220,8 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
         "2000",
         "--settle-steps",
         "800",
+        "--wait",
+        "event",
     ];
     let start = |b: &str, role: &str| {
         Command::new(bin(b))
@@ -310,4 +323,31 @@ fn the_safety_supervisor_stops_exploration_at_the_input_bound() {
     assert_eq!(v["plant"]["outcome"], "finished", "{stderr}");
     let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
     assert!(leftover.is_empty(), "left behind: {leftover:?}");
+}
+
+#[test]
+fn adaptive_and_spin_runs_learn_a_stabilizing_gain_too() {
+    for wait in ["adaptive", "spin"] {
+        let (v, stderr) = run_json(&[
+            "--loop",
+            &unique(wait),
+            "--rate-hz",
+            "1000",
+            "--settle-steps",
+            "800",
+            "--wait",
+            wait,
+        ]);
+        assert_eq!(v["wait"], wait);
+        assert_eq!(v["outcome"], "finished", "{stderr}");
+        assert_eq!(v["stabilized"], true, "{stderr}");
+        let steps = v["steps"].as_u64().unwrap();
+        let count = v["latency_ns"]["count"].as_u64().unwrap();
+        let misses = v["deadline_misses"].as_u64().unwrap();
+        assert_eq!(
+            count + misses,
+            steps,
+            "every step has a latency sample or a counted miss"
+        );
+    }
 }
