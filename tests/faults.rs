@@ -114,6 +114,10 @@ fn a_killed_estimator_resumes_from_its_checkpoint() {
         e["resumed_rows"].as_u64().unwrap() > 20,
         "resumed with the rows fitted before the kill"
     );
+    assert_eq!(
+        e["out_of_order"], 0,
+        "the step counter never repeats or goes back"
+    );
     assert!(
         e["lost_samples"].as_u64().unwrap() > 0,
         "the states missed while dead are reported lost"
@@ -172,6 +176,10 @@ fn a_killed_plant_is_detected_and_a_new_plant_continues_the_run() {
     let e = l.report("estimator", 0);
     assert_eq!(e["plant_silences"], 1, "{e}");
     assert_eq!(e["plant_restarts"], 1, "{e}");
+    assert_eq!(
+        e["out_of_order"], 0,
+        "a restart is a new session, not steps going back"
+    );
     let c = l.report("controller", 0);
     assert_eq!(c["plant_silences"], 1, "{c}");
     assert_eq!(c["plant_restarts"], 1, "{c}");
