@@ -12,6 +12,20 @@ use nalgebra::linalg::{SVD, Schur};
 /// Iteration cap for the eigenvalue and singular value routines below.
 const MAX_ITER: usize = 10_000;
 
+/// Euclidean norm without overflow for huge entries (scaled by the largest
+/// magnitude); infinite or NaN when an entry is.
+pub fn norm2(x: &[f64]) -> f64 {
+    let m = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    if m == 0.0 || !m.is_finite() {
+        return if x.iter().any(|v| v.is_nan()) {
+            f64::NAN
+        } else {
+            m
+        };
+    }
+    m * x.iter().map(|v| (v / m) * (v / m)).sum::<f64>().sqrt()
+}
+
 /// Spectral radius `max |lambda_i(m)|`, or `None` when `m` holds a
 /// non-finite entry or the Schur iteration does not converge.
 pub fn spectral_radius(m: &DMatrix<f64>) -> Option<f64> {
@@ -65,6 +79,15 @@ mod tests {
         assert!((spectral_radius(&j).unwrap() - 0.5).abs() < 1e-7);
         let bad = DMatrix::from_row_slice(1, 1, &[f64::NAN]);
         assert!(spectral_radius(&bad).is_none());
+    }
+
+    #[test]
+    fn norm2_survives_huge_entries() {
+        assert_eq!(norm2(&[3.0, 4.0]), 5.0);
+        assert!((norm2(&[3e200, 4e200]) / 5e200 - 1.0).abs() < 1e-15);
+        assert_eq!(norm2(&[]), 0.0);
+        assert!(norm2(&[1.0, f64::NAN]).is_nan());
+        assert_eq!(norm2(&[1.0, f64::INFINITY]), f64::INFINITY);
     }
 
     #[test]

@@ -399,7 +399,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 }
                 Ok(())
             };
-        let xnorm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let xnorm = crate::math::norm2(x);
         if xnorm.is_nan() || xnorm > opts.safety_bound {
             let reason = format!(
                 "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
@@ -462,7 +462,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 (0, u32::MAX)
             }
         };
-        let unorm = u[..r].iter().map(|v| v * v).sum::<f64>().sqrt();
+        let unorm = crate::math::norm2(&u[..r]);
         if unorm.is_nan() || unorm > opts.input_bound {
             let reason = format!(
                 "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",

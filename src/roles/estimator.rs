@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::{RateLimitedLog, RoleError, log};
 use crate::algorithm::{Learner, LearnerConfig, Method, Observation};
 use crate::clock::{now_ns, set_timer_slack_ns};
+use crate::math::norm2 as norm;
 use crate::math::scaled::ScaledVec;
 use crate::protocol::{
     GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT,
@@ -196,14 +197,6 @@ fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
         }
     }
     v
-}
-
-fn norm(x: &[f64]) -> f64 {
-    let m = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-    if m == 0.0 || !m.is_finite() {
-        return m;
-    }
-    m * x.iter().map(|v| (v / m) * (v / m)).sum::<f64>().sqrt()
 }
 
 /// The schedule of one plant session: learner time `t = step - base`.

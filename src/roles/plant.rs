@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::{RateLimitedLog, RoleError, log};
 use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
 use crate::config::{MissPolicy, WaitStrategy};
+use crate::math::norm2 as norm;
 use crate::protocol::{
     Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT,
     STATE_FLAG_STOP, StateMsg,
@@ -353,15 +354,6 @@ fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleE
         })?;
     }
     Ok(report)
-}
-
-/// Euclidean norm without overflow for huge states (scaled by the largest entry).
-fn norm(x: &[f64]) -> f64 {
-    let m = x.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-    if m == 0.0 || !m.is_finite() {
-        return m;
-    }
-    m * x.iter().map(|v| (v / m) * (v / m)).sum::<f64>().sqrt()
 }
 
 #[allow(clippy::too_many_arguments)]
