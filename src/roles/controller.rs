@@ -228,7 +228,8 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         // 1. Wait for the next state according to the strategy.
         let mut idle: u32 = 0;
         let state: StateMsg = loop {
-            if let Some(s) = latest_state(&state_sub, &mut report)? {
+            let last = session.zip(last_step);
+            if let Some(s) = latest_state(&state_sub, last, &mut report, &mut rejects)? {
                 break s;
             }
             // The housekeeping below costs ~0.15 us: while spinning, do it
@@ -340,16 +341,8 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
         };
         let step = state.header.step;
-        if last_step.is_some_and(|l| step <= l) && flags & STATE_FLAG_STOP == 0 {
-            report.rejected_states += 1;
-            rejects.log(
-                "controller",
-                "step_not_increasing",
-                &format!(
-                    "refused state for step {step}: not after step {}",
-                    last_step.unwrap_or(0)
-                ),
-            );
+        if let Some(l) = last_step.filter(|l| step <= *l && flags & STATE_FLAG_STOP == 0) {
+            refuse_not_increasing(&mut report, &mut rejects, step, l);
             continue;
         }
         last_step = Some(step);
@@ -517,13 +510,44 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
 }
 
 /// The newest waiting state (older ones are skipped: their deadline is gone).
+/// Counts and logs a state whose step does not advance (repeated or backwards).
+fn refuse_not_increasing(
+    report: &mut ControllerReport,
+    rejects: &mut RateLimitedLog,
+    step: u64,
+    last: u64,
+) {
+    report.rejected_states += 1;
+    rejects.log(
+        "controller",
+        "step_not_increasing",
+        &format!("refused state for step {step}: not after step {last}"),
+    );
+}
+
+/// The newest waiting state (older ones are skipped: their deadline is
+/// gone). A waiting state whose step does not advance past `last`
+/// (session, step) or past the states before it in the same session is
+/// refused here, whether or not a newer one follows it.
 fn latest_state(
     sub: &crate::transport::Subscriber<StateMsg>,
+    last: Option<(u64, u64)>,
     report: &mut ControllerReport,
+    rejects: &mut RateLimitedLog,
 ) -> Result<Option<StateMsg>, RoleError> {
     let mut latest: Option<StateMsg> = None;
+    let mut newest = last;
     while let Some(s) = sub.receive()? {
-        if let Some(prev) = latest.replace(*s) {
+        let s: StateMsg = *s;
+        let stop = s.header.flags & STATE_FLAG_STOP != 0;
+        if let Some((session, step)) = newest {
+            if !stop && s.session == session && s.header.step <= step {
+                refuse_not_increasing(report, rejects, s.header.step, step);
+                continue;
+            }
+        }
+        newest = Some((s.session, s.header.step));
+        if let Some(prev) = latest.replace(s) {
             if prev.header.flags & STATE_FLAG_STOP != 0 {
                 latest = Some(prev);
                 break;
