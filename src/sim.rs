@@ -55,13 +55,8 @@ impl SimPlant {
     /// The closed-loop matrix `A + B L`, row-major, for [`SimPlant::step_closed_loop`].
     pub fn closed_loop(&self, gain: &DMatrix<f64>) -> Vec<f64> {
         let d = &self.a + &self.b * gain;
-        let mut rm = Vec::with_capacity(self.p * self.p);
-        for i in 0..self.p {
-            for j in 0..self.p {
-                rm.push(d[(i, j)]);
-            }
-        }
-        rm
+        // nalgebra stores column-major: the transpose's storage is d row-major.
+        d.transpose().as_slice().to_vec()
     }
 
     /// One step under `u = L x`, given `D = A + B L` row-major: overflow-safe.

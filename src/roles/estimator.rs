@@ -190,13 +190,27 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
 }
 
 fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
-    let mut v = Vec::with_capacity(m.len());
-    for i in 0..m.nrows() {
-        for j in 0..m.ncols() {
-            v.push(m[(i, j)]);
-        }
-    }
-    v
+    // nalgebra stores column-major: the transpose's storage is m row-major.
+    m.transpose().as_slice().to_vec()
+}
+
+/// The learned gain `l` (row-major) for session `sess`, applying from `apply`.
+fn learned_gain_msg(
+    opts: &EstimatorOptions,
+    (p, r): (usize, usize),
+    sess: &Session,
+    apply: u64,
+    l: &[f64],
+) -> GainMsg {
+    GainMsg::new(
+        Header::new(p, r, apply, now_ns(), 0),
+        sess.first_id + opts.episodes as u64,
+        GAIN_KIND_LEARNED,
+        u32::MAX,
+        opts.settle_steps,
+        sess.id,
+        l,
+    )
 }
 
 /// The schedule of one plant session: learner time `t = step - base`.
@@ -402,16 +416,7 @@ fn estimate(
                     let apply = report
                         .learned_scheduled_step
                         .unwrap_or(first.header.step + 1);
-                    let msg = GainMsg::new(
-                        Header::new(p, r, apply, now_ns(), 0),
-                        sess.first_id + k,
-                        GAIN_KIND_LEARNED,
-                        u32::MAX,
-                        opts.settle_steps,
-                        sess.id,
-                        l,
-                    );
-                    gain_pub.send(&msg)?;
+                    gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, apply, l))?;
                 } else {
                     let t_now = sess.t_of(first.header.step).unwrap_or(0);
                     let from = ((t_now / n.max(1)) as usize).min(sess.sent.saturating_sub(1));
@@ -512,16 +517,7 @@ fn estimate(
                     ),
                 );
                 if let Some(l) = &learned {
-                    let msg = GainMsg::new(
-                        Header::new(p, r, s + 1, now_ns(), 0),
-                        sess.first_id + k,
-                        GAIN_KIND_LEARNED,
-                        u32::MAX,
-                        opts.settle_steps,
-                        sess.id,
-                        l,
-                    );
-                    gain_pub.send(&msg)?;
+                    gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + 1, l))?;
                     sess.learned_sent = true;
                 } else if t_resume < total {
                     let e = (t_resume / n) as usize;
@@ -839,15 +835,7 @@ fn finish_learning(
     match learner.finish() {
         Ok(learned) => {
             let l = row_major(learned.gain());
-            let msg = GainMsg::new(
-                Header::new(p, r, apply_from, now_ns(), 0),
-                sess.first_id + opts.episodes as u64,
-                GAIN_KIND_LEARNED,
-                u32::MAX,
-                opts.settle_steps,
-                sess.id,
-                &l,
-            );
+            let msg = learned_gain_msg(opts, (p, r), sess, apply_from, &l);
             gain_pub.send(&msg)?;
             let published = msg.header.timestamp_ns;
             report.fit_ns = Some(published - t);

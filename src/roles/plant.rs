@@ -224,10 +224,9 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             &mut report,
             &mut rejects,
         )?;
-        let mut lat_ns = 0;
         match got {
             Some((recv_ts, input)) => {
-                lat_ns = recv_ts - pub_ts;
+                let lat_ns = recv_ts - pub_ts;
                 latency.record(lat_ns);
                 u.copy_from_slice(&input.u[..r]);
                 applied_gain_id = input.gain_id;
@@ -276,7 +275,6 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             }
         }
         norms.push(norm(&x));
-        let _ = lat_ns;
         match plant.step_input(&u, &mut rng) {
             Some(next) => x = next,
             None => x.iter_mut().for_each(|v| *v = f64::INFINITY),
