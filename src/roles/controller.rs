@@ -401,8 +401,20 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             stop_diverged(reason, &mut report)?;
             break;
         }
-        // 2. The gain for this step (gains arrive ahead of time: they are
-        // polled while waiting and right after each input is sent).
+        // 2. The gain for this step. Gains arrive ahead of time and are
+        // polled while spinning and after each input; a process that slept
+        // or blocked until this state polls once more (one empty receive),
+        // so a gain that arrived meanwhile applies at its scheduled step.
+        if opts.wait != WaitStrategy::Spin {
+            poll_gains(
+                &gain_sub,
+                dims,
+                session,
+                &mut pending,
+                &mut report,
+                &mut rejects,
+            )?;
+        }
         while pending.first().is_some_and(|g| g.apply_from <= step) {
             let g = pending.remove(0);
             report.switches.push(SwitchRecord {
