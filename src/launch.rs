@@ -126,8 +126,12 @@ pub struct RunReport {
     pub gain_apply_latency_ns: Option<u64>,
     pub learned_scheduled_step: Option<u64>,
     pub learned_applied_step: Option<u64>,
-    /// Exploration switches applied at exactly their scheduled step.
+    /// Every exploration switch on schedule: no state at or after its
+    /// scheduled step was answered with the previous gain (a state the
+    /// controller never saw, after a plant deadline miss, does not count).
     pub switches_on_schedule: bool,
+    /// The same for the learned gain.
+    pub learned_on_schedule: bool,
     pub true_rho: Option<f64>,
     pub estimated_rho: Option<f64>,
     pub theta_error: Option<f64>,
@@ -491,8 +495,12 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
             .switches
             .iter()
             .filter(|s| s.kind == "exploration")
-            .all(|s| s.applied_step == s.scheduled_step)
+            .all(|s| s.on_schedule)
             && !c.switches.is_empty();
+        rep.learned_on_schedule = c
+            .switches
+            .iter()
+            .any(|s| s.kind == "learned" && s.on_schedule);
         if let (Some(sw), Some(e)) = (c.switches.iter().find(|s| s.kind == "learned"), &estimator) {
             if let Some(last) = e.last_sample_ns {
                 rep.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
@@ -625,9 +633,10 @@ impl RunReport {
             }
         }
         s.push_str(&format!(
-            "gain switch: scheduled step {}, applied step {}; exploration switches on schedule: {}\n",
+            "gain switch: scheduled step {}, applied step {} (on schedule: {}); exploration switches on schedule: {}\n",
             self.learned_scheduled_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
             self.learned_applied_step.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+            if self.learned_on_schedule { "yes" } else { "NO" },
             if self.switches_on_schedule { "yes" } else { "NO" }
         ));
         s.push_str(&format!(

@@ -81,11 +81,17 @@ fn assert_learned_run(v: &Value, stderr: &str) {
         assert!(v["latency_ns"][k].as_u64().unwrap() > 0, "{k}");
     }
     assert!(v["gain_switch_latency_ns"].as_u64().is_some());
-    // Exploration gains switch at exactly their scheduled steps; the learned one too.
+    // Every gain switch is on schedule: no state at or after a gain's
+    // scheduled step is answered with the previous gain.
     assert_eq!(v["switches_on_schedule"], true, "{stderr}");
-    assert_eq!(
-        v["learned_applied_step"], v["learned_scheduled_step"],
-        "{stderr}"
+    assert_eq!(v["learned_on_schedule"], true, "{stderr}");
+    // The plant applies the learned gain at its scheduled step, later only
+    // by steps whose input missed its deadline (each one a counted miss).
+    let scheduled = v["learned_scheduled_step"].as_u64().unwrap();
+    let applied = v["learned_applied_step"].as_u64().unwrap();
+    assert!(
+        applied >= scheduled && applied - scheduled <= misses,
+        "learned gain scheduled {scheduled}, applied {applied}, {misses} misses; {stderr}"
     );
     // The state settled after the switch.
     let settled = v["settled_rms_norm"].as_f64().unwrap();
@@ -256,7 +262,13 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
     assert_eq!(c["outcome"], "finished");
     assert_eq!(e["outcome"], "finished");
     assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
-    assert_eq!(p["switch_step"], e["learned_scheduled_step"]);
+    let scheduled = e["learned_scheduled_step"].as_u64().unwrap();
+    let applied = p["switch_step"].as_u64().unwrap();
+    let misses = p["deadline_misses"].as_u64().unwrap();
+    assert!(
+        applied >= scheduled && applied - scheduled <= misses,
+        "learned gain scheduled {scheduled}, applied by the plant at {applied}, {misses} misses"
+    );
     assert!(p["settled_rms_norm"].as_f64().unwrap() < 10.0);
 }
 

@@ -104,6 +104,12 @@ pub struct SwitchRecord {
     pub scheduled_step: u64,
     /// The step at which it was first applied.
     pub applied_step: u64,
+    /// No state at or after `scheduled_step` was answered with an older
+    /// gain. `applied_step` can still be later than `scheduled_step` when
+    /// the controller never saw the scheduled step's state (the plant
+    /// moved on after a deadline miss and the newest state was answered).
+    #[serde(default)]
+    pub on_schedule: bool,
     /// When the controller received it (CLOCK_MONOTONIC ns).
     pub received_ns: u64,
     /// When the estimator published it.
@@ -345,7 +351,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             refuse_not_increasing(&mut report, &mut rejects, step, l);
             continue;
         }
-        last_step = Some(step);
+        let previous_step = last_step.replace(step);
         if dims.is_none() {
             let d = (state.header.p as usize, state.header.r as usize);
             dims = Some(d);
@@ -427,6 +433,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                 episode: g.episode,
                 scheduled_step: g.apply_from,
                 applied_step: step,
+                on_schedule: previous_step.is_none_or(|h| h < g.apply_from),
                 received_ns: g.received_ns,
                 published_ns: g.published_ns,
                 applied_ns: 0,
