@@ -127,6 +127,8 @@ def main():
     input_sub = input_svc.subscriber_builder().create()
     state_evt = node.service_builder(iox2.ServiceName.new(f"{base}/state.event")).event().open_or_create()
     notifier = state_evt.notifier_builder().create()
+    input_evt = node.service_builder(iox2.ServiceName.new(f"{base}/input.event")).event().open_or_create()
+    listener = input_evt.listener_builder().create()
 
     print(f"[pyplant] coupled inverted pendulums (p = {p}, r = {r}) on loop `{args.loop}`: waiting for a controller and an estimator", file=sys.stderr)
     give_up = time.monotonic() + args.connect_timeout
@@ -157,8 +159,8 @@ def main():
                 left = tick - time.monotonic_ns()
                 if left <= 0:
                     break
-                if left > 1_500_000:
-                    node.wait(iox2.Duration.from_micros((left - 1_000_000) // 1000))
+                if left > 600_000:
+                    node.wait(iox2.Duration.from_micros((left - 400_000) // 1000))
             msg = StateMsg()
             msg.header = Header(PROTOCOL_VERSION, p, r, STATE_FLAG_MISSED_INPUT if missed_prev else 0, step, time.monotonic_ns())
             msg.period_ns = period
@@ -170,13 +172,23 @@ def main():
             notifier.notify()
             deadline = tick + period - min(period // 10, 20_000)
             got = None
-            while got is None and time.monotonic_ns() < deadline:
+            # Poll for 100 us (a spinning controller answers within
+            # microseconds), then block on the input event (an event-waiting
+            # controller notifies it), waking at least every millisecond.
+            spin_until = time.monotonic_ns() + 100_000
+            while True:
                 sample = input_sub.receive()
-                if sample is None:
-                    continue
-                m = sample.payload().contents
-                if m.header.version == PROTOCOL_VERSION and m.header.step == step and m.header.r == r:
-                    got = (list(m.u[:r]), m.gain_id, m.header.flags)
+                while sample is not None and got is None:
+                    m = sample.payload().contents
+                    if m.header.version == PROTOCOL_VERSION and m.header.step == step and m.header.r == r:
+                        got = (list(m.u[:r]), m.gain_id, m.header.flags)
+                    else:
+                        sample = input_sub.receive()
+                now = time.monotonic_ns()
+                if got is not None or now >= deadline:
+                    break
+                if now >= spin_until:
+                    listener.timed_wait(iox2.Duration.from_micros(max(1, min(deadline - now, 1_000_000) // 1000)))
             if got is None:
                 misses += 1
                 applied_gain_id = 0
@@ -205,7 +217,7 @@ def main():
                 state_pub.loan_uninit().write_payload(stop).send()
                 notifier.notify()
                 break
-    except iox2.NodeWaitFailure:
+    except (iox2.NodeWaitFailure, iox2.ListenerWaitError):
         print("[pyplant] interrupted: going silent (start me again to continue the run)", file=sys.stderr)
 
     tail = learned_norms[len(learned_norms) * 3 // 4 :]

@@ -143,9 +143,14 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         .service_builder(&ServiceName::new(&names.state_event)?)
         .event()
         .open_or_create()?;
+    let input_evt = node
+        .service_builder(&ServiceName::new(&names.input_event)?)
+        .event()
+        .open_or_create()?;
     let publisher = state_svc.publisher_builder().create()?;
     let subscriber = input_svc.subscriber_builder().create()?;
     let notifier = state_evt.notifier_builder().create()?;
+    let listener = input_evt.listener_builder().create()?;
 
     eprintln!(
         "[external_plant] loop `{}`: waiting for a controller and an estimator",
@@ -226,17 +231,36 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             publisher.loan_uninit()?.write_payload(msg).send()?;
         }
         notifier.notify()?;
-        // Wait for u(step) until the deadline.
+        // Wait for u(step) until the deadline: spin 50 us (a spinning
+        // controller answers within microseconds), then block on the input
+        // event (an event-waiting controller notifies it), waking at least
+        // every millisecond to poll in case nobody notifies.
         let deadline = tick + period - (period / 10).min(20_000);
+        let spin_until = monotonic_ns() + 50_000;
         let mut got: Option<InputMsg> = None;
-        while got.is_none() && monotonic_ns() < deadline {
+        loop {
             while let Some(s) = subscriber.receive()? {
                 let m: InputMsg = *s;
                 if m.validate(Some((P, R))).is_ok() && m.header.step == step {
                     got = Some(m);
                 }
             }
-            std::hint::spin_loop();
+            let now = monotonic_ns();
+            if got.is_some() || now >= deadline {
+                break;
+            }
+            if now < spin_until {
+                std::hint::spin_loop();
+            } else {
+                let wait = (deadline - now).min(1_000_000);
+                match listener.timed_wait(|_| {}, Duration::from_nanos(wait)) {
+                    Ok(_) => {}
+                    Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {
+                        return Ok(()); // Ctrl-C: go silent
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
         }
         let mut final_input = false;
         if got.is_none() && input_svc.dynamic_config().number_of_publishers() == 0 {

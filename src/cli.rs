@@ -45,6 +45,15 @@ pub struct LoopArgs {
     /// Exploration horizon T (episodes of floor(T/k) steps).
     #[arg(long)]
     pub horizon: Option<usize>,
+    /// Steps from the estimator's first sample to the first episode
+    /// (default: 20 ms worth, at least 10): how far ahead gains are sent.
+    #[arg(long)]
+    pub lead_steps: Option<u64>,
+    /// Steps from the last exploration sample to the learned gain's
+    /// scheduled step (default: 2 ms worth, at least 1). Raise it on a
+    /// loaded machine so the fit is published before its step comes.
+    #[arg(long)]
+    pub switch_delay_steps: Option<u64>,
     /// The plant stops ("diverged") when ||x|| exceeds this.
     #[arg(long)]
     pub safety_bound: Option<f64>,
@@ -96,6 +105,12 @@ impl LoopArgs {
         }
         if let Some(v) = self.horizon {
             c.estimator.horizon = v;
+        }
+        if let Some(v) = self.lead_steps {
+            c.estimator.lead_steps = v;
+        }
+        if let Some(v) = self.switch_delay_steps {
+            c.estimator.switch_delay_steps = v;
         }
         if let Some(v) = self.safety_bound {
             c.safety_bound = v;

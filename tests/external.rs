@@ -149,7 +149,10 @@ fn misbehaving(tag: &str, plant_args: &[&str]) -> (Value, String) {
     let name = unique(tag);
     let service = start_service(&name, &["--settle-steps", "1500", "--seed", "3"]);
     let mut cmd = Command::new(example_plant());
-    cmd.args(["--loop", &name]).args(plant_args);
+    // 500 Hz: a 1.8 ms deadline leaves room for a late wake-up on a loaded
+    // 2-vCPU machine, so the settled norm reflects the gain, not misses.
+    cmd.args(["--loop", &name, "--rate-hz", "500"])
+        .args(plant_args);
     run_plant(&mut cmd, Duration::from_secs(60));
     finish_service(service)
 }

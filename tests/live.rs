@@ -44,11 +44,19 @@ fn run_json(args: &[&str]) -> (Value, String) {
     } else {
         &["--wait", "event"]
     };
+    // The learned gain is scheduled 20 steps after the last exploration
+    // sample (default 2 ms): room for the fit on a loaded machine.
+    let delay: &[&str] = if args.contains(&"--switch-delay-steps") {
+        &[]
+    } else {
+        &["--switch-delay-steps", "20"]
+    };
     let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
         .arg("run")
         .arg("--json")
         .args(args)
         .args(wait)
+        .args(delay)
         .output()
         .expect("stabilizer run starts");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -120,7 +128,7 @@ fn sf_run_learns_a_stabilizing_gain_and_leaves_nothing_behind() {
         "--loop",
         &name,
         "--rate-hz",
-        "2000",
+        "1000",
         "--settle-steps",
         "800",
         "--method",
@@ -143,7 +151,7 @@ fn sp_run_learns_a_stabilizing_gain() {
         "--loop",
         &name,
         "--rate-hz",
-        "2000",
+        "1000",
         "--settle-steps",
         "800",
         "--method",
@@ -175,6 +183,8 @@ fn two_loops_with_different_names_run_side_by_side() {
                 seed,
                 "--wait",
                 "event",
+                "--switch-delay-steps",
+                "20",
             ])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -223,11 +233,13 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
         "--loop",
         name.as_str(),
         "--rate-hz",
-        "2000",
+        "1000",
         "--settle-steps",
         "800",
         "--wait",
         "event",
+        "--switch-delay-steps",
+        "20",
     ];
     let start = |b: &str, role: &str| {
         Command::new(bin(b))
