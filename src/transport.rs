@@ -234,6 +234,7 @@ impl Transport {
     ) -> Result<Publisher<T>, TransportError> {
         match svc.publisher_builder().create() {
             Ok(p) => Ok(Publisher {
+                ahead: std::cell::RefCell::new(None),
                 inner: p,
                 service: service.to_string(),
             }),
@@ -334,27 +335,43 @@ impl Transport {
     }
 }
 
+type Loaned<T> = iceoryx2::sample_mut_uninit::SampleMutUninit<Svc, std::mem::MaybeUninit<T>, ()>;
+
 /// A typed publisher; samples are written straight into shared memory.
+///
+/// The next sample is loaned right after each send, off the critical path
+/// (the plant then waits for u(t), the controller for x(t+1)), so that the
+/// next `send` only writes and delivers.
 pub struct Publisher<T: ZeroCopySend + std::fmt::Debug + 'static> {
+    // Declared first: a loaned sample goes back before its publisher.
+    ahead: std::cell::RefCell<Option<Loaned<T>>>,
     inner: iceoryx2::port::publisher::Publisher<Svc, T, ()>,
     service: String,
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Publisher<T> {
-    /// Loans a sample, writes `msg` into it and delivers it; returns the
+    /// Writes `msg` into a loaned sample and delivers it; returns the
     /// number of subscribers reached.
     pub fn send(&self, msg: &T) -> Result<usize, TransportError> {
-        let sample = self.inner.loan_uninit().map_err(|e| TransportError::Send {
-            service: self.service.clone(),
-            message: format!("{e:?}"),
-        })?;
-        sample
+        let loaned = self.ahead.borrow_mut().take();
+        let sample = match loaned {
+            Some(s) => s,
+            None => self.inner.loan_uninit().map_err(|e| TransportError::Send {
+                service: self.service.clone(),
+                message: format!("{e:?}"),
+            })?,
+        };
+        let reached = sample
             .write_payload(*msg)
             .send()
             .map_err(|e| TransportError::Send {
                 service: self.service.clone(),
                 message: format!("{e:?}"),
-            })
+            })?;
+        // A failed loan ahead is not an error: the next send loans again
+        // and reports it then.
+        *self.ahead.borrow_mut() = self.inner.loan_uninit().ok();
+        Ok(reached)
     }
 
     /// Delivers the history to subscribers that connected since the last send.
@@ -472,4 +489,36 @@ pub fn live_nodes(loop_name: &str) -> Vec<String> {
         CallbackProgression::Continue
     });
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::{Header, StateMsg};
+
+    /// The publisher loans its next sample ahead of time: every message
+    /// still arrives once, in order, with its own contents.
+    #[test]
+    fn samples_loaned_ahead_arrive_in_order_with_their_contents() {
+        let name = format!("unit-loan-{}", std::process::id());
+        let plant = Transport::open(&name, Role::Plant).unwrap();
+        let controller = Transport::open(&name, Role::Controller).unwrap();
+        let sub = controller.state_subscriber(256).unwrap();
+        let publisher = plant.state_publisher().unwrap();
+        for step in 0..200_u64 {
+            let x = [step as f64, -(step as f64), 0.5];
+            let msg = StateMsg::new(Header::new(3, 3, step, step + 1, 0), 1_000_000, 0, 7, &x);
+            assert_eq!(publisher.send(&msg).unwrap(), 1);
+            if step % 50 == 49 {
+                for want in step - 49..=step {
+                    let got: StateMsg = *sub.receive().unwrap().expect("a sample per send");
+                    assert_eq!(got.header.step, want);
+                    assert_eq!(got.x[0], want as f64);
+                    assert_eq!(got.x[1], -(want as f64));
+                    assert_eq!(got.session, 7);
+                }
+                assert!(sub.receive().unwrap().is_none(), "nothing sent twice");
+            }
+        }
+    }
 }
