@@ -147,6 +147,9 @@ fn sf_run_learns_a_stabilizing_gain_and_leaves_nothing_behind() {
 fn sp_run_learns_a_stabilizing_gain() {
     let before = ipc_files();
     let name = unique("sp");
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("run.csv");
+    let png = dir.path().join("run.png");
     let (v, stderr) = run_json(&[
         "--loop",
         &name,
@@ -156,9 +159,37 @@ fn sp_run_learns_a_stabilizing_gain() {
         "800",
         "--method",
         "sp",
+        "--record",
+        csv.to_str().unwrap(),
+        "--plot",
+        png.to_str().unwrap(),
     ]);
     assert_learned_run(&v, &stderr);
     assert_eq!(v["method"], "sp");
+    // --record: one row per step, in order, the misses flagged, none dropped.
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "step,time_ns,x0,x1,x2,u0,u1,u2,gain_id,episode,latency_ns,missed"
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len() as u64, v["steps"].as_u64().unwrap());
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row.len(), 12, "row {i}: {row:?}");
+        assert_eq!(row[0].parse::<u64>().unwrap(), i as u64);
+        assert!(
+            row[2..8]
+                .iter()
+                .all(|c| c.parse::<f64>().unwrap().is_finite())
+        );
+    }
+    let missed = rows.iter().filter(|r| r[11] == "1").count() as u64;
+    assert_eq!(missed, v["deadline_misses"].as_u64().unwrap());
+    assert_eq!(v["plant"]["record_rows_dropped"], 0);
+    // --plot: a PNG.
+    let head = std::fs::read(&png).unwrap();
+    assert_eq!(&head[..8], b"\x89PNG\r\n\x1a\n");
     let leftover: Vec<_> = ipc_files().difference(&before).cloned().collect();
     assert!(
         leftover.is_empty(),

@@ -19,6 +19,7 @@ use crate::protocol::{
     Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT,
     STATE_FLAG_STOP, StateMsg,
 };
+use crate::protocol::{MAX_INPUTS, MAX_STATES};
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::sim::SimPlant;
 use crate::system::System;
@@ -69,6 +70,10 @@ pub struct PlantReport {
     pub tick_jitter_ns: LatencySummary,
     /// Inputs for an earlier step, discarded.
     pub stale_inputs: u64,
+    /// `--record` rows the writer could not keep up with (0 unless the disk
+    /// fell 16 384 rows behind).
+    #[serde(default)]
+    pub record_rows_dropped: u64,
     /// Inputs refused by validation (see `rejections`).
     pub rejected_inputs: u64,
     pub rejections: std::collections::BTreeMap<String, u64>,
@@ -117,22 +122,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         ..PlantReport::default()
     };
     let mut recorder = match &opts.record {
-        Some(path) => {
-            let f = std::fs::File::create(path).map_err(|source| RoleError::Io {
-                path: path.clone(),
-                source,
-            })?;
-            let mut w = std::io::BufWriter::new(f);
-            let xs: Vec<String> = (0..p).map(|i| format!("x{i}")).collect();
-            let us: Vec<String> = (0..r).map(|i| format!("u{i}")).collect();
-            let _ = writeln!(
-                w,
-                "step,time_ns,{},{},gain_id,episode,latency_ns,missed",
-                xs.join(","),
-                us.join(",")
-            );
-            Some((w, path.clone()))
-        }
+        Some(path) => Some(Recorder::start(path, p, r)?),
         None => None,
     };
 
@@ -239,9 +229,8 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                 if input.header.flags & INPUT_FLAG_FINAL != 0 {
                     final_input = true;
                 }
-                if let Some((w, _)) = recorder.as_mut() {
-                    record_row(
-                        w,
+                if let Some(rec) = recorder.as_mut() {
+                    rec.push(
                         step,
                         pub_ts - t0,
                         &x,
@@ -269,8 +258,8 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                         ),
                     );
                 }
-                if let Some((w, _)) = recorder.as_mut() {
-                    record_row(w, step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, true);
+                if let Some(rec) = recorder.as_mut() {
+                    rec.push(step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, true);
                 }
             }
         }
@@ -330,8 +319,8 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     report.wall_time_ns = now_ns() - t0;
     report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
     settle_metrics(&mut report, &norms);
-    if let Some((mut w, path)) = recorder {
-        w.flush().map_err(|source| RoleError::Io { path, source })?;
+    if let Some(rec) = recorder {
+        report.record_rows_dropped = rec.finish()?;
     }
     finish(report, opts)
 }
@@ -354,29 +343,130 @@ fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleE
     Ok(report)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn record_row(
-    w: &mut impl Write,
+/// One step of the `--record` CSV, as the real-time loop hands it over.
+struct RecordRow {
     step: u64,
     t: u64,
-    x: &[f64],
-    u: &[f64],
+    x: [f64; MAX_STATES],
+    u: [f64; MAX_INPUTS],
     gain_id: u64,
     episode: u32,
     lat: u64,
     missed: bool,
-) {
-    let mut line = format!("{step},{t}");
-    for v in x.iter().chain(u) {
-        line.push_str(&format!(",{v}"));
+}
+
+/// Writes the `--record` CSV on a thread of its own: the tick loop only
+/// copies a row into a bounded queue (no formatting, no syscall), so disk
+/// writeback can never stall a tick. Rows are flushed every 8 KiB; a row
+/// the queue cannot take (the disk fell 16 384 rows behind) is counted in
+/// `record_rows_dropped`, and a write error ends the run's record with an
+/// error at the end instead of a silently short file.
+struct Recorder {
+    tx: std::sync::mpsc::SyncSender<RecordRow>,
+    writer: std::thread::JoinHandle<std::io::Result<()>>,
+    path: PathBuf,
+    p: usize,
+    r: usize,
+    dropped: u64,
+}
+
+impl Recorder {
+    fn start(path: &std::path::Path, p: usize, r: usize) -> Result<Self, RoleError> {
+        let io = |source| RoleError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let f = std::fs::File::create(path).map_err(io)?;
+        let mut w = std::io::BufWriter::new(f);
+        let xs: Vec<String> = (0..p).map(|i| format!("x{i}")).collect();
+        let us: Vec<String> = (0..r).map(|i| format!("u{i}")).collect();
+        writeln!(
+            w,
+            "step,time_ns,{},{},gain_id,episode,latency_ns,missed",
+            xs.join(","),
+            us.join(",")
+        )
+        .map_err(io)?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<RecordRow>(1 << 14);
+        let writer = std::thread::Builder::new()
+            .name("plant-record".into())
+            .spawn(move || -> std::io::Result<()> {
+                let mut line = String::with_capacity(512);
+                for row in rx {
+                    use std::fmt::Write as _;
+                    line.clear();
+                    let _ = write!(line, "{},{}", row.step, row.t);
+                    for v in row.x[..p].iter().chain(&row.u[..r]) {
+                        let _ = write!(line, ",{v}");
+                    }
+                    let _ = write!(line, ",{},", row.gain_id);
+                    if row.episode == u32::MAX {
+                        line.push_str("learned_or_none");
+                    } else {
+                        let _ = write!(line, "{}", row.episode);
+                    }
+                    let _ = writeln!(line, ",{},{}", row.lat, row.missed as u8);
+                    w.write_all(line.as_bytes())?;
+                }
+                w.flush()
+            })
+            .map_err(io)?;
+        Ok(Recorder {
+            tx,
+            writer,
+            path: path.to_path_buf(),
+            p,
+            r,
+            dropped: 0,
+        })
     }
-    let ep = if episode == u32::MAX {
-        String::from("learned_or_none")
-    } else {
-        episode.to_string()
-    };
-    line.push_str(&format!(",{gain_id},{ep},{lat},{}\n", missed as u8));
-    let _ = w.write_all(line.as_bytes());
+
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        step: u64,
+        t: u64,
+        x: &[f64],
+        u: &[f64],
+        gain_id: u64,
+        episode: u32,
+        lat: u64,
+        missed: bool,
+    ) {
+        let mut row = RecordRow {
+            step,
+            t,
+            x: [0.0; MAX_STATES],
+            u: [0.0; MAX_INPUTS],
+            gain_id,
+            episode,
+            lat,
+            missed,
+        };
+        row.x[..self.p].copy_from_slice(&x[..self.p]);
+        row.u[..self.r].copy_from_slice(&u[..self.r]);
+        if self.tx.try_send(row).is_err() {
+            self.dropped += 1;
+        }
+    }
+
+    /// Waits for the writer to drain the queue; the rows it had to drop.
+    fn finish(self) -> Result<u64, RoleError> {
+        drop(self.tx);
+        let io = |source| RoleError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        match self.writer.join() {
+            Ok(res) => res.map_err(io)?,
+            Err(_) => {
+                return Err(io(std::io::Error::other(
+                    "the record writer thread panicked",
+                )));
+            }
+        }
+        Ok(self.dropped)
+    }
 }
 
 /// Decay of the state norm after the learned gain was switched in.
