@@ -260,6 +260,57 @@ fn a_diverging_plant_stops_the_run_cleanly() {
 }
 
 #[test]
+fn a_plant_restarted_after_the_switch_gets_the_learned_gain_only() {
+    let name = unique("late");
+    let service = start_service(&name, &["--settle-steps", "1500", "--seed", "3"]);
+    // Dies after the learned gain was applied (exploration: steps 20..220).
+    run_plant(
+        Command::new(example_plant()).args([
+            "--loop",
+            &name,
+            "--rate-hz",
+            "500",
+            "--misbehave",
+            "exit",
+            "--at",
+            "400",
+        ]),
+        Duration::from_secs(30),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    run_plant(
+        Command::new(example_plant()).args(["--loop", &name, "--rate-hz", "500", "--seed", "5"]),
+        Duration::from_secs(60),
+    );
+    let (v, stderr) = finish_service(service);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["estimator"]["plant_restarts"], 1, "{stderr}");
+    // Every switch the controller made: the exploration gains once, in the
+    // first session, then the learned gain in each session; no exploration
+    // gain is ever applied again after the learned one.
+    let switches = v["controller"]["switches"].as_array().unwrap();
+    let kinds: Vec<&str> = switches
+        .iter()
+        .map(|s| s["kind"].as_str().unwrap())
+        .collect();
+    let first_learned = kinds.iter().position(|k| *k == "learned").unwrap();
+    assert!(
+        kinds[first_learned..].iter().all(|k| *k == "learned"),
+        "switches {kinds:?}; {stderr}"
+    );
+    assert_eq!(
+        kinds.iter().filter(|k| **k == "learned").count(),
+        2,
+        "{kinds:?}"
+    );
+    assert!(
+        switches.iter().all(|s| s["on_schedule"] == true),
+        "{switches:?}"
+    );
+    assert_eq!(v["switches_on_schedule"], true);
+}
+
+#[test]
 fn a_crashed_plant_that_is_started_again_continues_the_run() {
     let name = unique("crash");
     let service = start_service(&name, &["--settle-steps", "1500", "--seed", "3"]);

@@ -137,9 +137,11 @@ pub struct EstimatorReport {
     pub learned_published_ns: Option<u64>,
     /// Time to fit theta and solve the Riccati equation.
     pub fit_ns: Option<u64>,
-    /// State norm after the switch, measured from the states the plant
-    /// published with the learned gain applied.
+    /// The step whose input first used the learned gain (the state after
+    /// it is the first to report the gain as applied).
     pub switch_step: Option<u64>,
+    /// State norm when the learned gain was first applied, then its decay,
+    /// measured from the states the plant published with that gain applied.
     pub norm_at_switch: Option<f64>,
     pub exploration_rms_norm: Option<f64>,
     pub settled_rms_norm: Option<f64>,
@@ -516,13 +518,22 @@ fn estimate(
                         s + lead
                     ),
                 );
-                if let Some(l) = &learned {
-                    gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + 1, l))?;
-                    sess.learned_sent = true;
+                if learned.is_some() {
+                    // Exploration is over: the new plant gets the learned
+                    // gain only (none if the fit failed: the controller keeps
+                    // its current gain), never an exploration gain again.
+                    if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
+                        gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + 1, l))?;
+                        sess.learned_sent = true;
+                    }
+                    sess.sent = opts.episodes;
                 } else if t_resume < total {
                     let e = (t_resume / n) as usize;
                     send_gain(&sess, e, s + lead)?;
                     sess.sent = e + 1;
+                } else {
+                    // All exploration data is in; the fit follows at once.
+                    sess.sent = opts.episodes;
                 }
             }
             latest_ts = msg.header.timestamp_ns;
@@ -595,7 +606,7 @@ fn estimate(
             let learned_id = sess.first_id + k;
             if learned.is_some() && msg.applied_gain_id == learned_id {
                 if report.switch_step.is_none() {
-                    report.switch_step = Some(s);
+                    report.switch_step = Some(s.saturating_sub(1));
                 }
                 decay.after.push(xnorm);
             } else if sess.t_of(s).is_some_and(|t| t < total) && learned.is_none() {
