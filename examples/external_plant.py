@@ -177,13 +177,10 @@ def main():
             # controller notifies it), waking at least every millisecond.
             spin_until = time.monotonic_ns() + 100_000
             while True:
-                sample = input_sub.receive()
-                while sample is not None and got is None:
+                while got is None and (sample := input_sub.receive()) is not None:
                     m = sample.payload().contents
                     if m.header.version == PROTOCOL_VERSION and m.header.step == step and m.header.r == r:
                         got = (list(m.u[:r]), m.gain_id, m.header.flags)
-                    else:
-                        sample = input_sub.receive()
                 now = time.monotonic_ns()
                 if got is not None or now >= deadline:
                     break

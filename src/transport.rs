@@ -353,21 +353,16 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Publisher<T> {
     /// Writes `msg` into a loaned sample and delivers it; returns the
     /// number of subscribers reached.
     pub fn send(&self, msg: &T) -> Result<usize, TransportError> {
+        let err = |e: &dyn std::fmt::Debug| TransportError::Send {
+            service: self.service.clone(),
+            message: format!("{e:?}"),
+        };
         let loaned = self.ahead.borrow_mut().take();
         let sample = match loaned {
             Some(s) => s,
-            None => self.inner.loan_uninit().map_err(|e| TransportError::Send {
-                service: self.service.clone(),
-                message: format!("{e:?}"),
-            })?,
+            None => self.inner.loan_uninit().map_err(|e| err(&e))?,
         };
-        let reached = sample
-            .write_payload(*msg)
-            .send()
-            .map_err(|e| TransportError::Send {
-                service: self.service.clone(),
-                message: format!("{e:?}"),
-            })?;
+        let reached = sample.write_payload(*msg).send().map_err(|e| err(&e))?;
         // A failed loan ahead is not an error: the next send loans again
         // and reports it then.
         *self.ahead.borrow_mut() = self.inner.loan_uninit().ok();

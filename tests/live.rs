@@ -70,6 +70,15 @@ fn run_json(args: &[&str]) -> (Value, String) {
     (v, stderr)
 }
 
+/// The plant applies the learned gain at its scheduled step, later only by
+/// steps whose input missed its deadline (each one a counted miss).
+fn assert_applied_on_schedule(scheduled: u64, applied: u64, misses: u64, ctx: &str) {
+    assert!(
+        applied >= scheduled && applied - scheduled <= misses,
+        "learned gain scheduled {scheduled}, applied by the plant at {applied}, {misses} misses; {ctx}"
+    );
+}
+
 fn assert_learned_run(v: &Value, stderr: &str) {
     assert_eq!(v["outcome"], "finished", "{stderr}");
     assert_eq!(v["stabilized"], true, "{stderr}");
@@ -93,13 +102,11 @@ fn assert_learned_run(v: &Value, stderr: &str) {
     // scheduled step is answered with the previous gain.
     assert_eq!(v["switches_on_schedule"], true, "{stderr}");
     assert_eq!(v["learned_on_schedule"], true, "{stderr}");
-    // The plant applies the learned gain at its scheduled step, later only
-    // by steps whose input missed its deadline (each one a counted miss).
-    let scheduled = v["learned_scheduled_step"].as_u64().unwrap();
-    let applied = v["learned_applied_step"].as_u64().unwrap();
-    assert!(
-        applied >= scheduled && applied - scheduled <= misses,
-        "learned gain scheduled {scheduled}, applied {applied}, {misses} misses; {stderr}"
+    assert_applied_on_schedule(
+        v["learned_scheduled_step"].as_u64().unwrap(),
+        v["learned_applied_step"].as_u64().unwrap(),
+        misses,
+        stderr,
     );
     // The state settled after the switch.
     let settled = v["settled_rms_norm"].as_f64().unwrap();
@@ -305,12 +312,11 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
     assert_eq!(c["outcome"], "finished");
     assert_eq!(e["outcome"], "finished");
     assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
-    let scheduled = e["learned_scheduled_step"].as_u64().unwrap();
-    let applied = p["switch_step"].as_u64().unwrap();
-    let misses = p["deadline_misses"].as_u64().unwrap();
-    assert!(
-        applied >= scheduled && applied - scheduled <= misses,
-        "learned gain scheduled {scheduled}, applied by the plant at {applied}, {misses} misses"
+    assert_applied_on_schedule(
+        e["learned_scheduled_step"].as_u64().unwrap(),
+        p["switch_step"].as_u64().unwrap(),
+        p["deadline_misses"].as_u64().unwrap(),
+        "three binaries by hand",
     );
     assert!(p["settled_rms_norm"].as_f64().unwrap() < 10.0);
 }

@@ -518,21 +518,19 @@ fn estimate(
                         s + lead
                     ),
                 );
-                if learned.is_some() {
-                    // Exploration is over: the new plant gets the learned
-                    // gain only (none if the fit failed: the controller keeps
-                    // its current gain), never an exploration gain again.
-                    if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
-                        gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + 1, l))?;
-                        sess.learned_sent = true;
-                    }
-                    sess.sent = opts.episodes;
-                } else if t_resume < total {
+                if learned.is_none() && t_resume < total {
                     let e = (t_resume / n) as usize;
                     send_gain(&sess, e, s + lead)?;
                     sess.sent = e + 1;
                 } else {
-                    // All exploration data is in; the fit follows at once.
+                    // Exploration is over (or all its data is in and the fit
+                    // follows at once): the new plant gets the learned gain
+                    // only (none if the fit failed: the controller keeps its
+                    // current gain), never an exploration gain again.
+                    if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
+                        gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + 1, l))?;
+                        sess.learned_sent = true;
+                    }
                     sess.sent = opts.episodes;
                 }
             }

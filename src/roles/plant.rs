@@ -16,10 +16,9 @@ use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
 use crate::config::{MissPolicy, WaitStrategy};
 use crate::math::norm2 as norm;
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, STATE_FLAG_MISSED_INPUT,
-    STATE_FLAG_STOP, StateMsg,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MAX_INPUTS, MAX_STATES,
+    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
 };
-use crate::protocol::{MAX_INPUTS, MAX_STATES};
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::sim::SimPlant;
 use crate::system::System;
