@@ -18,7 +18,10 @@ pub fn lqr_json(sol: &DareSolution) -> String {
         "l": matrix_rows(&sol.l),
         "spectral_radius": sol.closed_loop_rho,
         "residual": sol.residual,
+        "residual_floor": sol.residual_floor,
+        "condition": sol.condition,
         "iterations": sol.iterations,
+        "refinements": sol.refinements,
     })
     .to_string()
 }
@@ -39,12 +42,15 @@ pub fn format_matrix(m: &DMatrix<f64>, indent: &str) -> String {
 /// K, L and the closed-loop spectral radius, for people.
 pub fn lqr_text(sol: &DareSolution) -> String {
     format!(
-        "K (stabilizing Riccati solution):\n{}L = -(B'KB + R)^-1 B'KA (apply u = L x):\n{}closed-loop spectral radius rho(A + B L) = {:.4}\n(relative residual {:.1e}, {} doubling steps)\n",
+        "K (stabilizing Riccati solution):\n{}L = -(B'KB + R)^-1 B'KA (apply u = L x):\n{}closed-loop spectral radius rho(A + B L) = {:.4}\n(relative residual {:.1e}, rounding level {:.1e}, condition estimate {:.1e}; {} doubling steps, {} Newton refinements)\n",
         format_matrix(&sol.k, "  "),
         format_matrix(&sol.l, "  "),
         sol.closed_loop_rho,
         sol.residual,
-        sol.iterations
+        sol.residual_floor,
+        sol.condition,
+        sol.iterations,
+        sol.refinements
     )
 }
 

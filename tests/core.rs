@@ -15,6 +15,8 @@ use stabilizer::sim::SimPlant;
 use stabilizer::sweep::{SweepConfig, run_sweep};
 use stabilizer::system::System;
 
+mod support;
+
 /// The paper prints K, L and rho to two digits from unrounded inputs:
 /// ours, rounded to the printed digits, must be within 0.01 of each.
 fn assert_printed(name: &str, ours: f64, printed: f64) {
@@ -76,7 +78,7 @@ fn random_system(
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+    #![proptest_config(support::props::config(200))]
 
     /// (a) and (c): the stabilizing solution with relative residual <= 1e-10
     /// on random stabilizable systems up to p = r = 20.
@@ -107,6 +109,23 @@ proptest! {
         prop_assert!(sol.residual <= 1e-10, "residual {:e}", sol.residual);
         prop_assert!(sol.closed_loop_rho < 1.0);
     }
+}
+
+/// The case that failed `dare_with_fewer_inputs` at random (residual 1.03e-9
+/// from the doubling alone): refined, it is at the rounding level.
+#[test]
+fn dare_refines_the_single_input_case_that_once_failed() {
+    let (a, b, q, rr) = random_system(10100451456635347710, 8, 1, 1.3772502805013198);
+    let sol = solve_dare(&a, &b, &q, &rr).expect("controllable");
+    assert!(sol.residual <= 1e-10, "residual {:e}", sol.residual);
+    assert!(
+        sol.residual <= 100.0 * sol.residual_floor,
+        "residual {:e} vs rounding level {:e}",
+        sol.residual,
+        sol.residual_floor
+    );
+    assert!(sol.closed_loop_rho < 1.0);
+    assert!(sol.condition.is_finite() && sol.condition >= 1.0);
 }
 
 #[test]
@@ -324,4 +343,19 @@ fn sweep_is_reproducible_for_a_seed() {
     assert_eq!(a.records, b.records);
     let c = run_sweep(&System::paper(), &SweepConfig { seed: 2, ..cfg }, &|| {}).unwrap();
     assert_ne!(a.records, c.records);
+}
+
+/// A case the fresh-seed exploration found: the closed loop's eigenvalues
+/// (0.11 +- 0.09i, -0.27) defeat nalgebra's Schur iteration, which made
+/// the solve fail with "non-finite input".
+#[test]
+fn dare_verifies_a_closed_loop_schur_does_not_converge_on() {
+    let (a, b, q, rr) = random_system(16783416022674492057, 3, 3, 1.373344521752785);
+    let sol = solve_dare(&a, &b, &q, &rr).expect("controllable, B invertible");
+    assert!(
+        (sol.closed_loop_rho - 0.2704428).abs() < 1e-6,
+        "{}",
+        sol.closed_loop_rho
+    );
+    assert!(sol.residual <= 1e-10);
 }

@@ -6,8 +6,13 @@
 use proptest::prelude::*;
 
 use stabilizer::config::LoopConfig;
-use stabilizer::protocol::{gain_from_bytes, input_from_bytes, state_from_bytes};
+use stabilizer::protocol::{
+    GainMsg, Header, InputMsg, MAX_INPUTS, MAX_STATES, PROTOCOL_VERSION, ProtocolError, StateMsg,
+    gain_from_bytes, input_from_bytes, state_from_bytes,
+};
 use stabilizer::system::System;
+
+mod support;
 
 const CASES: u32 = 4000;
 
@@ -18,46 +23,94 @@ fn payload(len: usize) -> impl Strategy<Value = Vec<u8>> {
     ]
 }
 
+/// A refusal names a defect the sample really has.
+fn assert_refusal_is_true(e: &ProtocolError, h: &Header, values: &[f64]) {
+    match *e {
+        ProtocolError::Version { got } => {
+            assert_eq!(got, h.version);
+            assert_ne!(got, PROTOCOL_VERSION);
+        }
+        ProtocolError::DimensionRange { p, r } => {
+            assert_eq!((p, r), (h.p, h.r));
+            let ok = |n: u32, max: usize| (1..=max as u32).contains(&n);
+            assert!(!(ok(p, MAX_STATES) && ok(r, MAX_INPUTS)), "{e}");
+        }
+        ProtocolError::NonFinite { index, value, .. } => {
+            assert!(!value.is_finite(), "{e}");
+            assert!(index < values.len(), "{e}");
+            assert_eq!(values[index].to_bits(), value.to_bits(), "{e}");
+        }
+        ref other => {
+            panic!("unexpected refusal of a sample validated without expectations: {other}")
+        }
+    }
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig { cases: CASES, ..ProptestConfig::default() })]
+    #![proptest_config(support::props::config(CASES))]
 
     #[test]
-    fn arbitrary_state_bytes_never_panic(bytes in payload(std::mem::size_of::<stabilizer::protocol::StateMsg>())) {
+    fn arbitrary_state_bytes_never_panic(bytes in payload(std::mem::size_of::<StateMsg>())) {
         if let Some(m) = state_from_bytes(&bytes) {
             match m.validate(None) {
-                Ok(x) => prop_assert!(x.iter().all(|v| v.is_finite()) && !x.is_empty() && x.len() <= 16),
-                Err(e) => prop_assert!(!e.to_string().is_empty()),
+                Ok(x) => {
+                    prop_assert_eq!(m.header.version, PROTOCOL_VERSION);
+                    prop_assert_eq!(x.len(), m.header.p as usize);
+                    prop_assert!(x.iter().all(|v| v.is_finite()) && !x.is_empty() && x.len() <= MAX_STATES);
+                }
+                Err(e) => assert_refusal_is_true(&e, &m.header, &m.x),
             }
-            let _ = m.validate(Some((3, 3)));
+            if m.validate(Some((3, 3))).is_ok() {
+                prop_assert!(m.header.p == 3 && m.header.r == 3);
+            }
         } else {
-            prop_assert_ne!(bytes.len(), std::mem::size_of::<stabilizer::protocol::StateMsg>());
+            prop_assert_ne!(bytes.len(), std::mem::size_of::<StateMsg>());
         }
     }
 
     #[test]
     fn arbitrary_input_and_gain_bytes_never_panic(
-        a in payload(std::mem::size_of::<stabilizer::protocol::InputMsg>()),
-        b in payload(std::mem::size_of::<stabilizer::protocol::GainMsg>()),
+        a in payload(std::mem::size_of::<InputMsg>()),
+        b in payload(std::mem::size_of::<GainMsg>()),
     ) {
-        if let Some(m) = input_from_bytes(&a) {
-            if let Ok(u) = m.validate(None) {
-                prop_assert!(u.iter().all(|v| v.is_finite()));
-            }
+        match input_from_bytes(&a) {
+            Some(m) => match m.validate(None) {
+                Ok(u) => {
+                    prop_assert_eq!(u.len(), m.header.r as usize);
+                    prop_assert!(u.iter().all(|v| v.is_finite()));
+                }
+                Err(e) => assert_refusal_is_true(&e, &m.header, &m.u),
+            },
+            None => prop_assert_ne!(a.len(), std::mem::size_of::<InputMsg>()),
         }
-        if let Some(m) = gain_from_bytes(&b) {
-            if let Ok(l) = m.validate(None) {
-                prop_assert_eq!(l.len(), (m.header.p * m.header.r) as usize);
-                prop_assert!(l.iter().all(|v| v.is_finite()));
-            }
+        match gain_from_bytes(&b) {
+            Some(m) => match m.validate(None) {
+                Ok(l) => {
+                    prop_assert_eq!(l.len(), (m.header.p * m.header.r) as usize);
+                    prop_assert!(l.iter().all(|v| v.is_finite()));
+                }
+                Err(ProtocolError::GainKind(k)) => prop_assert_eq!(k, m.kind),
+                Err(e) => assert_refusal_is_true(&e, &m.header, &m.l),
+            },
+            None => prop_assert_ne!(b.len(), std::mem::size_of::<GainMsg>()),
         }
     }
 
     #[test]
     fn arbitrary_text_as_a_system_file_never_panics(text in "\\PC{0,300}") {
-        if let Err(e) = System::from_toml_str(&text) {
-            prop_assert!(!e.to_string().is_empty());
+        match System::from_toml_str(&text) {
+            // Arbitrary text that happens to be a valid system is one.
+            Ok(s) => prop_assert!(s.p() >= 1 && s.a.iter().all(|v| v.is_finite())),
+            Err(e) => {
+                let msg = e.to_string();
+                prop_assert!(msg.contains('`') || msg.contains("not valid") || msg.contains("TOML"), "{}", msg);
+            }
         }
-        let _ = toml::from_str::<LoopConfig>(&text).map(|c| c.validate().map(|_| c.system()));
+        if let Ok(c) = toml::from_str::<LoopConfig>(&text) {
+            if c.validate().is_ok() {
+                prop_assert!(c.rate_hz > 0.0 && c.rate_hz.is_finite());
+            }
+        }
     }
 
     #[test]
@@ -85,8 +138,12 @@ proptest! {
         match System::from_toml_str(&text) {
             Ok(s) => {
                 prop_assert_eq!(s.p(), p);
-                // A valid system always gives an answer or a typed error.
-                let _ = stabilizer::math::dare::solve_dare(&s.a, &s.b, &s.q, &s.r);
+                // A valid system always gives a verified answer or a typed error.
+                if let Ok(sol) = stabilizer::math::dare::solve_dare(&s.a, &s.b, &s.q, &s.r) {
+                    prop_assert!(sol.closed_loop_rho < 1.0);
+                    prop_assert!(sol.k.iter().all(|v| v.is_finite()) && sol.l.iter().all(|v| v.is_finite()));
+                    prop_assert!(sol.residual <= 1e-8, "residual {:e}", sol.residual);
+                }
             }
             Err(e) => prop_assert!(e.to_string().contains('`') || e.to_string().contains("not valid"), "{e}"),
         }

@@ -10,6 +10,16 @@
 //! it is returned (finite, residual small, closed loop strictly stable), so a
 //! failure is always a typed error, never a wrong answer.
 //!
+//! The doubling answer is then refined by Newton (Kleinman-Hewer) defect
+//! correction: with `L` and `Ac = A + B L` of the current `K`, the Newton
+//! step `E` solves the Stein equation `E - Ac' E Ac = Res(K)` (by Smith
+//! doubling), and `K + E` replaces `K` while the residual falls. Doubling
+//! converges quadratically but accumulates rounding in `H_j`; one or two
+//! corrections bring the residual to the rounding level of its own
+//! evaluation. The condition estimate `||P||_2`, `P - Ac' P Ac = I`, is the
+//! norm of the inverse Stein operator: how much a residual is amplified into
+//! an error of `K`.
+//!
 //! For `p <= 4` the p x p iterates and the closed loop whose eigenvalues are
 //! checked are fixed-size (stack) matrices; the loop is the same generic code
 //! with the same operations for both, and allocates nothing per step.
@@ -32,6 +42,10 @@ pub enum DareError {
     #[error("input holds a non-finite number (NaN or infinity); check the system matrices")]
     NonFiniteInput,
     #[error(
+        "the eigenvalues of the closed loop A + B L could not be computed (the Schur iteration did not converge), so the solution cannot be verified; please report the system"
+    )]
+    NoEigenvalues,
+    #[error(
         "the doubling iteration broke down at step {iteration} (singular or non-finite iterate): the pair (A, B) is most likely not stabilizable"
     )]
     Breakdown { iteration: usize },
@@ -44,9 +58,14 @@ pub enum DareError {
     )]
     NotStabilizing { rho: f64 },
     #[error(
-        "the Riccati solution is inaccurate (relative residual {residual:.3e}): the problem is too ill-conditioned to solve reliably"
+        "the Riccati solution is inaccurate: relative residual {residual:.3e} after Newton refinement, {ratio:.1e} times its rounding level {floor:.1e} (condition estimate {condition:.2e}); the problem is too ill-conditioned for f64: rescale the states and inputs, or check for nearly unstabilizable modes"
     )]
-    Inaccurate { residual: f64 },
+    Inaccurate {
+        residual: f64,
+        floor: f64,
+        ratio: f64,
+        condition: f64,
+    },
 }
 
 /// Tolerances of the doubling iteration.
@@ -57,8 +76,14 @@ pub struct DareOptions {
     /// Doubling steps at most (each squares the closed loop, so 60 steps
     /// cover a closed-loop radius as close to one as `1 - 1e-17`).
     pub max_iter: usize,
-    /// Largest accepted relative residual `||Res||_F / ||K||_F`.
+    /// Largest accepted relative residual `||Res||_F / ||K||_F`, whatever
+    /// the problem's rounding level.
     pub max_residual: f64,
+    /// The refined residual must be within `residual_slack` times its
+    /// rounding level (see [`DareSolution::residual_floor`]).
+    pub residual_slack: f64,
+    /// Newton (defect correction) steps at most after the doubling.
+    pub max_refinements: usize,
 }
 
 impl Default for DareOptions {
@@ -67,6 +92,8 @@ impl Default for DareOptions {
             tol: 1e-14,
             max_iter: 60,
             max_residual: 1e-8,
+            residual_slack: 100.0,
+            max_refinements: 4,
         }
     }
 }
@@ -82,8 +109,22 @@ pub struct DareSolution {
     pub closed_loop_rho: f64,
     /// Relative residual `||Q + A'KA - A'KB(B'KB+R)^-1 B'KA - K||_F / ||K||_F`.
     pub residual: f64,
+    /// The residual's rounding level in f64,
+    /// `p eps ((||Q|| + ||A'KA|| + ||A'KB L|| + ||K||) / ||K|| + 1 + ||Ac||^2)`
+    /// (Frobenius norms): evaluating the residual's terms, plus what the
+    /// closed loop `Ac = A + B L` makes of rounding K itself. No K
+    /// representable in f64 does measurably better.
+    pub residual_floor: f64,
+    /// Condition estimate `||P||_2` with `P - Ac' P Ac = I`, `Ac = A + B L`:
+    /// the norm of the inverse of the Riccati equation's derivative, so a
+    /// relative residual `res` means a relative error of K up to about
+    /// `condition * res`.
+    pub condition: f64,
     /// Doubling steps taken.
     pub iterations: usize,
+    /// Newton refinement steps applied after the doubling (each accepted
+    /// only when it lowered the residual).
+    pub refinements: usize,
 }
 
 /// Solves the DARE for `(A, B, Q, R)` with default options.
@@ -183,9 +224,14 @@ fn solve_impl(
         (Path::Auto, 4) => solve_fixed(Const::<4>, a, b, q, r, &g, opts),
         _ => {
             let (k, iterations) = sda(a.clone(), g, q.clone(), opts)?;
-            let (l, residual) = gain_and_residual(a, b, q, r, &k)?;
-            let rho = spectral_radius(&(a + b * &l)).ok_or(DareError::NonFiniteInput)?;
-            verified(k, l, rho, residual, iterations, opts)
+            let refined = refine(a, b, q, r, k, opts)?;
+            let closed = a + b * &refined.l;
+            let rho = spectral_radius(&closed).ok_or(if closed.iter().all(|x| x.is_finite()) {
+                DareError::NoEigenvalues
+            } else {
+                DareError::NonFiniteInput
+            })?;
+            verified(refined, rho, iterations, opts)
         }
     }
 }
@@ -212,13 +258,16 @@ where
     let a_s = fixed(a);
     let (k_s, iterations) = sda(a_s.clone(), fixed(g), fixed(q), opts)?;
     let k = DMatrix::from_fn(p, p, |i, j| k_s[(i, j)]);
-    let (l, residual) = gain_and_residual(a, b, q, r, &k)?;
+    let refined = refine(a, b, q, r, k, opts)?;
     // A + B L, then its eigenvalues by the same Schur iteration as
     // `spectral_radius`.
-    let bl = b * &l;
+    let bl = b * &refined.l;
     let closed = OMatrix::<f64, D, D>::from_fn_generic(d, d, |i, j| a_s[(i, j)] + bl[(i, j)]);
-    let rho = if closed.iter().all(|x| x.is_finite()) {
-        Schur::try_new(closed, f64::EPSILON, MAX_ITER)
+    if !closed.iter().all(|x| x.is_finite()) {
+        return Err(DareError::NonFiniteInput);
+    }
+    let rho = {
+        Schur::try_new(closed.clone(), f64::EPSILON, MAX_ITER)
             .map(|s| {
                 s.complex_eigenvalues()
                     .iter()
@@ -226,19 +275,28 @@ where
                     .fold(0.0_f64, f64::max)
             })
             .filter(|rho| rho.is_finite())
-    } else {
-        None
+            // Schur did not converge on this matrix: `spectral_radius`
+            // tries equivalent ones.
+            .or_else(|| spectral_radius(&DMatrix::from_fn(p, p, |i, j| closed[(i, j)])))
     };
-    let rho = rho.ok_or(DareError::NonFiniteInput)?;
-    verified(k, l, rho, residual, iterations, opts)
+    let rho = rho.ok_or(DareError::NoEigenvalues)?;
+    verified(refined, rho, iterations, opts)
+}
+
+/// A candidate solution after refinement, before verification.
+struct Refined {
+    k: DMatrix<f64>,
+    l: DMatrix<f64>,
+    residual: f64,
+    floor: f64,
+    condition: f64,
+    refinements: usize,
 }
 
 /// The verification every returned solution passes.
 fn verified(
-    k: DMatrix<f64>,
-    l: DMatrix<f64>,
+    c: Refined,
     rho: f64,
-    residual: f64,
     iterations: usize,
     opts: DareOptions,
 ) -> Result<DareSolution, DareError> {
@@ -247,17 +305,159 @@ fn verified(
     if !stable {
         return Err(DareError::NotStabilizing { rho });
     }
-    let accurate = residual <= opts.max_residual;
+    let accurate = c.residual <= opts.residual_slack * c.floor && c.residual <= opts.max_residual;
     if !accurate {
-        return Err(DareError::Inaccurate { residual });
+        return Err(DareError::Inaccurate {
+            residual: c.residual,
+            floor: c.floor,
+            ratio: c.residual / c.floor,
+            condition: c.condition,
+        });
     }
     Ok(DareSolution {
+        k: c.k,
+        l: c.l,
+        closed_loop_rho: rho,
+        residual: c.residual,
+        residual_floor: c.floor,
+        condition: c.condition,
+        iterations,
+        refinements: c.refinements,
+    })
+}
+
+/// Newton (Kleinman-Hewer) defect correction of a doubling solution `k`:
+/// `K <- K + E`, `E - Ac' E Ac = Res(K)`, while the residual is above its
+/// rounding level and falls; then the condition estimate at the final K.
+fn refine(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    k: DMatrix<f64>,
+    opts: DareOptions,
+) -> Result<Refined, DareError> {
+    let mut best = evaluate(a, b, q, r, k)?;
+    let mut refinements = 0;
+    while refinements < opts.max_refinements && best.residual > 2.0 * best.eval_floor {
+        let ac = a + b * &best.l;
+        let Some(e) = solve_stein(&ac, &best.res) else {
+            break;
+        };
+        let mut k_next = &best.k + e;
+        symmetrize(&mut k_next);
+        let Ok(next) = evaluate(a, b, q, r, k_next) else {
+            break;
+        };
+        // A non-finite step is never taken.
+        if next.residual.is_nan() || next.residual >= best.residual {
+            break;
+        }
+        best = next;
+        refinements += 1;
+    }
+    let ac = a + b * &best.l;
+    let eye = DMatrix::identity(ac.nrows(), ac.ncols());
+    let condition = solve_stein(&ac, &eye)
+        .and_then(|p| super::spectral_norm(&p))
+        .unwrap_or(f64::INFINITY);
+    // An exactly rounded K (relative error eps per entry) has a residual
+    // up to eps ||K|| (1 + ||Ac||^2): a strongly non-normal closed loop
+    // amplifies the rounding of K itself.
+    let acn = ac.norm();
+    let floor = best.eval_floor + ac.nrows() as f64 * f64::EPSILON * (1.0 + acn * acn);
+    Ok(Refined {
+        k: best.k,
+        l: best.l,
+        residual: best.residual,
+        floor,
+        condition,
+        refinements,
+    })
+}
+
+/// K with its gain, residual matrix and rounding level.
+struct Evaluated {
+    k: DMatrix<f64>,
+    l: DMatrix<f64>,
+    res: DMatrix<f64>,
+    residual: f64,
+    /// The rounding level of evaluating the residual's terms.
+    eval_floor: f64,
+}
+
+/// `L = -(B'KB + R)^-1 B'KA`, the residual `Res = Q + A'KA + A'KB L - K`,
+/// its relative norm `||Res||_F / ||K||_F`, and the rounding level of that
+/// evaluation.
+fn evaluate(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    k: DMatrix<f64>,
+) -> Result<Evaluated, DareError> {
+    // Explicit transposes: `*` goes through matrixmultiply for larger
+    // dynamic sizes, `tr_mul` does not.
+    let (at, bt) = (a.transpose(), b.transpose());
+    let kb = &k * b;
+    let ka = &k * a;
+    // S = B'KB + R.
+    let mut s = &bt * &kb;
+    s += r;
+    symmetrize(&mut s);
+    let s_chol = s
+        .cholesky()
+        .ok_or(DareError::NotPositiveDefinite { which: "B'KB + R" })?;
+    let mut l = &bt * &ka;
+    s_chol.solve_mut(&mut l);
+    l.neg_mut();
+    // Res = ((Q + A'KA) + (A'KB) L) - K.
+    let atka = &at * &ka;
+    let atkbl = (&at * &kb) * &l;
+    let mut res = atka.clone();
+    res += q;
+    res += &atkbl;
+    res -= &k;
+    symmetrize(&mut res);
+    let knorm = k.norm();
+    let (residual, eval_floor) = if knorm > 0.0 {
+        let terms = q.norm() + atka.norm() + atkbl.norm() + knorm;
+        (
+            res.norm() / knorm,
+            k.nrows() as f64 * f64::EPSILON * terms / knorm,
+        )
+    } else {
+        (f64::INFINITY, f64::EPSILON)
+    };
+    Ok(Evaluated {
         k,
         l,
-        closed_loop_rho: rho,
+        res,
         residual,
-        iterations,
+        eval_floor,
     })
+}
+
+/// The Stein (discrete Lyapunov) equation `X - M' X M = W` by Smith
+/// doubling, `X <- X + M' X M`, `M <- M M`, for `rho(M) < 1`; `None` when
+/// it does not converge in 64 doublings or leaves the finite range.
+fn solve_stein(m: &DMatrix<f64>, w: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let mut x = w.clone();
+    let mut mk = m.clone();
+    for _ in 0..64 {
+        let step = mk.transpose() * &x * &mk;
+        let (sn, xn) = (step.norm(), x.norm());
+        x += &step;
+        if !sn.is_finite() || !xn.is_finite() {
+            return None;
+        }
+        if sn <= f64::EPSILON * xn * 1e-2 || sn == 0.0 {
+            symmetrize(&mut x);
+            return Some(x);
+        }
+        mk = &mk * &mk;
+    }
+    None
 }
 
 /// SDA from `A_0 = a`, `G_0 = g`, `H_0 = h`: returns `H_j` at convergence
@@ -350,43 +550,6 @@ where
         }
     }
     Ok((h, iterations))
-}
-
-/// `L = -(B'KB + R)^-1 B'KA` and the relative DARE residual of `K`.
-fn gain_and_residual(
-    a: &DMatrix<f64>,
-    b: &DMatrix<f64>,
-    q: &DMatrix<f64>,
-    r: &DMatrix<f64>,
-    k: &DMatrix<f64>,
-) -> Result<(DMatrix<f64>, f64), DareError> {
-    // Explicit transposes: `*` goes through matrixmultiply for larger
-    // dynamic sizes, `tr_mul` does not.
-    let (at, bt) = (a.transpose(), b.transpose());
-    let kb = k * b;
-    let ka = k * a;
-    // S = B'KB + R.
-    let mut s = &bt * &kb;
-    s += r;
-    symmetrize(&mut s);
-    let s_chol = s
-        .cholesky()
-        .ok_or(DareError::NotPositiveDefinite { which: "B'KB + R" })?;
-    let mut l = &bt * &ka;
-    s_chol.solve_mut(&mut l);
-    l.neg_mut();
-    // Res = ((Q + A'KA) + (A'KB) L) - K.
-    let mut res = &at * &ka;
-    res += q;
-    res += &(&at * &kb) * &l;
-    res -= k;
-    let knorm = k.norm();
-    let residual = if knorm > 0.0 {
-        res.norm() / knorm
-    } else {
-        f64::INFINITY
-    };
-    Ok((l, residual))
 }
 
 /// `m <- (m + m') / 2`.
@@ -514,6 +677,61 @@ mod tests {
             solved >= 500 && refused >= 200,
             "solved {solved}, refused {refused}"
         );
+    }
+
+    #[test]
+    fn newton_refinement_repairs_a_perturbed_solution() {
+        let s = crate::system::System::paper();
+        let opts = DareOptions::default();
+        let exact = solve_dare(&s.a, &s.b, &s.q, &s.r).unwrap();
+        assert!(exact.residual <= opts.residual_slack * exact.residual_floor);
+        // A doubling answer off by 1e-6 relative: two or three Newton steps
+        // bring it back to the rounding level.
+        let perturbed = &exact.k * (1.0 + 1e-6);
+        let refined = refine(&s.a, &s.b, &s.q, &s.r, perturbed, opts).unwrap();
+        assert!(refined.refinements >= 2, "{} steps", refined.refinements);
+        assert!(
+            refined.residual <= 10.0 * refined.floor,
+            "residual {:e}, floor {:e}",
+            refined.residual,
+            refined.floor
+        );
+        assert!((&refined.k - &exact.k).amax() <= 1e-12 * exact.k.amax());
+        // The condition estimate is ||P||, P - Ac' P Ac = I: at least 1.
+        assert!(exact.condition >= 1.0 && exact.condition < 100.0);
+    }
+
+    #[test]
+    fn stein_solution_satisfies_its_equation() {
+        let m = DMatrix::from_row_slice(2, 2, &[0.9, 5.0, 0.0, -0.5]);
+        let w = DMatrix::from_row_slice(2, 2, &[2.0, 0.3, 0.3, 1.0]);
+        let x = solve_stein(&m, &w).unwrap();
+        let res = &x - m.transpose() * &x * &m - &w;
+        assert!(res.amax() <= 1e-12 * x.amax(), "{res}");
+        // rho(M) >= 1: no solution by doubling.
+        let unstable = DMatrix::from_row_slice(1, 1, &[1.01]);
+        assert!(solve_stein(&unstable, &DMatrix::identity(1, 1)).is_none());
+    }
+
+    #[test]
+    fn a_residual_above_its_rounding_level_is_inaccurate_with_the_reason() {
+        let s = crate::system::System::paper();
+        let opts = DareOptions {
+            residual_slack: 0.0,
+            ..DareOptions::default()
+        };
+        let err = solve_dare_with(&s.a, &s.b, &s.q, &s.r, opts).unwrap_err();
+        let DareError::Inaccurate {
+            residual,
+            floor,
+            condition,
+            ..
+        } = err
+        else {
+            panic!("{err:?}");
+        };
+        assert!(residual > 0.0 && floor > 0.0 && condition >= 1.0);
+        assert!(err.to_string().contains("condition estimate"), "{err}");
     }
 
     #[test]

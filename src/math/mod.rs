@@ -35,13 +35,23 @@ pub fn spectral_radius(m: &DMatrix<f64>) -> Option<f64> {
     if m.nrows() == 0 {
         return Some(0.0);
     }
-    let schur = Schur::try_new(m.clone(), f64::EPSILON, MAX_ITER)?;
-    let rho = schur
-        .complex_eigenvalues()
-        .iter()
-        .map(|z| z.norm())
-        .fold(0.0_f64, f64::max);
-    rho.is_finite().then_some(rho)
+    // nalgebra's Schur iteration occasionally fails to converge on a
+    // harmless matrix (a 3 x 3 closed loop with eigenvalues 0.11 and
+    // -0.27, found by the property tests, is one); the transpose and an
+    // orthogonal similarity have the same eigenvalues and are tried next.
+    let n = m.nrows();
+    let v = nalgebra::DVector::from_fn(n, |i, _| 1.0 + i as f64);
+    let house = DMatrix::identity(n, n) - &v * v.transpose() * (2.0 / v.norm_squared());
+    let candidates = [m.clone(), m.transpose(), &house * m * &house];
+    candidates.into_iter().find_map(|c| {
+        let schur = Schur::try_new(c, f64::EPSILON, MAX_ITER)?;
+        let rho = schur
+            .complex_eigenvalues()
+            .iter()
+            .map(|z| z.norm())
+            .fold(0.0_f64, f64::max);
+        rho.is_finite().then_some(rho)
+    })
 }
 
 /// Spectral norm (largest singular value), or `None` for non-finite input.
@@ -79,6 +89,28 @@ mod tests {
         assert!((spectral_radius(&j).unwrap() - 0.5).abs() < 1e-7);
         let bad = DMatrix::from_row_slice(1, 1, &[f64::NAN]);
         assert!(spectral_radius(&bad).is_none());
+    }
+
+    #[test]
+    fn spectral_radius_survives_a_matrix_schur_does_not_converge_on() {
+        // nalgebra's Schur iteration fails on this closed loop itself.
+        let m = DMatrix::from_row_slice(
+            3,
+            3,
+            &[
+                1.4424120656547917e-1,
+                -2.11337238766708e-1,
+                5.705348239177621e-2,
+                2.661524130306483e-1,
+                -1.7238766194655863e-1,
+                2.956855804174745e-1,
+                -1.0952528727486022e-1,
+                2.259672987852898e-1,
+                -9.688933016054846e-2,
+            ],
+        );
+        let rho = spectral_radius(&m).expect("eigenvalues of a finite 3 x 3 matrix");
+        assert!((rho - 0.27044280741641524).abs() < 1e-12, "{rho}");
     }
 
     #[test]

@@ -1,0 +1,4 @@
+//! Helpers shared by the integration-test crates (`mod support;`).
+#![allow(dead_code)]
+
+pub mod props;
