@@ -7,8 +7,13 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Version of this protocol; a sample with another version is refused.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// Version of this protocol. Version 2 adds the telemetry service (the
+/// plant reports the latency of every step it resolved); the state, input
+/// and gain layouts are those of version 1.
+pub const PROTOCOL_VERSION: u32 = 2;
+/// The oldest version still accepted: a version 1 plant publishes no
+/// telemetry, so the service cannot report its per-step latency (and says so).
+pub const MIN_PROTOCOL_VERSION: u32 = 1;
 
 /// Largest state dimension p a loop carries.
 pub const MAX_STATES: usize = 16;
@@ -110,12 +115,44 @@ pub struct GainMsg {
     pub l: [f64; MAX_STATES * MAX_INPUTS],
 }
 
+/// TelemetryMsg status: the input arrived before the deadline.
+pub const TELEMETRY_ON_TIME: u32 = 0;
+/// TelemetryMsg status: the input arrived after the deadline (true latency).
+pub const TELEMETRY_LATE: u32 = 1;
+/// TelemetryMsg status: the input never arrived (latency = the deadline).
+pub const TELEMETRY_CENSORED: u32 = 2;
+
+/// Plant -> service (protocol version 2): the latency of one step, sent
+/// once the step is resolved (at once when the input came in time; when
+/// the late input arrives; when the step is given up as censored).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerTelemetry")]
+pub struct TelemetryMsg {
+    /// `step`: the step described; `timestamp_ns`: when this was published.
+    pub header: Header,
+    /// The plant session (as in its states).
+    pub session: u64,
+    /// x(step) published -> u(step) received, or the deadline when censored.
+    pub latency_ns: u64,
+    /// [`TELEMETRY_ON_TIME`], [`TELEMETRY_LATE`] or [`TELEMETRY_CENSORED`].
+    pub status: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Steps resolved so far in this session, this one included (a gap
+    /// tells the receiver that telemetry was lost).
+    pub resolved_steps: u64,
+    /// Ticks skipped so far in this session (overrun policy `skip`).
+    pub skipped_ticks: u64,
+}
+
 /// Service names of one loop, all under `stabilizer/<loop>/`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
     pub state: String,
     pub input: String,
     pub gain: String,
+    pub telemetry: String,
     pub state_event: String,
     pub input_event: String,
 }
@@ -124,9 +161,11 @@ pub struct ServiceNames {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProtocolError {
     #[error(
-        "protocol version {got} is not supported (this build speaks version {PROTOCOL_VERSION}); update the sender or this service"
+        "protocol version {got} is not supported (this build speaks versions {MIN_PROTOCOL_VERSION} to {PROTOCOL_VERSION}); update the sender or this service"
     )]
     Version { got: u32 },
+    #[error("telemetry status {0} is unknown (0 = on time, 1 = late, 2 = censored)")]
+    TelemetryStatus(u32),
     #[error(
         "dimensions p = {p}, r = {r} are out of range (1..={MAX_STATES} states, 1..={MAX_INPUTS} inputs)"
     )]
@@ -161,6 +200,7 @@ impl ServiceNames {
             state: format!("{base}/state"),
             input: format!("{base}/input"),
             gain: format!("{base}/gain"),
+            telemetry: format!("{base}/telemetry"),
             state_event: format!("{base}/state.event"),
             input_event: format!("{base}/input.event"),
         })
@@ -183,8 +223,21 @@ pub fn validate_loop_name(name: &str) -> Result<(), ProtocolError> {
 
 impl Header {
     pub fn new(p: usize, r: usize, step: u64, timestamp_ns: u64, flags: u32) -> Self {
+        Self::with_version(PROTOCOL_VERSION, p, r, step, timestamp_ns, flags)
+    }
+
+    /// A header of protocol `version` (the controller answers a plant in
+    /// the plant's own version).
+    pub fn with_version(
+        version: u32,
+        p: usize,
+        r: usize,
+        step: u64,
+        timestamp_ns: u64,
+        flags: u32,
+    ) -> Self {
         Header {
-            version: PROTOCOL_VERSION,
+            version,
             p: p as u32,
             r: r as u32,
             flags,
@@ -198,7 +251,7 @@ impl Header {
         &self,
         expect: Option<(usize, usize)>,
     ) -> Result<(usize, usize), ProtocolError> {
-        if self.version != PROTOCOL_VERSION {
+        if !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&self.version) {
             return Err(ProtocolError::Version { got: self.version });
         }
         let (p, r) = (self.p as usize, self.r as usize);
@@ -322,6 +375,42 @@ impl GainMsg {
     }
 }
 
+impl TelemetryMsg {
+    pub fn new(
+        header: Header,
+        session: u64,
+        latency_ns: u64,
+        status: u32,
+        resolved_steps: u64,
+        skipped_ticks: u64,
+    ) -> Self {
+        TelemetryMsg {
+            header,
+            session,
+            latency_ns,
+            status,
+            reserved: 0,
+            resolved_steps,
+            skipped_ticks,
+        }
+    }
+
+    /// Validates the header (version 2 or later: telemetry is new in 2)
+    /// and the status.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<(), ProtocolError> {
+        self.header.validate(expect)?;
+        if self.header.version < 2 {
+            return Err(ProtocolError::Version {
+                got: self.header.version,
+            });
+        }
+        if self.status > TELEMETRY_CENSORED {
+            return Err(ProtocolError::TelemetryStatus(self.status));
+        }
+        Ok(())
+    }
+}
+
 /// Decodes raw bytes as a payload (for fuzzing and foreign senders): `None`
 /// if the length is wrong. The result still has to be validated.
 pub fn state_from_bytes(bytes: &[u8]) -> Option<StateMsg> {
@@ -330,6 +419,11 @@ pub fn state_from_bytes(bytes: &[u8]) -> Option<StateMsg> {
 
 /// See [`state_from_bytes`].
 pub fn input_from_bytes(bytes: &[u8]) -> Option<InputMsg> {
+    from_bytes(bytes)
+}
+
+/// See [`state_from_bytes`].
+pub fn telemetry_from_bytes(bytes: &[u8]) -> Option<TelemetryMsg> {
     from_bytes(bytes)
 }
 
@@ -368,6 +462,28 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GainMsg, l), 64);
         assert_eq!(std::mem::offset_of!(StateMsg, session), 48);
         assert_eq!(std::mem::offset_of!(GainMsg, session), 56);
+        assert_eq!(size_of::<TelemetryMsg>(), 32 + 8 + 8 + 4 + 4 + 8 + 8);
+        assert_eq!(std::mem::offset_of!(TelemetryMsg, latency_ns), 40);
+        assert_eq!(std::mem::offset_of!(TelemetryMsg, status), 48);
+        assert_eq!(std::mem::offset_of!(TelemetryMsg, resolved_steps), 56);
+    }
+
+    #[test]
+    fn version_1_samples_are_accepted_and_telemetry_needs_version_2() {
+        let mut h = Header::new(3, 1, 0, 0, 0);
+        h.version = 1;
+        let s = StateMsg::new(h, 1000, 0, 1, &[0.0; 3]);
+        assert!(s.validate(None).is_ok());
+        let t = TelemetryMsg::new(h, 1, 10, TELEMETRY_ON_TIME, 1, 0);
+        assert_eq!(t.validate(None), Err(ProtocolError::Version { got: 1 }));
+        let t = TelemetryMsg::new(Header::new(3, 1, 0, 0, 0), 1, 10, 3, 1, 0);
+        assert_eq!(t.validate(None), Err(ProtocolError::TelemetryStatus(3)));
+        h.version = 3;
+        assert!(
+            StateMsg::new(h, 1000, 0, 1, &[0.0; 3])
+                .validate(None)
+                .is_err()
+        );
     }
 
     #[test]

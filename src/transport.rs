@@ -13,7 +13,7 @@ use iceoryx2::node::NodeView;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::protocol::{GainMsg, InputMsg, ProtocolError, ServiceNames, StateMsg};
+use crate::protocol::{GainMsg, InputMsg, ProtocolError, ServiceNames, StateMsg, TelemetryMsg};
 
 /// The iceoryx2 service flavour used everywhere (inter-process, ports are
 /// used from the thread that created them).
@@ -25,6 +25,9 @@ pub type Sample<T> = iceoryx2::sample::Sample<Svc, T, ()>;
 /// Subscriber buffer of the state service: the estimator may fall this many
 /// samples behind before the oldest are overwritten (and counted as lost).
 pub const STATE_BUFFER: usize = 8192;
+/// Telemetry samples a subscriber keeps (the estimator polls every
+/// millisecond; 4096 cover seconds of a stalled estimator at 1 kHz).
+pub const TELEMETRY_BUFFER: usize = 4096;
 /// Gains kept for late or restarted controllers.
 pub const GAIN_HISTORY: usize = 8;
 
@@ -91,6 +94,7 @@ pub struct Transport {
     state: PubSub<StateMsg>,
     input: PubSub<InputMsg>,
     gain: PubSub<GainMsg>,
+    telemetry: PubSub<TelemetryMsg>,
     state_event: EventService,
     input_event: EventService,
     cleaned: u64,
@@ -151,6 +155,7 @@ impl Transport {
         let state = Self::pubsub::<StateMsg>(&node, &names.state, STATE_BUFFER, 0)?;
         let input = Self::pubsub::<InputMsg>(&node, &names.input, 64, 0)?;
         let gain = Self::pubsub::<GainMsg>(&node, &names.gain, 64, GAIN_HISTORY)?;
+        let telemetry = Self::pubsub::<TelemetryMsg>(&node, &names.telemetry, TELEMETRY_BUFFER, 0)?;
         let state_event = Self::event(&node, &names.state_event)?;
         let input_event = Self::event(&node, &names.input_event)?;
         Ok(Transport {
@@ -161,6 +166,7 @@ impl Transport {
             state,
             input,
             gain,
+            telemetry,
             state_event,
             input_event,
             cleaned,
@@ -292,6 +298,14 @@ impl Transport {
 
     pub fn gain_publisher(&self) -> Result<Publisher<GainMsg>, TransportError> {
         self.publisher(&self.gain, &self.names.gain)
+    }
+
+    pub fn telemetry_publisher(&self) -> Result<Publisher<TelemetryMsg>, TransportError> {
+        self.publisher(&self.telemetry, &self.names.telemetry)
+    }
+
+    pub fn telemetry_subscriber(&self) -> Result<Subscriber<TelemetryMsg>, TransportError> {
+        self.subscriber(&self.telemetry, &self.names.telemetry, TELEMETRY_BUFFER)
     }
 
     pub fn gain_subscriber(&self) -> Result<Subscriber<GainMsg>, TransportError> {

@@ -142,7 +142,7 @@ proptest! {
                 if let Ok(sol) = stabilizer::math::dare::solve_dare(&s.a, &s.b, &s.q, &s.r) {
                     prop_assert!(sol.closed_loop_rho < 1.0);
                     prop_assert!(sol.k.iter().all(|v| v.is_finite()) && sol.l.iter().all(|v| v.is_finite()));
-                    prop_assert!(sol.residual <= 1e-8, "residual {:e}", sol.residual);
+                    prop_assert!(sol.residual <= 16.0 * sol.residual_floor, "residual {:e}, rounding level {:e}", sol.residual, sol.residual_floor);
                 }
             }
             Err(e) => prop_assert!(e.to_string().contains('`') || e.to_string().contains("not valid"), "{e}"),

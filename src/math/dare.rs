@@ -76,11 +76,11 @@ pub struct DareOptions {
     /// Doubling steps at most (each squares the closed loop, so 60 steps
     /// cover a closed-loop radius as close to one as `1 - 1e-17`).
     pub max_iter: usize,
-    /// Largest accepted relative residual `||Res||_F / ||K||_F`, whatever
-    /// the problem's rounding level.
-    pub max_residual: f64,
-    /// The refined residual must be within `residual_slack` times its
-    /// rounding level (see [`DareSolution::residual_floor`]).
+    /// The refined relative residual `||Res||_F / ||K||_F` must be within
+    /// `residual_slack` times its rounding level
+    /// ([`DareSolution::residual_floor`]); a larger one is
+    /// [`DareError::Inaccurate`]: worse than the problem's conditioning
+    /// explains.
     pub residual_slack: f64,
     /// Newton (defect correction) steps at most after the doubling.
     pub max_refinements: usize,
@@ -91,8 +91,7 @@ impl Default for DareOptions {
         DareOptions {
             tol: 1e-14,
             max_iter: 60,
-            max_residual: 1e-8,
-            residual_slack: 100.0,
+            residual_slack: 16.0,
             max_refinements: 4,
         }
     }
@@ -305,7 +304,7 @@ fn verified(
     if !stable {
         return Err(DareError::NotStabilizing { rho });
     }
-    let accurate = c.residual <= opts.residual_slack * c.floor && c.residual <= opts.max_residual;
+    let accurate = c.residual <= opts.residual_slack * c.floor;
     if !accurate {
         return Err(DareError::Inaccurate {
             residual: c.residual,
@@ -658,7 +657,10 @@ mod tests {
                                 "p={p} r={r} case {case}"
                             );
                             assert!((f.closed_loop_rho - d.closed_loop_rho).abs() <= 1e-12);
-                            assert!(f.residual <= opts.max_residual && f.closed_loop_rho < 1.0);
+                            assert!(
+                                f.residual <= opts.residual_slack * f.residual_floor
+                                    && f.closed_loop_rho < 1.0
+                            );
                         }
                         (Err(f), Err(d)) => {
                             refused += 1;

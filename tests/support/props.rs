@@ -46,3 +46,26 @@ pub fn config(cases: u32) -> Config {
         },
     }
 }
+
+/// In fresh-seed mode, prints each new worst value of `what` (with the case
+/// that produced it) to stderr, so a long exploration ends with the worst
+/// case it saw (run with `--nocapture`). Silent in the fixed-seed mode.
+pub fn track_worst(what: &'static str, value: f64, case: impl FnOnce() -> String) {
+    use std::collections::BTreeMap;
+    use std::sync::Mutex;
+    static WORST: Mutex<BTreeMap<&'static str, (f64, u64)>> = Mutex::new(BTreeMap::new());
+    if std::env::var_os(FRESH_VAR).is_none() {
+        return;
+    }
+    let Ok(mut worst) = WORST.lock() else { return };
+    let entry = worst.entry(what).or_insert((f64::NEG_INFINITY, 0));
+    entry.1 += 1;
+    if value > entry.0 {
+        entry.0 = value;
+        eprintln!(
+            "worst {what} after {} cases: {value:e} at {}",
+            entry.1,
+            case()
+        );
+    }
+}
