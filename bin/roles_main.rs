@@ -27,6 +27,7 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             period_ns: cfg.period_ns(),
             wait: cfg.wait,
             miss_policy: cfg.miss_policy,
+            overrun: cfg.overrun,
             max_steps: args.max_steps,
             min_subscribers: args.min_subscribers,
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),
@@ -79,6 +80,10 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
             safety_bound: cfg.safety_bound,
             input_bound: cfg.input_bound,
+            inject_delay: (cfg.faults.controller_delay_us > 0).then_some((
+                cfg.faults.controller_delay_us * 1000,
+                cfg.faults.controller_delay_every,
+            )),
         };
         let report = run_controller(&opts)?;
         eprintln!(

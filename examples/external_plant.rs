@@ -14,13 +14,20 @@
 //! (10 steps never published), `silent` (no state for `--silent-ms`, then on
 //! as before), `diverge` (the state is multiplied by 10 every step),
 //! `exit` (the process ends without a word, like a crash).
+//!
+//! It speaks protocol version 2: after each step it publishes the step's
+//! latency on the telemetry service (late inputs matched to their step,
+//! never-answered steps censored at the deadline, by
+//! `stabilizer::latency::StepLatencies`). `--protocol 1` makes it an old
+//! plant that sends no telemetry.
 
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
+use stabilizer::latency::{Resolved, StepLatencies};
 use stabilizer::protocol::{
     Header, INPUT_FLAG_FINAL, InputMsg, PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP,
-    ServiceNames, StateMsg,
+    ServiceNames, StateMsg, TelemetryMsg,
 };
 
 const P: usize = 3;
@@ -37,6 +44,7 @@ struct Args {
     at: u64,
     silent_ms: u64,
     max_steps: u64,
+    protocol: u32,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -49,6 +57,7 @@ fn parse_args() -> Result<Args, String> {
         at: 100,
         silent_ms: 500,
         max_steps: 1_000_000,
+        protocol: PROTOCOL_VERSION,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -66,9 +75,15 @@ fn parse_args() -> Result<Args, String> {
             "--max-steps" => {
                 a.max_steps = value()?.parse().map_err(|e| format!("--max-steps: {e}"))?
             }
+            "--protocol" => {
+                a.protocol = value()?.parse().map_err(|e| format!("--protocol: {e}"))?;
+                if !(1..=PROTOCOL_VERSION).contains(&a.protocol) {
+                    return Err(format!("--protocol: 1 to {PROTOCOL_VERSION}"));
+                }
+            }
             "--help" | "-h" => {
                 println!(
-                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N]"
+                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N] [--protocol 1|2]"
                 );
                 std::process::exit(0);
             }
@@ -120,6 +135,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         ))?)
         .create::<ipc::Service>()?;
     let _ = node.wait(Duration::ZERO); // install the SIGINT/SIGTERM handler now
+    stabilizer::clock::set_timer_slack_ns(1); // precise wake-ups
     // The same service settings as docs/PROTOCOL.md, or opening fails.
     let state_svc = node
         .service_builder(&ServiceName::new(&names.state)?)
@@ -139,6 +155,15 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         .subscriber_max_buffer_size(64)
         .history_size(0)
         .open_or_create()?;
+    let telemetry_svc = node
+        .service_builder(&ServiceName::new(&names.telemetry)?)
+        .publish_subscribe::<TelemetryMsg>()
+        .max_publishers(1)
+        .max_subscribers(8)
+        .max_nodes(16)
+        .subscriber_max_buffer_size(4096)
+        .history_size(0)
+        .open_or_create()?;
     let state_evt = node
         .service_builder(&ServiceName::new(&names.state_event)?)
         .event()
@@ -148,6 +173,37 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         .event()
         .open_or_create()?;
     let publisher = state_svc.publisher_builder().create()?;
+    let telemetry = if args.protocol >= 2 {
+        Some(telemetry_svc.publisher_builder().create()?)
+    } else {
+        None
+    };
+    let mut steps = StepLatencies::new();
+    let mut resolved: Vec<Resolved> = Vec::new();
+    // Publishes the steps resolved since the last call (protocol 2 only).
+    let send_telemetry = |steps: &StepLatencies,
+                          resolved: &mut Vec<Resolved>,
+                          session: u64|
+     -> Result<(), Box<dyn std::error::Error>> {
+        let Some(tp) = &telemetry else {
+            resolved.clear();
+            return Ok(());
+        };
+        let total = steps.counts().total();
+        let n = resolved.len() as u64;
+        for (i, res) in resolved.drain(..).enumerate() {
+            let msg = TelemetryMsg::new(
+                Header::new(P, R, res.step, monotonic_ns(), 0),
+                session,
+                res.latency_ns,
+                res.status.code(),
+                total - n + 1 + i as u64,
+                0,
+            );
+            tp.loan_uninit()?.write_payload(msg).send()?;
+        }
+        Ok(())
+    };
     let subscriber = input_svc.subscriber_builder().create()?;
     let notifier = state_evt.notifier_builder().create()?;
     let listener = input_evt.listener_builder().create()?;
@@ -205,11 +261,13 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         if at && mode == "skip" {
             step += 10;
         }
-        let mut header = Header::new(
+        let pub_ts = monotonic_ns();
+        let mut header = Header::with_version(
+            args.protocol,
             P,
             R,
             step,
-            monotonic_ns(),
+            pub_ts,
             if missed { STATE_FLAG_MISSED_INPUT } else { 0 },
         );
         let mut xs = x;
@@ -220,7 +278,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             header.p = 2;
         }
         if at && mode == "version" {
-            header.version = PROTOCOL_VERSION + 98;
+            header.version = 99;
         }
         if at && mode == "backwards" {
             header.step = step.saturating_sub(5);
@@ -238,31 +296,48 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         let deadline = tick + period - (period / 10).min(20_000);
         let spin_until = monotonic_ns() + 50_000;
         let mut got: Option<InputMsg> = None;
+        let mut late_arrival = None;
+        let mut final_seen = false;
         loop {
             while let Some(s) = subscriber.receive()? {
                 let m: InputMsg = *s;
-                if m.validate(Some((P, R))).is_ok() && m.header.step == step {
+                let recv = monotonic_ns();
+                if m.validate(Some((P, R))).is_err() {
+                    continue;
+                }
+                if m.header.step <= step && m.header.flags & INPUT_FLAG_FINAL != 0 {
+                    final_seen = true; // the run is over, however late the news
+                }
+                if m.header.step == step && recv <= deadline {
                     got = Some(m);
+                    steps.on_time(step, recv - pub_ts, &mut resolved);
+                } else if m.header.step == step {
+                    // Seen only after the deadline: a miss with its true latency.
+                    late_arrival = Some(recv);
+                } else if m.header.step < step {
+                    // A late input for a step that missed its deadline.
+                    steps.late_input(m.header.step, recv, &mut resolved);
                 }
             }
             let now = monotonic_ns();
-            if got.is_some() || now >= deadline {
+            if got.is_some() || late_arrival.is_some() || now >= deadline {
                 break;
             }
             if now < spin_until {
                 std::hint::spin_loop();
             } else {
-                let wait = (deadline - now).min(1_000_000);
-                match listener.timed_wait(|_| {}, Duration::from_nanos(wait)) {
-                    Ok(_) => {}
-                    Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {
-                        return Ok(()); // Ctrl-C: go silent
-                    }
-                    Err(e) => return Err(e.into()),
+                // Until 100 us before the deadline (then spin), waking at
+                // least every millisecond to poll in case nobody notifies.
+                // iceoryx2's timed_wait oversleeps short timeouts by
+                // milliseconds; this helper waits precisely (ppoll).
+                let until = (deadline - 100_000.min(deadline - now)).min(now + 1_000_000);
+                stabilizer::transport::wait_listener_until(&listener, until)?;
+                if node.wait(Duration::ZERO).is_err() {
+                    return Ok(()); // Ctrl-C: go silent
                 }
             }
         }
-        let mut final_input = false;
+        let mut final_input = final_seen;
         if got.is_none() && input_svc.dynamic_config().number_of_publishers() == 0 {
             if controller_gone_since
                 .get_or_insert_with(Instant::now)
@@ -280,13 +355,18 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                 u.copy_from_slice(&m.u[..R]);
                 applied = m.gain_id;
                 missed = false;
-                final_input = m.header.flags & INPUT_FLAG_FINAL != 0;
+                final_input |= m.header.flags & INPUT_FLAG_FINAL != 0;
             }
             None => {
                 applied = 0;
                 missed = true;
+                steps.missed(step, pub_ts, deadline, &mut resolved);
+                if let Some(arrival) = late_arrival {
+                    steps.late_input(step, arrival, &mut resolved);
+                }
             }
         }
+        send_telemetry(&steps, &mut resolved, session)?;
         let mut next = [0.0; P];
         for i in 0..P {
             next[i] = (0..P).map(|j| A[i][j] * x[j]).sum::<f64>()
@@ -299,8 +379,10 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         x = next;
         step += 1;
         if final_input || step >= args.max_steps {
+            steps.finish(&mut resolved);
+            send_telemetry(&steps, &mut resolved, session)?;
             let stop = StateMsg::new(
-                Header::new(P, R, step, monotonic_ns(), STATE_FLAG_STOP),
+                Header::with_version(args.protocol, P, R, step, monotonic_ns(), STATE_FLAG_STOP),
                 period,
                 applied,
                 session,

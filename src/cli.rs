@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use crate::algorithm::Method;
-use crate::config::{ConfigError, LoopConfig, MissPolicy, WaitStrategy};
+use crate::config::{ConfigError, LoopConfig, MissPolicy, Overrun, WaitStrategy};
 
 /// Options every loop process and the launcher understand.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -27,6 +27,10 @@ pub struct LoopArgs {
     /// Input the plant applies when u(t) misses its deadline.
     #[arg(long, value_enum)]
     pub miss_policy: Option<MissPolicy>,
+    /// After the plant was descheduled past whole ticks: skip them (keep
+    /// the grid, count them) or catch up (publish the owed ticks back to back).
+    #[arg(long, value_enum)]
+    pub overrun: Option<Overrun>,
     /// Steps to keep running after the learned gain is applied.
     #[arg(long)]
     pub settle_steps: Option<u64>,
@@ -87,6 +91,9 @@ impl LoopArgs {
         }
         if let Some(v) = self.miss_policy {
             c.miss_policy = v;
+        }
+        if let Some(v) = self.overrun {
+            c.overrun = v;
         }
         if let Some(v) = self.settle_steps {
             c.settle_steps = v;

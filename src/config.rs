@@ -6,6 +6,7 @@
 //! rate_hz = 1000.0       # plant tick rate
 //! wait = "adaptive"      # spin | event | adaptive
 //! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
+//! overrun = "skip"       # skip | catch-up: after a stall past whole ticks
 //! settle_steps = 1000    # steps to keep running after the learned gain is applied
 //! seed = 1
 //! safety_bound = 1e100   # the plant stops ("diverged") when ||x|| exceeds it
@@ -16,6 +17,10 @@
 //! episodes = 4           # k
 //! sigma = 1.0
 //! horizon = 200          # T
+//!
+//! [faults]               # deliberate faults, for testing the reports (off by default)
+//! controller_delay_us = 0     # the controller delays its input by this much...
+//! controller_delay_every = 0  # ...on every n-th state
 //!
 //! [system]               # the simulated plant; same keys as a system file
 //! a = [[...]]            # (or `system_file = "path.toml"` at top level)
@@ -61,6 +66,29 @@ pub enum MissPolicy {
     Zero,
 }
 
+/// What the plant does after it was descheduled past whole ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Overrun {
+    /// Keep the tick grid: the ticks that passed are stepped with the miss
+    /// policy's input without publishing (the plant evolves as a physical
+    /// one would), counted as skipped, and the next state is published on
+    /// the next tick of the grid. No burst.
+    Skip,
+    /// Publish every owed tick back to back until the loop is on time again
+    /// (a burst of states at the rate the loop can take).
+    CatchUp,
+}
+
+impl Overrun {
+    pub fn name(self) -> &'static str {
+        match self {
+            Overrun::Skip => "skip",
+            Overrun::CatchUp => "catch-up",
+        }
+    }
+}
+
 /// `[estimator]` section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -90,6 +118,17 @@ impl Default for EstimatorSection {
     }
 }
 
+/// `[faults]` section: deliberate faults, for testing what the reports
+/// say about them (timing accounting, miss policy). All off by default.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultSection {
+    /// The controller waits this many microseconds before publishing the
+    /// input of every `controller_delay_every`-th state (0: never).
+    pub controller_delay_us: u64,
+    pub controller_delay_every: u64,
+}
+
 /// The whole file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -99,6 +138,8 @@ pub struct LoopConfig {
     pub rate_hz: f64,
     pub wait: WaitStrategy,
     pub miss_policy: MissPolicy,
+    /// After a stall past whole ticks: skip them or catch up.
+    pub overrun: Overrun,
     pub settle_steps: u64,
     pub seed: u64,
     pub safety_bound: f64,
@@ -112,6 +153,7 @@ pub struct LoopConfig {
     pub plant_timeout_s: f64,
     pub system_file: Option<PathBuf>,
     pub estimator: EstimatorSection,
+    pub faults: FaultSection,
     /// Inline system (same keys as a system file).
     pub system: Option<toml::Table>,
 }
@@ -123,6 +165,7 @@ impl Default for LoopConfig {
             rate_hz: 1000.0,
             wait: WaitStrategy::Adaptive,
             miss_policy: MissPolicy::Hold,
+            overrun: Overrun::Skip,
             settle_steps: 1000,
             seed: 1,
             safety_bound: 1e100,
@@ -132,6 +175,7 @@ impl Default for LoopConfig {
             plant_timeout_s: 30.0,
             system_file: None,
             estimator: EstimatorSection::default(),
+            faults: FaultSection::default(),
             system: None,
         }
     }

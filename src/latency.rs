@@ -119,7 +119,7 @@ pub struct StepLatencyReport {
     /// Every step: on time, late (true arrival) and censored (at the deadline).
     pub all: LatencySummary,
     /// The late steps alone.
-    pub late: LatencySummary,
+    pub late_latency: LatencySummary,
     #[serde(flatten)]
     pub counts: StepCounts,
 }
@@ -194,7 +194,7 @@ impl StepLatencies {
     pub fn report(&self) -> StepLatencyReport {
         StepLatencyReport {
             all: self.all.summary(),
-            late: self.late_hist.summary(),
+            late_latency: self.late_hist.summary(),
             counts: self.counts,
         }
     }
@@ -271,7 +271,7 @@ impl TelemetryStats {
     pub fn report(&self) -> StepLatencyReport {
         StepLatencyReport {
             all: self.all.summary(),
-            late: self.late_hist.summary(),
+            late_latency: self.late_hist.summary(),
             counts: self.counts,
         }
     }
@@ -309,7 +309,11 @@ mod tests {
         assert_eq!(out[2].status, StepStatus::Censored);
         let rep = acc.report();
         assert_eq!(rep.all.count, 5);
-        assert_eq!(rep.late.count, 1);
+        // The report survives its JSON form (the launcher reads it back).
+        let back: StepLatencyReport =
+            serde_json::from_str(&serde_json::to_string(&rep).unwrap()).unwrap();
+        assert_eq!(back, rep);
+        assert_eq!(rep.late_latency.count, 1);
         // The worst step is in the distribution, not dropped.
         assert!(rep.all.max >= 1_500_000);
     }

@@ -115,8 +115,22 @@ pub struct RunReport {
     /// norm settled after the switch.
     pub stabilized: bool,
     pub steps: u64,
+    /// Steps whose input missed its deadline (late + censored).
     pub deadline_misses: u64,
+    /// x(t) published -> u(t) received, for every published state that
+    /// expected an answer: on time, late (its true arrival) and censored
+    /// (never answered, recorded at the deadline). `count` is all of them.
     pub latency_ns: LatencySummary,
+    /// The same split by kind (counts), with the late steps' distribution.
+    pub step_latency: crate::latency::StepLatencyReport,
+    /// Where the step latency comes from: `plant` (the built-in plant's own
+    /// report), `telemetry` (an external plant's protocol 2 telemetry), or
+    /// `none` (a protocol 1 plant reports no latency).
+    pub latency_source: String,
+    /// The controller's own time from receiving x(t) to publishing u(t).
+    pub controller_compute_ns: LatencySummary,
+    /// Ticks the plant skipped after stalls (`--overrun skip`).
+    pub skipped_ticks: u64,
     pub tick_jitter_ns: LatencySummary,
     /// Last exploration sample x(S + k n) published -> learned gain
     /// published (in shared memory, ready for the controller's next state).
@@ -442,10 +456,14 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         restarts,
         ..RunReport::default()
     };
+    rep.latency_source = "none".into();
     if let Some(p) = &plant {
         rep.steps = p.steps;
         rep.deadline_misses = p.deadline_misses;
         rep.latency_ns = p.latency_ns;
+        rep.step_latency = p.step_latency;
+        rep.latency_source = "plant".into();
+        rep.skipped_ticks = p.skipped_ticks;
         rep.tick_jitter_ns = p.tick_jitter_ns;
         rep.norm_at_switch = p.norm_at_switch;
         rep.settled_rms_norm = p.settled_rms_norm;
@@ -462,6 +480,15 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         rep.exploration_rms_norm = e.exploration_rms_norm;
         rep.steps_to_settle = e.steps_to_settle;
         rep.learned_applied_step = e.switch_step;
+        let timing = &e.plant_timing;
+        rep.deadline_misses = timing.missed_input_flags;
+        if let Some(lat) = timing.step_latency {
+            rep.latency_ns = lat.all;
+            rep.step_latency = lat;
+            rep.latency_source = "telemetry".into();
+            rep.deadline_misses = lat.counts.late + lat.counts.censored;
+            rep.skipped_ticks = timing.skipped_ticks;
+        }
         if e.plant_period_ns > 0 {
             rep.rate_hz = 1e9 / e.plant_period_ns as f64;
         }
@@ -489,6 +516,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         }
     }
     if let Some(c) = &controller {
+        rep.controller_compute_ns = c.compute_ns;
         rep.stop_reason = c.stop_reason.clone();
         rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
         rep.switches_on_schedule = c
@@ -615,22 +643,47 @@ impl RunReport {
             "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
         ));
-        if self.plant.is_some() {
-            s.push_str(&format!(
-                "step latency (x published -> u received): {}\n",
-                self.latency_ns.render()
-            ));
-            s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
-        } else {
-            s.push_str(
-                "step latency: measured by the external plant (not reported to this service)\n",
-            );
-            if let Some(c) = &self.controller {
+        let c = self.step_latency.counts;
+        match self.latency_source.as_str() {
+            "none" => {
+                let version = self
+                    .estimator
+                    .as_ref()
+                    .map_or(0, |e| e.plant_timing.protocol_version);
                 s.push_str(&format!(
-                    "controller compute (state in -> input out): {}\n",
-                    c.compute_ns.render()
+                    "step latency: not reported (the plant speaks protocol version {version}, which has no telemetry; version 2 plants report it); deadline misses from the plant's MISSED_INPUT flags\n"
                 ));
             }
+            source => {
+                s.push_str(&format!(
+                    "step latency (x published -> u received, every step{}): {}\n",
+                    if source == "telemetry" {
+                        ", as the plant reported it"
+                    } else {
+                        ""
+                    },
+                    self.latency_ns.render()
+                ));
+                s.push_str(&format!(
+                    "  {} on time, {} late (counted at their true arrival: {}), {} censored (never answered: counted at the deadline), {} ticks skipped\n",
+                    c.on_time,
+                    c.late,
+                    if c.late > 0 {
+                        format!("p50 {}, max {}", crate::report::fmt_ns(self.step_latency.late_latency.p50), crate::report::fmt_ns(self.step_latency.late_latency.max))
+                    } else {
+                        "-".into()
+                    },
+                    c.censored,
+                    self.skipped_ticks
+                ));
+            }
+        }
+        s.push_str(&format!(
+            "controller compute (x received -> u published): {}\n",
+            self.controller_compute_ns.render()
+        ));
+        if self.plant.is_some() {
+            s.push_str(&format!("tick jitter: {}\n", self.tick_jitter_ns.render()));
         }
         s.push_str(&format!(
             "gain switch: scheduled step {}, applied step {} (on schedule: {}); exploration switches on schedule: {}\n",

@@ -462,6 +462,20 @@ pub fn write_run_plot(
         }
     }
     lats.sort_by(f64::total_cmp);
+    // The distribution of every step (late and censored included) as the
+    // plant's histogram has it; the record alone knows only the steps
+    // answered in time.
+    let points: Vec<(f64, f64)> = match report.plant.as_ref().map(|p| &p.latency_cdf) {
+        Some(c) if !c.is_empty() => c.iter().map(|&(v, f)| (v.max(1) as f64, f)).collect(),
+        _ => {
+            let n = lats.len().max(1) as f64;
+            lats.iter()
+                .enumerate()
+                .map(|(i, &v)| (v, (i + 1) as f64 / n))
+                .collect()
+        }
+    };
+    let lats: Vec<f64> = points.iter().map(|p| p.0).collect();
     let root = BitMapBackend::new(path, (1400, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
     let (left, right) = root.split_horizontally(860);
@@ -561,7 +575,7 @@ pub fn write_run_plot(
     let lmax = lats.last().copied().unwrap_or(1e4).max(lmin * 10.0);
     let mut cdf = ChartBuilder::on(&right)
         .caption(
-            "step latency (x published -> u received)",
+            "step latency, every step (x published -> u received)",
             ("sans-serif", 18),
         )
         .margin(12)
@@ -576,11 +590,8 @@ pub fn write_run_plot(
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(&err)?;
-    let n = lats.len().max(1) as f64;
     cdf.draw_series(LineSeries::new(
-        lats.iter()
-            .enumerate()
-            .map(|(i, v)| (v / 1e3, (i + 1) as f64 / n)),
+        points.iter().map(|&(v, f)| (v / 1e3, f)),
         RGBColor(20, 150, 40).stroke_width(2),
     ))
     .map_err(&err)?;

@@ -442,6 +442,51 @@ impl Notifier {
     }
 }
 
+/// Waits on an iceoryx2 listener until CLOCK_MONOTONIC `deadline_ns` at
+/// most, then consumes its pending notifications; `Ok(true)` if one came.
+///
+/// iceoryx2's own `timed_wait` cannot be used for a deadline: on Linux its
+/// timeout is a socket receive timeout counted in scheduler ticks, and a
+/// 10 us wait measured here returned after 8 ms (any timeout up to 3 ms
+/// did). This waits on the listener's file descriptor with `ppoll`, whose
+/// timeout is a high-resolution timer (subject to the timer slack: set it
+/// to 1 ns, [`crate::clock::set_timer_slack_ns`]), overshooting by
+/// 25-60 us on this VM. Public for plants written directly on iceoryx2
+/// (examples/external_plant.rs).
+pub fn wait_listener_until(
+    listener: &iceoryx2::port::listener::Listener<Svc>,
+    deadline_ns: u64,
+) -> Result<bool, String> {
+    use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
+    let left = deadline_ns.saturating_sub(crate::clock::now_ns());
+    if left > 0 {
+        // SAFETY: the descriptor stays open while the listener lives; ppoll
+        // only reads it.
+        let fd = unsafe { listener.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: (left / 1_000_000_000) as libc::time_t,
+            tv_nsec: (left % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+        let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if rc < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.kind() != std::io::ErrorKind::Interrupted {
+                return Err(format!("ppoll: {e}"));
+            }
+        }
+    }
+    listener
+        .try_wait(|_| {})
+        .map(|n| n > 0)
+        .map_err(|e| format!("{e:?}"))
+}
+
 /// Blocks until a notifier of its event service fires.
 pub struct Listener {
     inner: iceoryx2::port::listener::Listener<Svc>,
@@ -474,6 +519,16 @@ impl Listener {
                 message: format!("{e:?}"),
             }),
         }
+    }
+
+    /// Waits until CLOCK_MONOTONIC `deadline_ns` at most for a notification
+    /// (consuming all pending ones); `Ok(true)` if one came. See
+    /// [`wait_listener_until`].
+    pub fn wait_until(&self, deadline_ns: u64) -> Result<bool, TransportError> {
+        wait_listener_until(&self.inner, deadline_ns).map_err(|message| TransportError::Receive {
+            service: self.service.clone(),
+            message,
+        })
     }
 
     /// Consumes pending notifications without blocking.

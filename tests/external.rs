@@ -142,6 +142,11 @@ fn the_rust_service_stabilizes_the_python_plant() {
     );
     let settled = v["settled_rms_norm"].as_f64().unwrap();
     assert!(settled < 0.5, "settled RMS {settled}");
+    // A protocol version 1 plant (no telemetry) is accepted, and the report
+    // says its latency is unknown rather than showing zeros.
+    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 1);
+    assert_eq!(v["latency_source"], "none");
+    assert!(v["estimator"]["plant_timing"]["step_latency"].is_null());
 }
 
 /// Runs the service against the Rust example plant with `plant_args`.
@@ -174,6 +179,74 @@ fn the_rust_example_plant_is_stabilized() {
     assert_stabilized(&v, &stderr);
     assert_eq!(v["estimator"]["p"], 3);
     assert_eq!(v["estimator"]["r"], 2);
+}
+
+/// Every step the external plant published, with the latency it measured,
+/// reaches the service's report through the telemetry service (protocol
+/// 2), late inputs of a deliberately slow controller included.
+#[test]
+fn an_external_plants_latency_and_misses_reach_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("slow.toml");
+    // Every 50th input 3 ms late at 500 Hz (a 1.98 ms deadline).
+    std::fs::write(
+        &cfg,
+        "[faults]\ncontroller_delay_us = 3000\ncontroller_delay_every = 50\n",
+    )
+    .unwrap();
+    let name = unique("lat");
+    let service = start_service(
+        &name,
+        &[
+            "--settle-steps",
+            "1500",
+            "--seed",
+            "3",
+            "--config",
+            cfg.to_str().unwrap(),
+        ],
+    );
+    let mut cmd = Command::new(example_plant());
+    cmd.args(["--loop", &name, "--rate-hz", "500"]);
+    run_plant(&mut cmd, Duration::from_secs(60));
+    let (v, stderr) = finish_service(service);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["latency_source"], "telemetry", "{stderr}");
+    let t = &v["estimator"]["plant_timing"];
+    assert_eq!(t["protocol_version"], 2);
+    assert_eq!(t["telemetry_lost"], 0, "{t}");
+    let c = &v["step_latency"];
+    let (on_time, late, censored) = (
+        c["on_time"].as_u64().unwrap(),
+        c["late"].as_u64().unwrap(),
+        c["censored"].as_u64().unwrap(),
+    );
+    let count = v["latency_ns"]["count"].as_u64().unwrap();
+    assert_eq!(count, on_time + late + censored);
+    // One value per state the plant published and the service saw.
+    assert_eq!(count, v["steps"].as_u64().unwrap(), "{c}");
+    assert_eq!(v["deadline_misses"].as_u64().unwrap(), late + censored);
+    assert!(late >= count / 50 / 2, "{late} late of {count}: {c}");
+    assert!(
+        c["late_latency"]["p50"].as_u64().unwrap() >= 2_900_000,
+        "{c}"
+    );
+    // The plant's MISSED_INPUT flags agree: each missed step flags the next state.
+    let flags = t["missed_input_flags"].as_u64().unwrap();
+    assert!(
+        flags.abs_diff(late + censored) <= 1,
+        "{flags} flags, {late} late + {censored} censored"
+    );
+}
+
+/// A protocol version 1 plant is still accepted (and answered in version 1).
+#[test]
+fn a_protocol_1_plant_is_stabilized_without_telemetry() {
+    let (v, stderr) = misbehaving("v1", &["--protocol", "1"]);
+    assert_stabilized(&v, &stderr);
+    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 1);
+    assert_eq!(v["latency_source"], "none");
+    assert_eq!(v["latency_ns"]["count"], 0);
 }
 
 #[test]

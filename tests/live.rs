@@ -79,21 +79,49 @@ fn assert_applied_on_schedule(scheduled: u64, applied: u64, misses: u64, ctx: &s
     );
 }
 
+/// The counting rule: `latency_ns.count` = on time + late + censored, and
+/// the deadline misses are the late and the censored steps.
+fn assert_every_step_counted(v: &Value) {
+    let c = &v["step_latency"];
+    let (on_time, late, censored) = (
+        c["on_time"].as_u64().unwrap(),
+        c["late"].as_u64().unwrap(),
+        c["censored"].as_u64().unwrap(),
+    );
+    assert_eq!(
+        v["latency_ns"]["count"].as_u64().unwrap(),
+        on_time + late + censored,
+        "{c}"
+    );
+    assert_eq!(
+        v["deadline_misses"].as_u64().unwrap(),
+        late + censored,
+        "{c}"
+    );
+    assert_eq!(c["all"]["count"], v["latency_ns"]["count"]);
+    assert_eq!(c["late_latency"]["count"].as_u64().unwrap(), late);
+}
+
 fn assert_learned_run(v: &Value, stderr: &str) {
     assert_eq!(v["outcome"], "finished", "{stderr}");
     assert_eq!(v["stabilized"], true, "{stderr}");
     assert!(v["true_rho"].as_f64().unwrap() < 1.0);
     assert!(v["estimated_rho"].as_f64().unwrap() < 1.0);
-    // Every step either got its input (a latency sample) or is a counted miss.
+    // Every published state has exactly one latency value: on time, late
+    // (true arrival) or censored (never answered). Skipped ticks (a stall
+    // past whole ticks, `--overrun skip`) were not published.
     let steps = v["steps"].as_u64().unwrap();
     let count = v["latency_ns"]["count"].as_u64().unwrap();
     let misses = v["deadline_misses"].as_u64().unwrap();
+    let skipped = v["skipped_ticks"].as_u64().unwrap();
     assert!(steps > 700, "steps {steps}");
     assert_eq!(
-        count + misses,
-        steps,
-        "every step has a latency sample or a counted miss"
+        count,
+        steps - skipped,
+        "every published state has a latency value"
     );
+    assert_every_step_counted(v);
+    let misses = misses + skipped;
     for k in ["p50", "p99", "p999", "max"] {
         assert!(v["latency_ns"][k].as_u64().unwrap() > 0, "{k}");
     }
@@ -125,6 +153,64 @@ fn assert_learned_run(v: &Value, stderr: &str) {
     for r in ["plant", "controller", "estimator"] {
         assert_eq!(v["exit_codes"][r], 0, "{r} exit code; {stderr}");
     }
+}
+
+/// A deliberately slow controller (every 40th input 1.5 ms late at 1 kHz):
+/// the late steps are in the distribution with their real latency, not
+/// dropped, and the service's telemetry view agrees with the plant's.
+#[test]
+fn late_inputs_are_counted_at_their_true_latency() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("slow.toml");
+    std::fs::write(
+        &cfg,
+        "[faults]\ncontroller_delay_us = 1500\ncontroller_delay_every = 40\n",
+    )
+    .unwrap();
+    let name = unique("slow");
+    let (v, stderr) = run_json(&[
+        "--loop",
+        &name,
+        "--config",
+        cfg.to_str().unwrap(),
+        "--settle-steps",
+        "400",
+    ]);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_every_step_counted(&v);
+    let published = v["steps"].as_u64().unwrap() - v["skipped_ticks"].as_u64().unwrap();
+    assert_eq!(v["latency_ns"]["count"].as_u64().unwrap(), published);
+    let late = v["step_latency"]["late"].as_u64().unwrap();
+    // About one step in 40 is delayed; a delayed input arrives after the
+    // deadline and is matched to its step.
+    assert!(
+        late >= published / 40 / 2,
+        "{late} late steps of {published}; {}",
+        v["step_latency"]
+    );
+    let late_p50 = v["step_latency"]["late_latency"]["p50"].as_u64().unwrap();
+    assert!(
+        late_p50 >= 1_400_000,
+        "late steps carry their true latency (>= the 1.5 ms delay): p50 {late_p50}"
+    );
+    assert!(v["latency_ns"]["max"].as_u64().unwrap() >= 1_400_000);
+    assert!(
+        v["latency_ns"]["p99"].as_u64().unwrap() >= 900_000,
+        "{}",
+        v["latency_ns"]
+    );
+    // The controller's own time includes the injected delay.
+    assert!(v["controller_compute_ns"]["max"].as_u64().unwrap() >= 1_400_000);
+    // The estimator's view from the telemetry counts the same steps.
+    let t = &v["estimator"]["plant_timing"];
+    assert_eq!(t["protocol_version"], 2);
+    assert_eq!(t["telemetry_lost"], 0);
+    assert_eq!(t["step_latency"]["late"].as_u64().unwrap(), late, "{t}");
+    assert_eq!(
+        t["step_latency"]["all"]["count"].as_u64().unwrap(),
+        published,
+        "{t}"
+    );
 }
 
 #[test]
@@ -193,6 +279,8 @@ fn sp_run_learns_a_stabilizing_gain() {
     }
     let missed = rows.iter().filter(|r| r[11] == "1").count() as u64;
     assert_eq!(missed, v["deadline_misses"].as_u64().unwrap());
+    let skipped = rows.iter().filter(|r| r[11] == "2").count() as u64;
+    assert_eq!(skipped, v["skipped_ticks"].as_u64().unwrap());
     assert_eq!(v["plant"]["record_rows_dropped"], 0);
     // --plot: a PNG.
     let head = std::fs::read(&png).unwrap();
@@ -244,13 +332,15 @@ fn two_loops_with_different_names_run_side_by_side() {
     // No cross-talk: each estimator saw its own plant's samples only.
     for v in &reports {
         let samples = v["estimator"]["samples"].as_u64().unwrap();
-        let steps = v["steps"].as_u64().unwrap();
+        // Skipped ticks (a stall past whole ticks) were never published.
+        let steps = v["steps"].as_u64().unwrap() - v["skipped_ticks"].as_u64().unwrap();
         assert_eq!(
             samples,
             steps + 1,
             "estimator samples = plant states (incl. the final one)"
         );
-        assert_eq!(v["lost_samples"], 0);
+        // The only states lost are ticks the plant skipped after a stall.
+        assert_eq!(v["lost_samples"], v["skipped_ticks"]);
     }
     assert_ne!(
         reports[0]["learned_gain"], reports[1]["learned_gain"],
@@ -402,13 +492,12 @@ fn adaptive_and_spin_runs_learn_a_stabilizing_gain_too() {
         assert_eq!(v["wait"], wait);
         assert_eq!(v["outcome"], "finished", "{stderr}");
         assert_eq!(v["stabilized"], true, "{stderr}");
-        let steps = v["steps"].as_u64().unwrap();
-        let count = v["latency_ns"]["count"].as_u64().unwrap();
-        let misses = v["deadline_misses"].as_u64().unwrap();
+        let published = v["steps"].as_u64().unwrap() - v["skipped_ticks"].as_u64().unwrap();
         assert_eq!(
-            count + misses,
-            steps,
-            "every step has a latency sample or a counted miss"
+            v["latency_ns"]["count"].as_u64().unwrap(),
+            published,
+            "every published state has a latency value"
         );
+        assert_every_step_counted(&v);
     }
 }

@@ -138,6 +138,8 @@ pub struct ControllerOptions {
     pub safety_bound: f64,
     /// Stop ("diverged", sending a final zero input) when ||u|| would exceed this.
     pub input_bound: f64,
+    /// Fault injection: delay the input of every `.1`-th state by `.0` ns.
+    pub inject_delay: Option<(u64, u64)>,
 }
 
 /// What the controller did; written as JSON.
@@ -377,27 +379,28 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         expected_next = grid.map(|(_, t)| t + period);
         // The safety supervisor: past a bound, a final zero input stops the
         // plant and this process ends with the reason.
-        let stop_diverged =
-            |reason: String, report: &mut ControllerReport| -> Result<(), RoleError> {
-                log(
-                    "controller",
-                    &format!("{reason}: final zero input sent, stopping (diverged)"),
-                );
-                report.stop_reason = Some(reason);
-                report.outcome = "diverged".into();
-                let msg = InputMsg::new(
-                    Header::new(p, r, step, now_ns(), INPUT_FLAG_FINAL),
-                    state.header.timestamp_ns,
-                    0,
-                    u32::MAX,
-                    &[0.0; MAX_INPUTS][..r],
-                );
-                input_pub.send(&msg)?;
-                if opts.wait != WaitStrategy::Spin {
-                    input_notifier.notify()?;
-                }
-                Ok(())
-            };
+        let stop_diverged = |reason: String,
+                             report: &mut ControllerReport|
+         -> Result<(), RoleError> {
+            log(
+                "controller",
+                &format!("{reason}: final zero input sent, stopping (diverged)"),
+            );
+            report.stop_reason = Some(reason);
+            report.outcome = "diverged".into();
+            let msg = InputMsg::new(
+                Header::with_version(state.header.version, p, r, step, now_ns(), INPUT_FLAG_FINAL),
+                state.header.timestamp_ns,
+                0,
+                u32::MAX,
+                &[0.0; MAX_INPUTS][..r],
+            );
+            input_pub.send(&msg)?;
+            if opts.wait != WaitStrategy::Spin {
+                input_notifier.notify()?;
+            }
+            Ok(())
+        };
         let xnorm = crate::math::norm2(x);
         if xnorm.is_nan() || xnorm > opts.safety_bound {
             let reason = format!(
@@ -487,9 +490,15 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             out_flags |= INPUT_FLAG_FINAL;
             report.final_step = Some(step);
         }
+        if let Some((delay, every)) = opts.inject_delay {
+            if every > 0 && step % every == every - 1 {
+                // Deliberately slow (the `[faults]` config section).
+                crate::clock::sleep_until_ns(now_ns() + delay);
+            }
+        }
         let ts = now_ns();
         let msg = InputMsg::new(
-            Header::new(p, r, step, ts, out_flags),
+            Header::with_version(state.header.version, p, r, step, ts, out_flags),
             state.header.timestamp_ns,
             gain_id,
             episode,

@@ -153,6 +153,9 @@ pub struct EstimatorReport {
     pub resumed_rows: usize,
     pub checkpoints_written: u64,
     pub samples: u64,
+    /// The plant's timing as the service sees it (telemetry, missed flags).
+    #[serde(default)]
+    pub plant_timing: super::telemetry::PlantTiming,
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
     pub cleaned_dead_nodes: u64,
@@ -164,6 +167,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     let transport = Transport::open(&opts.loop_name, Role::Estimator)?;
     let state_sub = transport.state_subscriber(STATE_BUFFER)?;
     let gain_pub = transport.gain_publisher()?;
+    let mut telemetry = super::telemetry::TelemetryWatch::new(transport.telemetry_subscriber()?);
     let mut report = EstimatorReport {
         pid: std::process::id(),
         method: opts.method.name().into(),
@@ -175,7 +179,17 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     };
     let start = now_ns();
     let cpu0 = crate::clock::cpu_time_ns();
-    let result = estimate(opts, &transport, &state_sub, &gain_pub, &mut report);
+    let result = estimate(
+        opts,
+        &transport,
+        &state_sub,
+        &gain_pub,
+        &mut telemetry,
+        &mut report,
+    );
+    // Whatever the last pass of the loop left (a stop on divergence).
+    let _ = telemetry.poll(None, &mut super::RateLimitedLog::default());
+    report.plant_timing = telemetry.timing();
     if let Err(e) = &result {
         report.outcome = "error".into();
         report.error = Some(e.to_string());
@@ -255,6 +269,7 @@ fn estimate(
     transport: &Transport,
     state_sub: &crate::transport::Subscriber<StateMsg>,
     gain_pub: &Publisher<GainMsg>,
+    telemetry: &mut super::telemetry::TelemetryWatch,
     report: &mut EstimatorReport,
 ) -> Result<(), RoleError> {
     log(
@@ -483,6 +498,7 @@ fn estimate(
                 );
                 continue;
             }
+            telemetry.saw_state(&msg);
             if msg.header.flags & STATE_FLAG_STOP != 0 {
                 stop = true;
                 continue;
@@ -635,6 +651,9 @@ fn estimate(
                 }
             }
         }
+        // The plant publishes a step's telemetry before its next state (and
+        // all of it before its final state), so this poll has it.
+        telemetry.poll(Some((p, r)), &mut rejects)?;
         if stop {
             if report.outcome == "diverged" {
                 // Reported above.

@@ -13,11 +13,12 @@ use serde::{Deserialize, Serialize};
 
 use super::{RateLimitedLog, RoleError, log};
 use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
-use crate::config::{MissPolicy, WaitStrategy};
+use crate::config::{MissPolicy, Overrun, WaitStrategy};
+use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::math::norm2 as norm;
 use crate::protocol::{
     Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MAX_INPUTS, MAX_STATES,
-    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
+    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg,
 };
 use crate::report::{LatencyHistogram, LatencySummary, write_json_atomic};
 use crate::sim::SimPlant;
@@ -31,6 +32,7 @@ pub struct PlantOptions {
     pub period_ns: u64,
     pub wait: WaitStrategy,
     pub miss_policy: MissPolicy,
+    pub overrun: Overrun,
     /// Stop after this many steps even if no final input came.
     pub max_steps: Option<u64>,
     /// Subscribers (controller + estimator) to wait for before the first tick.
@@ -61,13 +63,31 @@ pub struct PlantReport {
     pub rate_hz: f64,
     pub wait: String,
     pub miss_policy: String,
+    #[serde(default)]
+    pub overrun: String,
     pub steps: u64,
+    /// Steps whose input did not arrive before the deadline (late + censored).
     pub deadline_misses: u64,
-    /// Publication of x(t) to reception of u(t), every step that got its input.
+    /// Publication of x(t) to reception of u(t), for every published state
+    /// that expected an answer: on time, late (true arrival) and censored
+    /// (never answered: recorded at the deadline). `count` = all of them.
     pub latency_ns: LatencySummary,
+    /// The same split by kind, with the late steps' own distribution.
+    #[serde(default)]
+    pub step_latency: StepLatencyReport,
+    /// (latency_ns, cumulative fraction) of every step: the CDF the live
+    /// run's picture draws.
+    #[serde(default)]
+    pub latency_cdf: Vec<(u64, f64)>,
+    /// Ticks passed over after a stall (overrun policy `skip`): stepped with
+    /// the miss policy's input, not published.
+    #[serde(default)]
+    pub skipped_ticks: u64,
     /// Actual minus scheduled tick time.
     pub tick_jitter_ns: LatencySummary,
-    /// Inputs for an earlier step, discarded.
+    /// Inputs for an earlier step that matched no missed step (duplicates),
+    /// discarded. A late input for a missed step is counted in
+    /// `step_latency.late` instead.
     pub stale_inputs: u64,
     /// `--record` rows the writer could not keep up with (0 unless the disk
     /// fell 16 384 rows behind).
@@ -110,6 +130,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     let input_sub = transport.input_subscriber()?;
     let state_notifier = transport.state_notifier()?;
     let input_listener = transport.input_listener()?;
+    let telemetry_pub = transport.telemetry_publisher()?;
     let mut report = PlantReport {
         pid: std::process::id(),
         p,
@@ -117,6 +138,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         rate_hz: 1e9 / opts.period_ns as f64,
         wait: opts.wait.name().into(),
         miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
+        overrun: opts.overrun.name().into(),
         cleaned_dead_nodes: transport.cleaned_dead_nodes(),
         ..PlantReport::default()
     };
@@ -168,7 +190,8 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     let mut u = vec![0.0; r];
     let mut applied_gain_id = 0u64;
     let mut missed_prev = false;
-    let mut latency = LatencyHistogram::new();
+    let mut steps = StepLatencies::new();
+    let mut resolved: Vec<Resolved> = Vec::with_capacity(crate::latency::MAX_PENDING + 1);
     let mut jitter = LatencyHistogram::new();
     let mut rejects = RateLimitedLog::default();
     let mut norms: Vec<f64> = Vec::new();
@@ -180,7 +203,41 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     let mut step: u64 = 0;
     let mut final_input = false;
     loop {
-        let tick = t0 + step * period;
+        let mut tick = t0 + step * period;
+        if opts.overrun == Overrun::Skip {
+            // Descheduled past whole ticks: step the plant through them with
+            // the miss policy's input, unpublished, and keep the grid.
+            let now = now_ns();
+            let passed = now.saturating_sub(tick) / period.max(1);
+            if passed > 0 {
+                if opts.miss_policy == MissPolicy::Zero {
+                    u.iter_mut().for_each(|v| *v = 0.0);
+                }
+                for _ in 0..passed {
+                    if let Some(rec) = recorder.as_mut() {
+                        rec.push(step, t0 + step * period - t0, &x, &u, 0, u32::MAX, 0, 2);
+                    }
+                    norms.push(norm(&x));
+                    match plant.step_input(&u, &mut rng) {
+                        Some(next) => x = next,
+                        None => x.iter_mut().for_each(|v| *v = f64::INFINITY),
+                    }
+                    step += 1;
+                }
+                report.skipped_ticks += passed;
+                applied_gain_id = 0;
+                missed_prev = true;
+                tick = t0 + step * period;
+                if report.skipped_ticks == passed {
+                    log(
+                        "plant",
+                        &format!(
+                            "descheduled past {passed} tick(s): skipped them (overrun skip), next state at step {step}"
+                        ),
+                    );
+                }
+            }
+        }
         sleep_then_spin_until_ns(tick, opts.wake_margin_ns);
         let now = now_ns();
         jitter.record(now - tick);
@@ -201,6 +258,8 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             state_notifier.notify()?;
         }
         let deadline = tick + period - (period / 10).min(20_000);
+        let mut late_current = None;
+        let mut final_requested = false;
         let got = wait_input(
             &input_sub,
             &input_listener,
@@ -212,11 +271,14 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             (p, r),
             &mut report,
             &mut rejects,
+            (&mut steps, &mut resolved),
+            &mut late_current,
+            &mut final_requested,
         )?;
         match got {
             Some((recv_ts, input)) => {
                 let lat_ns = recv_ts - pub_ts;
-                latency.record(lat_ns);
+                steps.on_time(step, lat_ns, &mut resolved);
                 u.copy_from_slice(&input.u[..r]);
                 applied_gain_id = input.gain_id;
                 missed_prev = false;
@@ -237,12 +299,16 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                         input.gain_id,
                         input.episode,
                         lat_ns,
-                        false,
+                        0,
                     );
                 }
             }
             None => {
                 report.deadline_misses += 1;
+                steps.missed(step, pub_ts, deadline, &mut resolved);
+                if let Some(arrival) = late_current.take() {
+                    steps.late_input(step, arrival, &mut resolved);
+                }
                 if opts.miss_policy == MissPolicy::Zero {
                     u.iter_mut().for_each(|v| *v = 0.0);
                 }
@@ -258,15 +324,24 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                     );
                 }
                 if let Some(rec) = recorder.as_mut() {
-                    rec.push(step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, true);
+                    rec.push(step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, 1);
                 }
             }
         }
+        final_input |= final_requested;
         norms.push(norm(&x));
         match plant.step_input(&u, &mut rng) {
             Some(next) => x = next,
             None => x.iter_mut().for_each(|v| *v = f64::INFINITY),
         }
+        publish_telemetry(
+            &telemetry_pub,
+            (p, r),
+            session,
+            &mut resolved,
+            steps.counts(),
+            report.skipped_ticks,
+        )?;
         step += 1;
         let n = norm(&x);
         let stop_reason = if n.is_nan() || n > opts.safety_bound {
@@ -291,6 +366,18 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
                     ),
                 );
             }
+            // Steps still waiting for a late input will not get one now;
+            // their telemetry goes out before the final state, so the
+            // service has every step when it stops.
+            steps.finish(&mut resolved);
+            publish_telemetry(
+                &telemetry_pub,
+                (p, r),
+                session,
+                &mut resolved,
+                steps.counts(),
+                report.skipped_ticks,
+            )?;
             // The final state; its values are only sent when finite.
             let xs: Vec<f64> = if x.iter().all(|v| v.is_finite()) {
                 x.clone()
@@ -312,7 +399,9 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     report.steps = step;
     report.final_norm = norm(&x);
     report.peak_norm = norms.iter().copied().fold(0.0, f64::max);
-    report.latency_ns = latency.summary();
+    report.step_latency = steps.report();
+    report.latency_ns = report.step_latency.all;
+    report.latency_cdf = steps.cdf();
     report.tick_jitter_ns = jitter.summary();
     report.rejections = rejects.counts();
     report.wall_time_ns = now_ns() - t0;
@@ -322,6 +411,33 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         report.record_rows_dropped = rec.finish()?;
     }
     finish(report, opts)
+}
+
+/// Publishes the telemetry of the steps resolved since the last call.
+fn publish_telemetry(
+    publisher: &crate::transport::Publisher<TelemetryMsg>,
+    (p, r): (usize, usize),
+    session: u64,
+    resolved: &mut Vec<Resolved>,
+    counts: StepCounts,
+    skipped_ticks: u64,
+) -> Result<(), RoleError> {
+    // The running total of the last entry is `counts.total()`; earlier
+    // entries of this batch count back from it.
+    let n = resolved.len() as u64;
+    for (i, res) in resolved.drain(..).enumerate() {
+        let total = counts.total() - n + 1 + i as u64;
+        let msg = TelemetryMsg::new(
+            Header::new(p, r, res.step, now_ns(), 0),
+            session,
+            res.latency_ns,
+            res.status.code(),
+            total,
+            skipped_ticks,
+        );
+        publisher.send(&msg)?;
+    }
+    Ok(())
 }
 
 /// A random nonzero id for this plant run (time and pid mixed).
@@ -351,7 +467,9 @@ struct RecordRow {
     gain_id: u64,
     episode: u32,
     lat: u64,
-    missed: bool,
+    /// 0: input on time; 1: input missed its deadline; 2: tick skipped
+    /// (not published, `--overrun skip`).
+    missed: u8,
 }
 
 /// Writes the `--record` CSV on a thread of its own: the tick loop only
@@ -404,7 +522,7 @@ impl Recorder {
                     } else {
                         let _ = write!(line, "{}", row.episode);
                     }
-                    let _ = writeln!(line, ",{},{}", row.lat, row.missed as u8);
+                    let _ = writeln!(line, ",{},{}", row.lat, row.missed);
                     w.write_all(line.as_bytes())?;
                 }
                 w.flush()
@@ -430,7 +548,7 @@ impl Recorder {
         gain_id: u64,
         episode: u32,
         lat: u64,
-        missed: bool,
+        missed: u8,
     ) {
         let mut row = RecordRow {
             step,
@@ -487,6 +605,10 @@ fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
     }
 }
 
+/// How long before the deadline a blocking input wait ends (the rest is
+/// spun): ppoll wake-ups overshoot by 25-60 us here, 100 us at p99.
+const EVENT_WAKE_EARLY_NS: u64 = 120_000;
+
 #[allow(clippy::too_many_arguments)]
 fn wait_input(
     sub: &crate::transport::Subscriber<InputMsg>,
@@ -499,6 +621,9 @@ fn wait_input(
     dims: (usize, usize),
     report: &mut PlantReport,
     rejects: &mut RateLimitedLog,
+    (steps, resolved): (&mut StepLatencies, &mut Vec<Resolved>),
+    late_current: &mut Option<u64>,
+    final_requested: &mut bool,
 ) -> Result<Option<(u64, InputMsg)>, RoleError> {
     let spin_until = match opts.wait {
         WaitStrategy::Spin => deadline,
@@ -520,11 +645,24 @@ fn wait_input(
                 );
                 continue;
             }
+            if msg.header.step <= step && msg.header.flags & INPUT_FLAG_FINAL != 0 {
+                // The run is over, however late the news comes.
+                *final_requested = true;
+            }
             if msg.header.step == step {
-                return Ok(Some((recv, msg)));
+                if recv <= deadline {
+                    return Ok(Some((recv, msg)));
+                }
+                // It came after the deadline (this process was not running
+                // in time to see it earlier): a miss, with its true latency.
+                *late_current = Some(recv);
+                return Ok(None);
             }
             if msg.header.step < step {
-                report.stale_inputs += 1;
+                // A late input for a missed step gets its true latency.
+                if !steps.late_input(msg.header.step, recv, resolved) {
+                    report.stale_inputs += 1;
+                }
             } else {
                 report.rejected_inputs += 1;
                 rejects.log(
@@ -550,6 +688,13 @@ fn wait_input(
             state_notifier.notify()?;
             notified = true;
         }
-        listener.wait(Duration::from_nanos(deadline - now))?;
+        // Block on the input event until shortly before the deadline (the
+        // wake-up itself is tens of microseconds late on a VM), then spin.
+        let wake = deadline.saturating_sub(EVENT_WAKE_EARLY_NS);
+        if now < wake {
+            listener.wait_until(wake)?;
+        } else {
+            std::hint::spin_loop();
+        }
     }
 }
