@@ -129,10 +129,12 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
             silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),
             plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
             safety_bound: cfg.safety_bound,
-            state_file: Some(args.state_file.clone().unwrap_or_else(|| {
-                std::env::temp_dir()
-                    .join(format!("stabilizer-{}.estimator-state.json", cfg.loop_name))
-            })),
+            state_file: Some(match args.state_file.clone() {
+                Some(f) => f,
+                None => stabilizer::files::private_dir()
+                    .context("preparing the private directory for the checkpoint")?
+                    .join(format!("{}.estimator-state.json", cfg.loop_name)),
+            }),
             checkpoint_every: Duration::from_millis(100),
             poll: Duration::from_secs_f64(args.poll_ms.max(0.01) / 1e3),
             connect_timeout: Duration::from_secs_f64(cfg.connect_timeout_s),

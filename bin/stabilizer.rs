@@ -91,7 +91,9 @@ enum Command {
         /// Write every step (step, time, x, u, gain, episode, latency) to this CSV.
         #[arg(long)]
         record: Option<PathBuf>,
-        /// Directory for the processes' reports (default: a fresh temporary directory).
+        /// Directory for the processes' reports, config and checkpoint; must be
+        /// yours and not writable by others (default: run-LOOP-PID in
+        /// $XDG_RUNTIME_DIR/stabilizer, else in $TMPDIR/stabilizer-UID).
         #[arg(long)]
         run_dir: Option<PathBuf>,
         /// Give up after this many seconds.
@@ -198,13 +200,12 @@ fn run_loop(
         // A person starts the external plant by hand: give them time.
         config.connect_timeout_s = config.connect_timeout_s.max(120.0);
     }
-    let run_dir = run_dir.unwrap_or_else(|| {
-        std::env::temp_dir().join(format!(
-            "stabilizer-run-{}-{}",
-            config.loop_name,
-            std::process::id()
-        ))
-    });
+    let run_dir = match run_dir {
+        Some(dir) => dir,
+        None => stabilizer::files::private_dir()
+            .context("preparing the private directory for the run's files")?
+            .join(format!("run-{}-{}", config.loop_name, std::process::id())),
+    };
     if external_plant {
         eprintln!(
             "loop `{}`: starting the controller and estimator; waiting up to {:.0} s for an external plant on services stabilizer/{}/state and stabilizer/{}/input (docs/PROTOCOL.md), e.g.\n    python examples/external_plant.py --loop {}",

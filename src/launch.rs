@@ -37,6 +37,8 @@ pub enum LaunchError {
     },
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    #[error("refusing the run directory: {0}")]
+    RunDir(#[from] crate::files::PrivateDirError),
     #[error("the {role} wrote no readable report ({path}): {message}; its log above says why")]
     Report {
         role: &'static str,
@@ -51,7 +53,9 @@ pub struct RunOptions {
     pub config: LoopConfig,
     /// Directory holding the stabilizer-* binaries.
     pub bin_dir: PathBuf,
-    /// Directory for the children's reports and the merged config.
+    /// Directory for the children's reports and the merged config: created
+    /// with mode 0700, or an existing one owned by this user and not
+    /// writable by group or others ([`crate::files::ensure_private_dir`]).
     pub run_dir: PathBuf,
     /// Per-step CSV of the plant (also used for `plot`).
     pub record: Option<PathBuf>,
@@ -241,7 +245,9 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         let path = path.to_path_buf();
         move |source| LaunchError::Io { path, source }
     };
-    std::fs::create_dir_all(&opts.run_dir).map_err(io(&opts.run_dir))?;
+    // Private: the children read the config back from it, and no one else
+    // may swap it (or a checkpoint) in between.
+    crate::files::ensure_private_dir(&opts.run_dir)?;
     // One config file for all three children: the same loop, system and seed.
     let mut child_cfg = cfg.clone();
     child_cfg.system_file = None;
@@ -256,7 +262,8 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     };
     let truth_known = !opts.external_plant;
     let cfg_path = opts.run_dir.join("loop.toml");
-    std::fs::write(&cfg_path, child_cfg.to_toml()).map_err(io(&cfg_path))?;
+    crate::files::write_private(&cfg_path, child_cfg.to_toml().as_bytes())
+        .map_err(io(&cfg_path))?;
     let report_path = |role: &str| opts.run_dir.join(format!("{role}.json"));
     for role in ["plant", "controller", "estimator"] {
         let _ = std::fs::remove_file(report_path(role));

@@ -8,6 +8,7 @@ pub mod algorithm;
 pub mod cli;
 pub mod clock;
 pub mod config;
+pub mod files;
 pub mod launch;
 pub mod math;
 pub mod plots;

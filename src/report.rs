@@ -159,14 +159,13 @@ pub fn fmt_ns(ns: u64) -> String {
     }
 }
 
-/// Writes `value` as pretty JSON to `path` atomically (temp file + rename),
-/// so a reader never sees half a report, even if this process dies.
+/// Writes `value` as pretty JSON to `path` atomically and privately (a
+/// fresh 0600 temp file + rename, [`crate::files::write_private`]), so a
+/// reader never sees half a report, even if this process dies.
 pub fn write_json_atomic<T: serde::Serialize>(
     path: &std::path::Path,
     value: &T,
 ) -> std::io::Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    crate::files::write_private(path, text.as_bytes())
 }

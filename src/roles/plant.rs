@@ -375,7 +375,7 @@ impl Recorder {
             path: path.to_path_buf(),
             source,
         };
-        let f = std::fs::File::create(path).map_err(io)?;
+        let f = crate::files::create_private(path).map_err(io)?;
         let mut w = std::io::BufWriter::new(f);
         let xs: Vec<String> = (0..p).map(|i| format!("x{i}")).collect();
         let us: Vec<String> = (0..r).map(|i| format!("u{i}")).collect();
