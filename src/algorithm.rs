@@ -138,6 +138,15 @@ pub enum AlgorithmError {
     LearnedGain(#[source] DareError),
 }
 
+/// Why a learner read back from a checkpoint cannot be resumed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RestoreError {
+    #[error("{0} holds a number that is not finite")]
+    NonFinite(String),
+    #[error("{0}")]
+    Inconsistent(String),
+}
+
 /// How one observed pair was used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Observation {
@@ -420,6 +429,124 @@ impl Learner {
                 dropped_nonfinite: e.dropped_nonfinite,
             })
             .collect()
+    }
+
+    /// Checks a learner read back from a checkpoint before it is used: the
+    /// configuration `cfg` (`noise_floor` aside) and dimensions `p`, `r`
+    /// it must have, every matrix of the right shape, every number finite,
+    /// every count in range. Indexing and exponent arithmetic cannot fail
+    /// on a learner that passes.
+    pub fn check_restored(
+        &self,
+        cfg: &LearnerConfig,
+        p: usize,
+        r: usize,
+    ) -> Result<(), RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let c = &self.cfg;
+        if (c.method, c.episodes, c.sigma, c.horizon)
+            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
+        {
+            return Err(Inconsistent(format!(
+                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
+                c.method,
+                c.episodes,
+                c.sigma,
+                c.horizon,
+                cfg.method,
+                cfg.episodes,
+                cfg.sigma,
+                cfg.horizon
+            )));
+        }
+        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
+            return Err(NonFinite(
+                "learner.cfg.noise_floor (or it is not positive)".into(),
+            ));
+        }
+        if (self.p, self.r) != (p, r) || p == 0 || r == 0 {
+            return Err(Inconsistent(format!(
+                "the learner has p = {}, r = {}; the plant has p = {p}, r = {r}",
+                self.p, self.r
+            )));
+        }
+        let k = c.episodes;
+        if k == 0 || self.episode_len != c.horizon / k {
+            return Err(Inconsistent(format!(
+                "episode length {} for T = {} and k = {k}",
+                self.episode_len, c.horizon
+            )));
+        }
+        let shape = |what: &str, m: &DMatrix<f64>, rows: usize, cols: usize| {
+            if m.shape() != (rows, cols) {
+                Err(Inconsistent(format!(
+                    "{what} is {}x{}, expected {rows}x{cols}",
+                    m.nrows(),
+                    m.ncols()
+                )))
+            } else if !m.iter().all(|v| v.is_finite()) {
+                Err(NonFinite(what.to_string()))
+            } else {
+                Ok(())
+            }
+        };
+        shape("learner.q_cost", &self.q_cost, p, p)?;
+        shape("learner.r_cost", &self.r_cost, r, r)?;
+        if self.gains.len() != k {
+            return Err(Inconsistent(format!(
+                "{} exploration gains for k = {k}",
+                self.gains.len()
+            )));
+        }
+        for (i, g) in self.gains.iter().enumerate() {
+            shape(&format!("learner.gains[{i}]"), g, r, p)?;
+        }
+        let sp_expected = if c.method == Method::Sp { k } else { 0 };
+        if self.sp_params.len() != sp_expected {
+            return Err(Inconsistent(format!(
+                "{} SP parameters, expected {sp_expected}",
+                self.sp_params.len()
+            )));
+        }
+        for (i, t) in self.sp_params.iter().enumerate() {
+            shape(&format!("learner.sp_params[{i}]"), t, p, p + r)?;
+        }
+        if self.redraws > k * MAX_REDRAWS {
+            return Err(Inconsistent(format!(
+                "{} SP redraws (at most {})",
+                self.redraws,
+                k * MAX_REDRAWS
+            )));
+        }
+        if self.episodes.len() != k {
+            return Err(Inconsistent(format!(
+                "{} episode fits for k = {k}",
+                self.episodes.len()
+            )));
+        }
+        for (i, ep) in self.episodes.iter().enumerate() {
+            ep.ls
+                .check_shape(p, p)
+                .map_err(|e| Inconsistent(format!("learner.episodes[{i}]: {e}")))?;
+            if !ep.ls.is_finite() || ep.ref_log2.is_some_and(|v| !v.is_finite()) {
+                return Err(NonFinite(format!("learner.episodes[{i}]")));
+            }
+            let rows = ep.ls.rows() + ep.dropped_growth + ep.dropped_nonfinite;
+            if rows > self.episode_len {
+                return Err(Inconsistent(format!(
+                    "learner.episodes[{i}] counts {rows} pairs in an episode of {} steps",
+                    self.episode_len
+                )));
+            }
+        }
+        if self.growth_log2 != GROWTH_LIMIT.log2() {
+            return Err(Inconsistent(format!(
+                "growth limit 2^{} instead of 2^{}",
+                self.growth_log2,
+                GROWTH_LIMIT.log2()
+            )));
+        }
+        Ok(())
     }
 
     /// Fits every `D_i`, then `theta_hat`, then `L(theta_hat)`.

@@ -188,7 +188,9 @@ pub struct EstimatorArgs {
     #[arg(long)]
     pub cpu: Option<usize>,
     /// Checkpoint file to write progress to and resume from (default:
-    /// $TMPDIR/stabilizer-LOOP.estimator-state.json).
+    /// LOOP.estimator-state.json in $XDG_RUNTIME_DIR/stabilizer, else in
+    /// $TMPDIR/stabilizer-UID). Resumed only if it is a regular file owned
+    /// by you, not writable by group or others, and valid.
     #[arg(long)]
     pub state_file: Option<PathBuf>,
     /// Milliseconds between polls of the state buffer.

@@ -167,6 +167,47 @@ impl OnlineLs {
         Ok(wmat.transpose())
     }
 
+    /// Checks a factorisation read back from a checkpoint: `n` regressors,
+    /// `m` outputs, buffers of matching lengths, a scale exponent in range.
+    /// Finiteness is [`OnlineLs::is_finite`].
+    pub fn check_shape(&self, n: usize, m: usize) -> Result<(), String> {
+        if (self.n, self.m) != (n, m) {
+            return Err(format!(
+                "a fit for {} regressors and {} outputs, expected {n} and {m}",
+                self.n, self.m
+            ));
+        }
+        if self.r.len() != n * n || self.z.len() != n * m || self.work.len() != n + m {
+            return Err(format!(
+                "buffers of {}, {} and {} numbers, expected {}, {} and {}",
+                self.r.len(),
+                self.z.len(),
+                self.work.len(),
+                n * n,
+                n * m,
+                n + m
+            ));
+        }
+        // Exponent arithmetic stays far from i32 overflow.
+        if self.rows > 0 && self.scale_exp.unsigned_abs() > 1 << 24 {
+            return Err(format!("scale exponent {} out of range", self.scale_exp));
+        }
+        if self.rss < 0.0 {
+            return Err(format!("negative residual sum of squares {}", self.rss));
+        }
+        Ok(())
+    }
+
+    /// Every stored number is finite.
+    pub fn is_finite(&self) -> bool {
+        self.r
+            .iter()
+            .chain(&self.z)
+            .chain(&self.work)
+            .chain(std::iter::once(&self.rss))
+            .all(|v| v.is_finite())
+    }
+
     /// Residual variance per output, `rss / (m (rows - n))`, in the units of
     /// the data (`None` when it does not fit in f64 or there are no
     /// degrees of freedom).

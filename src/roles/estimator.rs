@@ -12,6 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::checkpoint::{Checkpoint, FORMAT_VERSION, RunIdentity, wall_ns};
 use super::{RateLimitedLog, RoleError, log};
 use crate::algorithm::{Learner, LearnerConfig, Method, Observation};
 use crate::clock::{now_ns, set_timer_slack_ns};
@@ -57,33 +58,14 @@ pub struct EstimatorOptions {
     /// Stop ("diverged") when a state's norm exceeds this.
     pub safety_bound: f64,
     pub report: Option<std::path::PathBuf>,
-    /// Checkpoint file: progress (schedule, gains drawn, the fits'
-    /// sufficient statistics) is written here atomically at every episode
-    /// boundary and every `checkpoint_every`; a restarted estimator resumes
-    /// from it if it is younger than `plant_timeout` and matches the run.
-    /// Removed when the run ends normally.
+    /// Checkpoint file ([`super::checkpoint`]): progress (schedule, gains
+    /// drawn, the fits' sufficient statistics) is written here atomically
+    /// (mode 0600) at every episode boundary and every `checkpoint_every`;
+    /// a restarted estimator resumes from it if it is this user's, not
+    /// writable by others, valid, younger than `plant_timeout` and matches
+    /// the run. Removed when the run ends normally.
     pub state_file: Option<std::path::PathBuf>,
     pub checkpoint_every: Duration,
-}
-
-/// What a checkpoint holds (JSON).
-#[derive(Serialize, Deserialize)]
-struct Checkpoint {
-    loop_name: String,
-    method: Method,
-    episodes: usize,
-    sigma: f64,
-    horizon: usize,
-    seed: u64,
-    p: usize,
-    r: usize,
-    learner: Learner,
-    session: Session,
-    learned: Option<Vec<f64>>,
-    /// The last state processed: (step, session, applied gain, flags, x).
-    last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
-    report: EstimatorReport,
-    written_ns: u64,
 }
 
 /// What the estimator learned; written as JSON.
@@ -150,6 +132,9 @@ pub struct EstimatorReport {
     pub plant_period_ns: u64,
     /// This estimator resumed a checkpoint (rows fitted before the restart).
     pub resumed_from_checkpoint: bool,
+    /// Why the checkpoint found at start was not resumed (the run started over).
+    #[serde(default)]
+    pub checkpoint_refused: Option<String>,
     pub resumed_rows: usize,
     pub checkpoints_written: u64,
     pub samples: u64,
@@ -217,18 +202,18 @@ fn learned_gain_msg(
 
 /// The schedule of one plant session: learner time `t = step - base`.
 #[derive(Clone, Serialize, Deserialize)]
-struct Session {
-    id: u64,
-    base: i64,
+pub(crate) struct Session {
+    pub(crate) id: u64,
+    pub(crate) base: i64,
     /// Pairs with learner time below this were covered by an earlier
     /// session (or its lead-in) and are not fitted.
-    t_floor: u64,
+    pub(crate) t_floor: u64,
     /// Gain id of episode 0 in this session (episode e has `first_id + e`,
     /// the learned gain `first_id + k`).
-    first_id: u64,
+    pub(crate) first_id: u64,
     /// Exploration episodes whose gain was published in this session.
-    sent: usize,
-    learned_sent: bool,
+    pub(crate) sent: usize,
+    pub(crate) learned_sent: bool,
 }
 
 impl Session {
@@ -328,7 +313,29 @@ fn estimate(
         horizon: opts.horizon,
         noise_floor: opts.noise_floor,
     };
-    let checkpoint = load_checkpoint(opts, (p, r));
+    let checkpoint = match &opts.state_file {
+        None => None,
+        Some(path) => {
+            let id = RunIdentity {
+                loop_name: opts.loop_name.clone(),
+                method: opts.method,
+                episodes: opts.episodes,
+                sigma: opts.sigma,
+                horizon: opts.horizon,
+                seed: opts.seed,
+                p,
+                r,
+            };
+            match Checkpoint::load(path, &id, opts.plant_timeout) {
+                Ok(ck) => ck,
+                Err(e) => {
+                    log("estimator", &format!("refusing to resume: {e}"));
+                    report.checkpoint_refused = Some(e.to_string());
+                    None
+                }
+            }
+        }
+    };
     let mut learner = match &checkpoint {
         Some(ck) => ck.learner.clone(),
         None => {
@@ -687,6 +694,7 @@ fn estimate(
                 now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64;
             if due || episode_now != checkpoint_episode {
                 let ck = Checkpoint {
+                    format_version: FORMAT_VERSION,
                     loop_name: opts.loop_name.clone(),
                     method: opts.method,
                     episodes: opts.episodes,
@@ -710,13 +718,9 @@ fn estimate(
                     report: report.clone(),
                     written_ns: wall_ns(),
                 };
-                match write_json_atomic(path, &ck) {
+                match ck.save(path) {
                     Ok(()) => report.checkpoints_written += 1,
-                    Err(e) => rejects.log(
-                        "estimator",
-                        "checkpoint",
-                        &format!("cannot write checkpoint {}: {e}", path.display()),
-                    ),
+                    Err(e) => rejects.log("estimator", "checkpoint", &e.to_string()),
                 }
                 last_checkpoint = now_ns();
                 checkpoint_episode = episode_now;
@@ -774,60 +778,6 @@ fn estimate(
         }
     }
     Ok(())
-}
-
-/// Wall-clock nanoseconds since the epoch (the checkpoint's age).
-fn wall_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
-}
-
-/// The checkpoint to resume, if one exists, is fresh and matches this run.
-fn load_checkpoint(opts: &EstimatorOptions, (p, r): (usize, usize)) -> Option<Checkpoint> {
-    let path = opts.state_file.as_ref()?;
-    let text = std::fs::read_to_string(path).ok()?;
-    let ck: Checkpoint = match serde_json::from_str(&text) {
-        Ok(ck) => ck,
-        Err(e) => {
-            log(
-                "estimator",
-                &format!("ignoring unreadable checkpoint {}: {e}", path.display()),
-            );
-            return None;
-        }
-    };
-    let age = wall_ns().saturating_sub(ck.written_ns);
-    let same = ck.loop_name == opts.loop_name
-        && ck.method == opts.method
-        && ck.episodes == opts.episodes
-        && ck.sigma == opts.sigma
-        && ck.horizon == opts.horizon
-        && ck.seed == opts.seed
-        && (ck.p, ck.r) == (p, r);
-    if !same {
-        log(
-            "estimator",
-            &format!(
-                "ignoring checkpoint {}: it belongs to another run configuration",
-                path.display()
-            ),
-        );
-        return None;
-    }
-    if age > opts.plant_timeout.as_nanos() as u64 {
-        log(
-            "estimator",
-            &format!(
-                "ignoring checkpoint {}: {:.0} s old (older than the plant timeout); starting over",
-                path.display(),
-                age as f64 / 1e9
-            ),
-        );
-        return None;
-    }
-    Some(ck)
 }
 
 /// Fits theta and publishes `L(theta_hat)`; the gain (row-major) on success.
