@@ -276,27 +276,24 @@ impl Checkpoint {
                 RestoreError::Inconsistent(what) => invalid(what),
             })?;
         let s = &self.session;
-        let total = (self.learner.total_steps()) as u64;
         if s.sent > k {
             return Err(invalid(format!(
                 "session.sent = {} exceeds k = {k}",
                 s.sent
             )));
         }
-        if s.t_floor > total {
+        // t_floor passes the exploration when a plant restarts after it.
+        if s.t_floor >= MAX_COUNT {
             return Err(invalid(format!(
-                "session.t_floor = {} past the {total} exploration steps",
+                "session.t_floor = {} out of range",
                 s.t_floor
             )));
         }
-        if s.first_id == 0
-            || s.first_id >= MAX_COUNT
-            || s.id >= MAX_COUNT
-            || s.base.unsigned_abs() >= MAX_COUNT
-        {
+        // (Session ids are random 64-bit numbers, only ever compared.)
+        if s.first_id == 0 || s.first_id >= MAX_COUNT || s.base.unsigned_abs() >= MAX_COUNT {
             return Err(invalid(format!(
-                "session id {}, base {} or first gain id {} out of range",
-                s.id, s.base, s.first_id
+                "session base {} or first gain id {} out of range",
+                s.base, s.first_id
             )));
         }
         if let Some(l) = &self.learned {
@@ -311,7 +308,7 @@ impl Checkpoint {
                 return Err(non_finite("learned"));
             }
         }
-        if let Some((step, session, gain, _, x)) = &self.last_state {
+        if let Some((step, _, gain, _, x)) = &self.last_state {
             if x.len() != p {
                 return Err(invalid(format!(
                     "the last state has {} entries, expected p = {p}",
@@ -321,9 +318,9 @@ impl Checkpoint {
             if !x.iter().all(|v| v.is_finite()) {
                 return Err(non_finite("last_state"));
             }
-            if [*step, *session, *gain].iter().any(|v| *v >= MAX_COUNT) {
+            if *step >= MAX_COUNT || *gain >= MAX_COUNT {
                 return Err(invalid(format!(
-                    "the last state's step {step}, session {session} or gain id {gain} out of range"
+                    "the last state's step {step} or gain id {gain} out of range"
                 )));
             }
         }
@@ -508,7 +505,8 @@ mod tests {
             r: R,
             learner,
             session: Session {
-                id: 3,
+                // Session ids are random 64-bit numbers.
+                id: 0xF00D_0000_0000_0003,
                 base: 40,
                 t_floor: 0,
                 first_id: 1,
@@ -516,7 +514,7 @@ mod tests {
                 learned_sent: false,
             },
             learned: None,
-            last_state: Some((50, 3, 1, 0, vec![0.5, -0.25])),
+            last_state: Some((50, 0xF00D_0000_0000_0003, 1, 0, vec![0.5, -0.25])),
             report: EstimatorReport {
                 p: P,
                 r: R,
