@@ -10,8 +10,12 @@
 //! Rows (each pinned, two processes on CPUs 0 and 1, and unpinned):
 //! - shm floor: two processes ping-pong a sequence number through one cache
 //!   line of a /dev/shm mapping, both spinning;
+//! - iox2 bare paced 1kHz: bare iceoryx2 ping-pong of the loop's 184-byte
+//!   payload, paced like the plant (sleep, spin to the tick, one round
+//!   trip): the loop rows are also printed as ratios to it;
 //! - iox2 loop WAIT: the real stabilizer-plant and stabilizer-controller at
-//!   1 kHz; the plant's latency_ns (x published -> u received);
+//!   1 kHz; the plant's latency_ns (x published -> u received, every step:
+//!   late inputs at their true arrival, unanswered ones at the deadline);
 //! - uds / tcp blocking and iox2 slice spin: a 32-byte header plus p f64
 //!   and a reply of the same size, for p = 3, 64, 1024, 16384;
 //! - tick jitter: the plant's actual minus scheduled tick time;
@@ -253,6 +257,26 @@ fn run(opts: &Opts) -> bool {
         }
     }
 
+    // 2b. Bare iceoryx2 paced like the loop (1 kHz grid, sleep + spin to
+    // the tick, one round trip of the loop's 184-byte payload): the
+    // baseline the loop's rows are compared with as ratios.
+    let mut paced_rows: Vec<Row> = Vec::new();
+    if opts.wants("paced") || opts.wants("live") {
+        let (w, n) = if quick { (200, 2_000) } else { (1_000, 30_000) };
+        for pinned in [true, false] {
+            match transports::iox2_paced(pinned, 19, 1_000_000, w, n) {
+                Ok(h) => {
+                    if pinned {
+                        curves.push(("iox2 bare paced 1kHz".into(), h.cdf()));
+                    }
+                    paced_rows.push(Row::from_hist("iox2 bare paced 1kHz", pinned, 19, &h));
+                }
+                Err(e) => failed("iox2 bare paced 1kHz", pinned, 19, &e, &mut paced_rows),
+            }
+        }
+        log("paced bare iceoryx2 done");
+    }
+
     // 3. The real loop at 1 kHz, every wait strategy.
     let dir = scratch_dir();
     let mut live = match Live::new(&dir) {
@@ -437,6 +461,7 @@ fn run(opts: &Opts) -> bool {
 
     // The table: every row pinned then unpinned.
     let mut ordered = rows.clone();
+    ordered.extend(paced_rows.iter().cloned());
     ordered.extend(live_rows.iter().cloned());
     for p in SIZES {
         for name in ["uds blocking", "tcp blocking", "iox2 slice spin"] {
@@ -465,6 +490,28 @@ fn run(opts: &Opts) -> bool {
     );
     println!("iox2 loop rows: {main_steps} steps at 1 kHz; rates: {rate_steps} steps per rate");
     output::print_table(&ordered, floors);
+
+    // The loop's own overhead: its rows as ratios to bare iceoryx2 under
+    // the identical pacing, same payload size, same pinning.
+    if !paced_rows.is_empty() && !live_rows.is_empty() {
+        println!();
+        println!(
+            "loop / bare iceoryx2 paced at 1 kHz (same 184-byte payload, same pinning; q = p50, p99, p99.9):"
+        );
+        for r in &live_rows {
+            if let Some(b) = paced_rows.iter().find(|b| b.pinned == r.pinned) {
+                let ratio = |i: usize| r.q[i] / b.q[i];
+                println!(
+                    "  {:<24} {:<8}  p50 {:>6.2}x  p99 {:>6.2}x  p99.9 {:>6.2}x",
+                    r.name,
+                    if r.pinned { "pinned" } else { "unpinned" },
+                    ratio(0),
+                    ratio(2),
+                    ratio(3)
+                );
+            }
+        }
+    }
 
     if !live_lines.is_empty() {
         println!();

@@ -22,6 +22,14 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
         let system = cfg.system().context("loading the plant's system")?;
+        // Real-time setup before the loop; the plant ticks at priority 80.
+        let rt = cfg.rt.then(|| stabilizer::clock::realtime_setup(80, false));
+        if let Some(rt) = &rt {
+            eprintln!(
+                "[plant] --rt: applied {:?}, refused {:?}",
+                rt.applied, rt.refused
+            );
+        }
         let opts = PlantOptions {
             loop_name: cfg.loop_name.clone(),
             period_ns: cfg.period_ns(),
@@ -37,6 +45,7 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             report: args.report,
             wake_margin_ns: args.wake_margin_us * 1000,
             spin_budget_ns: args.spin_budget_us * 1000,
+            rt,
         };
         let report = run_plant(&system, &opts)?;
         eprintln!(
@@ -69,6 +78,19 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
         if let Some(cpu) = args.cpu {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
+        // The controller answers at priority 79, below the plant's clock.
+        let rt = cfg.rt.then(|| {
+            stabilizer::clock::realtime_setup(
+                79,
+                cfg.wait == stabilizer::config::WaitStrategy::Spin,
+            )
+        });
+        if let Some(rt) = &rt {
+            eprintln!(
+                "[controller] --rt: applied {:?}, refused {:?}",
+                rt.applied, rt.refused
+            );
+        }
         let opts = ControllerOptions {
             loop_name: cfg.loop_name.clone(),
             wait: cfg.wait,
@@ -84,6 +106,7 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
                 cfg.faults.controller_delay_us * 1000,
                 cfg.faults.controller_delay_every,
             )),
+            rt,
         };
         let report = run_controller(&opts)?;
         eprintln!(

@@ -102,9 +102,11 @@ enum Command {
         /// Directory of the stabilizer-* binaries (default: next to this one).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
-        /// Pin the plant to CPU 0 and the controller to CPU 1.
-        #[arg(long)]
-        pin: bool,
+        /// Where the processes run: auto (plant and controller on distinct
+        /// CPUs, the estimator off the controller's CPU), none (the
+        /// scheduler decides), or PLANT,CONTROLLER[,ESTIMATOR] CPU numbers.
+        #[arg(long, default_value = "auto")]
+        cpus: stabilizer::placement::CpuChoice,
         /// builtin: simulate the plant; external: start only the controller and
         /// estimator and wait for your own plant process (docs/PROTOCOL.md).
         #[arg(long, value_enum, default_value = "builtin")]
@@ -164,7 +166,7 @@ fn real_main() -> Result<()> {
             run_dir,
             timeout,
             bin_dir,
-            pin,
+            cpus,
             plant,
             restart_on_crash,
         } => run_loop(
@@ -175,7 +177,7 @@ fn real_main() -> Result<()> {
             run_dir,
             timeout,
             bin_dir,
-            pin,
+            cpus,
             plant == PlantKind::External,
             restart_on_crash,
         ),
@@ -191,7 +193,7 @@ fn run_loop(
     run_dir: Option<PathBuf>,
     timeout: f64,
     bin_dir: Option<PathBuf>,
-    pin: bool,
+    cpus: stabilizer::placement::CpuChoice,
     external_plant: bool,
     restart_on_crash: bool,
 ) -> Result<()> {
@@ -229,7 +231,7 @@ fn run_loop(
         record,
         plot,
         timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
-        pin,
+        cpus,
         external_plant,
         restart_on_crash,
     };

@@ -31,6 +31,11 @@ pub struct LoopArgs {
     /// the grid, count them) or catch up (publish the owed ticks back to back).
     #[arg(long, value_enum)]
     pub overrun: Option<Overrun>,
+    /// Real-time setup for the plant and the controller: lock memory
+    /// (mlockall) and run at SCHED_FIFO; what the system refuses is
+    /// reported, not fatal.
+    #[arg(long)]
+    pub rt: bool,
     /// Steps to keep running after the learned gain is applied.
     #[arg(long)]
     pub settle_steps: Option<u64>,
@@ -94,6 +99,9 @@ impl LoopArgs {
         }
         if let Some(v) = self.overrun {
             c.overrun = v;
+        }
+        if self.rt {
+            c.rt = true;
         }
         if let Some(v) = self.settle_steps {
             c.settle_steps = v;

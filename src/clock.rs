@@ -104,3 +104,52 @@ mod tests {
         assert!(cpu_time_ns() > 0);
     }
 }
+
+/// What `--rt` set up for this process, and what the system refused.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RtSetup {
+    pub applied: Vec<String>,
+    pub refused: Vec<String>,
+}
+
+/// Real-time setup of the calling process (`--rt`): locks every page now
+/// and in the future in RAM (`mlockall`, no page faults on the tick path)
+/// and moves the calling thread to `SCHED_FIFO` at `priority` (1..=99).
+/// Each step that the system refuses (no permission, a memory-lock limit)
+/// is reported with the reason instead of failing the run. A process that
+/// busy-polls (`busy_polls`) gets no SCHED_FIFO.
+pub fn realtime_setup(priority: i32, busy_polls: bool) -> RtSetup {
+    let mut rt = RtSetup::default();
+    // SAFETY: mlockall takes flags only.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+        rt.applied.push("mlockall(MCL_CURRENT | MCL_FUTURE)".into());
+    } else {
+        rt.refused.push(format!(
+            "mlockall: {} (raise `ulimit -l` or run with CAP_IPC_LOCK)",
+            std::io::Error::last_os_error()
+        ));
+    }
+    if busy_polls {
+        // Measured: a spinning controller at SCHED_FIFO starved its CPU and
+        // the plant missed a third of its deadlines until the run diverged.
+        rt.refused.push(
+            "SCHED_FIFO: not for a process that busy-polls (--wait spin): it would starve everything else on its CPU; use --wait adaptive or event with --rt".into(),
+        );
+        return rt;
+    }
+    let param = libc::sched_param {
+        sched_priority: priority.clamp(1, 99),
+    };
+    // SAFETY: a valid sched_param; pid 0 is the calling thread.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+        rt.applied
+            .push(format!("SCHED_FIFO priority {}", param.sched_priority));
+    } else {
+        rt.refused.push(format!(
+            "SCHED_FIFO priority {}: {} (needs root or CAP_SYS_NICE, or an rtprio limit: `ulimit -r`)",
+            param.sched_priority,
+            std::io::Error::last_os_error()
+        ));
+    }
+    rt
+}

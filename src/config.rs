@@ -7,6 +7,7 @@
 //! wait = "adaptive"      # spin | event | adaptive
 //! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
 //! overrun = "skip"       # skip | catch-up: after a stall past whole ticks
+//! rt = false             # plant and controller: mlockall + SCHED_FIFO
 //! settle_steps = 1000    # steps to keep running after the learned gain is applied
 //! seed = 1
 //! safety_bound = 1e100   # the plant stops ("diverged") when ||x|| exceeds it
@@ -140,6 +141,9 @@ pub struct LoopConfig {
     pub miss_policy: MissPolicy,
     /// After a stall past whole ticks: skip them or catch up.
     pub overrun: Overrun,
+    /// Real-time setup of the plant and the controller: mlockall and
+    /// SCHED_FIFO (what the system refuses is reported, not fatal).
+    pub rt: bool,
     pub settle_steps: u64,
     pub seed: u64,
     pub safety_bound: f64,
@@ -166,6 +170,7 @@ impl Default for LoopConfig {
             wait: WaitStrategy::Adaptive,
             miss_policy: MissPolicy::Hold,
             overrun: Overrun::Skip,
+            rt: false,
             settle_steps: 1000,
             seed: 1,
             safety_bound: 1e100,

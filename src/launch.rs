@@ -37,6 +37,8 @@ pub enum LaunchError {
     },
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Placement(#[from] crate::placement::PlacementError),
     #[error("refusing the run directory: {0}")]
     RunDir(#[from] crate::files::PrivateDirError),
     #[error("the {role} wrote no readable report ({path}): {message}; its log above says why")]
@@ -62,8 +64,9 @@ pub struct RunOptions {
     pub plot: Option<PathBuf>,
     /// Give up (terminate the children) after this long.
     pub timeout: Duration,
-    /// Pin the plant to CPU 0 and the controller to CPU 1.
-    pub pin: bool,
+    /// Where the processes run (`--cpus`, default auto: plant and
+    /// controller on distinct CPUs).
+    pub cpus: crate::placement::CpuChoice,
     /// Start only the controller and estimator; an external plant process
     /// (any language, docs/PROTOCOL.md) joins the loop.
     pub external_plant: bool,
@@ -112,6 +115,8 @@ pub struct RunReport {
     pub horizon: usize,
     pub rate_hz: f64,
     pub wait: String,
+    /// Where the processes ran (`--cpus`).
+    pub placement: crate::placement::Placement,
     /// finished | interrupted | diverged | fit_failed | plant_lost | timeout | error
     pub outcome: String,
     /// The learned gain stabilizes the plant: rho(A0 + B0 L_hat) < 1 when
@@ -254,6 +259,8 @@ fn read_report<T: for<'de> Deserialize<'de>>(
 pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
     let cfg = &opts.config;
     cfg.validate()?;
+    let placement = opts.cpus.resolve(crate::clock::num_cpus())?;
+    eprintln!("[run] placement: {}", placement.description);
     let system = cfg.system()?;
     let io = |path: &Path| {
         let path = path.to_path_buf();
@@ -297,12 +304,15 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         .or_else(|| opts.plot.as_ref().map(|_| opts.run_dir.join("record.csv")));
     let mut plant_extra = Vec::new();
     let mut controller_extra = Vec::new();
-    if opts.pin {
-        plant_extra.extend(["--cpu".to_string(), "0".to_string()]);
-        controller_extra.extend([
-            "--cpu".to_string(),
-            (1 % crate::clock::num_cpus()).to_string(),
-        ]);
+    let mut estimator_extra = Vec::new();
+    for (cpu, extra) in [
+        (placement.plant, &mut plant_extra),
+        (placement.controller, &mut controller_extra),
+        (placement.estimator, &mut estimator_extra),
+    ] {
+        if let Some(cpu) = cpu {
+            extra.extend(["--cpu".to_string(), cpu.to_string()]);
+        }
     }
     if let Some(r) = &record {
         plant_extra.push("--record".into());
@@ -313,13 +323,16 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         (
             "estimator",
             role_command(&opts.bin_dir, "estimator")?,
-            vec![
+            [
                 "--state-file".to_string(),
                 opts.run_dir
                     .join("estimator.state.json")
                     .display()
                     .to_string(),
-            ],
+            ]
+            .into_iter()
+            .chain(estimator_extra)
+            .collect(),
         ),
         (
             "controller",
@@ -457,6 +470,7 @@ pub fn run(opts: &RunOptions) -> Result<RunReport, LaunchError> {
         horizon: cfg.estimator.horizon,
         rate_hz: cfg.rate_hz,
         wait: cfg.wait.name().into(),
+        placement: placement.clone(),
         pids,
         exit_codes,
         record: opts.record.clone(),
@@ -624,6 +638,30 @@ impl RunReport {
             self.rate_hz,
             self.wait
         ));
+        s.push_str(&format!("placement: {}\n", self.placement.description));
+        for (role, rt) in [
+            ("plant", self.plant.as_ref().and_then(|p| p.rt.as_ref())),
+            (
+                "controller",
+                self.controller.as_ref().and_then(|c| c.rt.as_ref()),
+            ),
+        ] {
+            if let Some(rt) = rt {
+                s.push_str(&format!(
+                    "real-time ({role}): applied: {}; refused: {}\n",
+                    if rt.applied.is_empty() {
+                        "nothing".into()
+                    } else {
+                        rt.applied.join(", ")
+                    },
+                    if rt.refused.is_empty() {
+                        "nothing".into()
+                    } else {
+                        rt.refused.join("; ")
+                    }
+                ));
+            }
+        }
         if let Some(why) = &self.stop_reason {
             s.push_str(&format!("stopped by the safety supervisor: {why}\n"));
         }

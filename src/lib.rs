@@ -12,6 +12,7 @@ pub mod files;
 pub mod latency;
 pub mod launch;
 pub mod math;
+pub mod placement;
 pub mod plots;
 pub mod protocol;
 pub mod report;

@@ -20,7 +20,10 @@ const TABLE_END: &str = "== end of latency table ==";
 const TIMEOUT: Duration = Duration::from_secs(1200);
 
 fn expected_rows() -> Vec<(String, usize)> {
-    let mut v: Vec<(String, usize)> = vec![("shm floor (1 cache line)".into(), 0)];
+    let mut v: Vec<(String, usize)> = vec![
+        ("shm floor (1 cache line)".into(), 0),
+        ("iox2 bare paced 1kHz".into(), 19),
+    ];
     for w in ["spin", "event", "adaptive"] {
         v.push((format!("iox2 loop {w} 1kHz"), 3));
     }
@@ -200,6 +203,11 @@ fn quick_latency_bench_prints_every_row_with_finite_numbers() {
         rows.len(),
         2 * expected_rows().len(),
         "unexpected extra rows\n{}",
+        context()
+    );
+    assert!(
+        stdout.contains("loop / bare iceoryx2 paced at 1 kHz"),
+        "no overhead ratios against the paced bare iceoryx2 baseline\n{}",
         context()
     );
     assert!(

@@ -294,7 +294,7 @@ impl Live {
         })
     }
 
-    /// `stabilizer run --json --rate-hz 1000 [--pin]` (the whole learning
+    /// `stabilizer run --json --rate-hz 1000 --cpus auto|none` (the whole learning
     /// loop with the paper's system): gain_switch_latency_ns and
     /// gain_apply_latency_ns.
     pub fn gain_switch(
@@ -316,9 +316,8 @@ impl Live {
             "--timeout".into(),
             "60".into(),
         ];
-        if pinned {
-            args.push("--pin".into());
-        }
+        args.push("--cpus".into());
+        args.push(if pinned { "auto" } else { "none" }.into());
         set_affinity(None);
         let out = Command::new(&self.launcher_bin)
             .args(&args)

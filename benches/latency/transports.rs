@@ -372,6 +372,35 @@ pub fn iox2_slices(
     sizes: &[usize],
     counts: &dyn Fn(usize) -> (usize, usize),
 ) -> Result<Vec<(usize, Hist)>, String> {
+    iox2_ping_pong(pinned, sizes, counts, None)
+}
+
+/// The same bare iceoryx2 ping-pong paced like the live loop's plant: for
+/// each round trip, sleep until 150 us before the next tick of a
+/// `period_ns` grid, spin to the tick, then one round trip (the ponger
+/// busy-polls). With p = 19 the slice is 23 f64 = 184 bytes, the size of
+/// a `StateMsg`/`InputMsg`: the baseline the loop's own overhead is
+/// measured against.
+pub fn iox2_paced(
+    pinned: bool,
+    p: usize,
+    period_ns: u64,
+    warmup: usize,
+    n: usize,
+) -> Result<Hist, String> {
+    let counts = move |_: usize| (warmup, n);
+    let mut out = iox2_ping_pong(pinned, &[p], &counts, Some(period_ns))?;
+    out.pop()
+        .map(|(_, h)| h)
+        .ok_or_else(|| "no round trips measured".to_string())
+}
+
+fn iox2_ping_pong(
+    pinned: bool,
+    sizes: &[usize],
+    counts: &dyn Fn(usize) -> (usize, usize),
+    pace_ns: Option<u64>,
+) -> Result<Vec<(usize, Hist)>, String> {
     let (me, other) = cpus(pinned);
     let pmax = sizes.iter().copied().max().unwrap_or(3);
     let base = format!("stabilizer-bench/{}", unique("iox"));
@@ -427,10 +456,18 @@ pub fn iox2_slices(
     'sizes: for &p in sizes {
         let (warmup, n) = counts(p);
         let mut h = Hist::ns();
-        let t_end = Instant::now() + max_time(n);
+        let t_end = Instant::now()
+            + max_time(n)
+            + pace_ns.map_or(Duration::ZERO, |p| {
+                Duration::from_nanos(p.saturating_mul((warmup + n) as u64))
+            });
+        let grid0 = now_ns() + 2_000_000;
         for i in 0..warmup + n {
             if i > warmup && i % 256 == 0 && Instant::now() > t_end {
                 break; // a slow machine: keep what was measured
+            }
+            if let Some(period) = pace_ns {
+                stabilizer::clock::sleep_then_spin_until_ns(grid0 + i as u64 * period, 150_000);
             }
             seq += 1;
             let t0 = now_ns();

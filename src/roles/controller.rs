@@ -140,6 +140,8 @@ pub struct ControllerOptions {
     pub input_bound: f64,
     /// Fault injection: delay the input of every `.1`-th state by `.0` ns.
     pub inject_delay: Option<(u64, u64)>,
+    /// What `--rt` set up (applied before the loop started).
+    pub rt: Option<crate::clock::RtSetup>,
 }
 
 /// What the controller did; written as JSON.
@@ -170,6 +172,9 @@ pub struct ControllerReport {
     pub cpu_time_ns: u64,
     pub wall_time_ns: u64,
     pub cleaned_dead_nodes: u64,
+    /// What `--rt` applied and what the system refused.
+    #[serde(default)]
+    pub rt: Option<crate::clock::RtSetup>,
 }
 
 /// Runs until the plant's final state, a signal, or the plant vanishing.
@@ -185,6 +190,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         pid: std::process::id(),
         wait: opts.wait.name().into(),
         cleaned_dead_nodes: transport.cleaned_dead_nodes(),
+        rt: opts.rt.clone(),
         ..ControllerReport::default()
     };
     log(

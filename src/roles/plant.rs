@@ -45,6 +45,8 @@ pub struct PlantOptions {
     pub record: Option<PathBuf>,
     /// Write the JSON report here at the end.
     pub report: Option<PathBuf>,
+    /// What `--rt` set up (applied before the loop started).
+    pub rt: Option<crate::clock::RtSetup>,
     /// Sleep until this long before each tick, then spin.
     pub wake_margin_ns: u64,
     /// Adaptive: spin this long for u(t) before falling back to an event wait.
@@ -112,6 +114,9 @@ pub struct PlantReport {
     /// Timestamp (CLOCK_MONOTONIC ns) of the first tick.
     pub start_ns: u64,
     pub cleaned_dead_nodes: u64,
+    /// What `--rt` applied and what the system refused.
+    #[serde(default)]
+    pub rt: Option<crate::clock::RtSetup>,
 }
 
 /// Runs the plant until the final input, a signal, `max_steps`, or divergence.
@@ -139,6 +144,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         wait: opts.wait.name().into(),
         miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
         overrun: opts.overrun.name().into(),
+        rt: opts.rt.clone(),
         cleaned_dead_nodes: transport.cleaned_dead_nodes(),
         ..PlantReport::default()
     };
