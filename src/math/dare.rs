@@ -114,7 +114,8 @@ pub struct DareSolution {
     /// closed loop `Ac = A + B L` makes of rounding K itself. No K
     /// representable in f64 does measurably better.
     pub residual_floor: f64,
-    /// Condition estimate `||P||_2` with `P - Ac' P Ac = I`, `Ac = A + B L`:
+    /// Condition estimate `||P||_F` (within `sqrt(p)` of `||P||_2`) with
+    /// `P - Ac' P Ac = I`, `Ac = A + B L`:
     /// the norm of the inverse of the Riccati equation's derivative, so a
     /// relative residual `res` means a relative error of K up to about
     /// `condition * res`.
@@ -357,8 +358,10 @@ fn refine(
     }
     let ac = a + b * &best.l;
     let eye = DMatrix::identity(ac.nrows(), ac.ncols());
+    // ||P||_F: within sqrt(p) of ||P||_2 for this positive definite P, and
+    // an order of magnitude cheaper than its singular values.
     let condition = solve_stein(&ac, &eye)
-        .and_then(|p| super::spectral_norm(&p))
+        .map(|p| p.norm())
         .unwrap_or(f64::INFINITY);
     // An exactly rounded K (relative error eps per entry) has a residual
     // up to eps ||K|| (1 + ||Ac||^2): a strongly non-normal closed loop
@@ -441,12 +444,17 @@ fn evaluate(
 /// doubling, `X <- X + M' X M`, `M <- M M`, for `rho(M) < 1`; `None` when
 /// it does not converge in 64 doublings or leaves the finite range.
 fn solve_stein(m: &DMatrix<f64>, w: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    // Buffers allocated once: the loop multiplies into them.
     let mut x = w.clone();
     let mut mk = m.clone();
+    let mut t = m.clone();
+    let mut step = m.clone();
     for _ in 0..64 {
-        let step = mk.transpose() * &x * &mk;
-        let (sn, xn) = (step.norm(), x.norm());
-        x += &step;
+        // step = Mk' X Mk; X += step; Mk = Mk Mk.
+        mk.tr_mul_to(&x, &mut step);
+        step.mul_to(&mk, &mut t);
+        let (sn, xn) = (t.norm(), x.norm());
+        x += &t;
         if !sn.is_finite() || !xn.is_finite() {
             return None;
         }
@@ -454,7 +462,8 @@ fn solve_stein(m: &DMatrix<f64>, w: &DMatrix<f64>) -> Option<DMatrix<f64>> {
             symmetrize(&mut x);
             return Some(x);
         }
-        mk = &mk * &mk;
+        mk.mul_to(&mk, &mut step);
+        std::mem::swap(&mut mk, &mut step);
     }
     None
 }
