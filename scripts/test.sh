@@ -5,12 +5,21 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# The Python external plant's test needs the iceoryx2 package from PyPI, at
-# the same 0.10 release as the Rust crate, in a local venv.
-if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
-  echo "== creating .venv with iceoryx2 (PyPI)"
-  python3 -m venv .venv
-  .venv/bin/pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*"
+# The Python plant package (python/, on PyPI iceoryx2 at the same 0.10
+# release as the Rust crate, and numpy) and pytest, in a local venv. pip is
+# run as `python -m pip` (a copied venv's pip script may point elsewhere);
+# the package is reinstalled only when python/ changed.
+if ! .venv/bin/python -c "import iceoryx2, numpy, pytest" 2>/dev/null; then
+  echo "== creating .venv with iceoryx2, numpy, pytest (PyPI)"
+  [ -x .venv/bin/python ] || python3 -m venv .venv
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy pytest
+fi
+stamp=".venv/.stabilizer-plant.stamp"
+hash="$(find python -name '*.py' -o -name '*.toml' -o -name py.typed | LC_ALL=C sort | xargs cat | sha256sum | cut -d' ' -f1)"
+if [ "$(cat "$stamp" 2>/dev/null)" != "$hash" ] || ! .venv/bin/python -c "import stabilizer_plant" 2>/dev/null; then
+  echo "== pip install ./python"
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --force-reinstall ./python
+  echo "$hash" > "$stamp"
 fi
 export STABILIZER_PYTHON="$PWD/.venv/bin/python"
 
@@ -22,3 +31,6 @@ cargo clippy --release --all-targets -- -D warnings
 
 echo "== cargo test --release"
 cargo test --release -- --test-threads=1
+
+echo "== pytest python/tests (the plant package against the release build)"
+STABILIZER_BIN="$PWD/target/release/stabilizer" .venv/bin/python -m pytest -q python/tests

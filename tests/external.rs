@@ -1,5 +1,5 @@
-//! External plants: the Python plant (examples/external_plant.py, PyPI
-//! iceoryx2) and a deliberately misbehaving Rust plant
+//! External plants: the Python plant (examples/external_plant.py, on the
+//! python/ package) and a deliberately misbehaving Rust plant
 //! (examples/external_plant.rs) against the real controller and estimator,
 //! started by `stabilizer run --plant external`.
 
@@ -142,11 +142,13 @@ fn the_rust_service_stabilizes_the_python_plant() {
     );
     let settled = v["settled_rms_norm"].as_f64().unwrap();
     assert!(settled < 0.5, "settled RMS {settled}");
-    // A protocol version 1 plant (no telemetry) is accepted, and the report
-    // says its latency is unknown rather than showing zeros.
-    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 1);
-    assert_eq!(v["latency_source"], "none");
-    assert!(v["estimator"]["plant_timing"]["step_latency"].is_null());
+    // The package speaks protocol 2: every step's latency reaches the
+    // report through telemetry (the version 1 case: the Rust plant's
+    // `--protocol 1` test below).
+    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 2);
+    assert_eq!(v["latency_source"], "telemetry", "{stderr}");
+    assert_eq!(v["estimator"]["plant_timing"]["telemetry_lost"], 0);
+    assert_eq!(v["latency_ns"]["count"], v["steps"]);
 }
 
 /// Runs the service against the Rust example plant with `plant_args`.

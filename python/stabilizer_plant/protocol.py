@@ -1,0 +1,195 @@
+"""The wire protocol of stabilizer (docs/PROTOCOL.md), defined once for
+Python: the payloads as ``ctypes`` structures with the iceoryx2 type names
+of the Rust side (``src/protocol.rs``), the flags, and the service names and
+settings of one loop.
+
+A test of the repository (python/tests/test_protocol.py and
+tests/protocol_doc.rs) checks that the offsets, sizes and type names here,
+in Rust and in docs/PROTOCOL.md agree.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import re
+from dataclasses import dataclass
+from typing import Dict
+
+#: The version this package speaks. Version 2 adds the telemetry service.
+PROTOCOL_VERSION = 2
+#: The oldest version the service still accepts (no telemetry).
+MIN_PROTOCOL_VERSION = 1
+
+MAX_STATES = 16
+MAX_INPUTS = 16
+
+#: StateMsg flag: the plant's last sample; everyone stops after it.
+STATE_FLAG_STOP = 1
+#: StateMsg flag: the input of the previous step missed its deadline.
+STATE_FLAG_MISSED_INPUT = 2
+#: InputMsg flag: the run is complete (apply it, publish a STOP state, end).
+INPUT_FLAG_FINAL = 1
+#: InputMsg flag: the controller had no gain yet and sent u = 0.
+INPUT_FLAG_NO_GAIN = 2
+#: InputMsg flag: the learned gain produced this input.
+INPUT_FLAG_LEARNED = 4
+
+GAIN_KIND_EXPLORATION = 0
+GAIN_KIND_LEARNED = 1
+
+#: TelemetryMsg status codes.
+TELEMETRY_ON_TIME = 0
+TELEMETRY_LATE = 1
+TELEMETRY_CENSORED = 2
+
+
+class Header(ctypes.Structure):
+    """Common header of every sample (32 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("p", ctypes.c_uint32),
+        ("r", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("step", ctypes.c_uint64),
+        ("timestamp_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerHeader"
+
+
+class StateMsg(ctypes.Structure):
+    """``StabilizerState``: plant -> controller, estimator (184 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("period_ns", ctypes.c_uint64),
+        ("applied_gain_id", ctypes.c_uint64),
+        ("session", ctypes.c_uint64),
+        ("x", ctypes.c_double * MAX_STATES),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerState"
+
+
+class InputMsg(ctypes.Structure):
+    """``StabilizerInput``: controller -> plant (184 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("state_timestamp_ns", ctypes.c_uint64),
+        ("gain_id", ctypes.c_uint64),
+        ("episode", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("u", ctypes.c_double * MAX_INPUTS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerInput"
+
+
+class GainMsg(ctypes.Structure):
+    """``StabilizerGain``: estimator -> controller (2112 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("gain_id", ctypes.c_uint64),
+        ("kind", ctypes.c_uint32),
+        ("episode", ctypes.c_uint32),
+        ("settle_steps", ctypes.c_uint64),
+        ("session", ctypes.c_uint64),
+        ("l", ctypes.c_double * (MAX_STATES * MAX_INPUTS)),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerGain"
+
+
+class TelemetryMsg(ctypes.Structure):
+    """``StabilizerTelemetry``: plant -> service, version 2 (72 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("session", ctypes.c_uint64),
+        ("latency_ns", ctypes.c_uint64),
+        ("status", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("resolved_steps", ctypes.c_uint64),
+        ("skipped_ticks", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerTelemetry"
+
+
+#: Every payload, by its iceoryx2 type name.
+PAYLOADS: Dict[str, type] = {
+    cls.type_name(): cls for cls in (Header, StateMsg, InputMsg, GainMsg, TelemetryMsg)
+}
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """The settings every process opens a publish-subscribe service with
+    (iceoryx2 refuses to open a service with other settings)."""
+
+    subscriber_max_buffer_size: int
+    history_size: int
+    max_publishers: int = 1
+    max_subscribers: int = 8
+    max_nodes: int = 16
+
+
+#: Per service (the last part of its name): the settings of src/transport.rs.
+SERVICE_SETTINGS: Dict[str, ServiceSettings] = {
+    "state": ServiceSettings(8192, 0),
+    "input": ServiceSettings(64, 0),
+    "gain": ServiceSettings(64, 8),
+    "telemetry": ServiceSettings(4096, 0),
+}
+
+_LOOP_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class ProtocolError(ValueError):
+    """A name or a sample that the protocol does not allow."""
+
+
+@dataclass(frozen=True)
+class ServiceNames:
+    """Service names of loop ``loop``, all under ``stabilizer/<loop>/``."""
+
+    state: str
+    input: str
+    gain: str
+    telemetry: str
+    state_event: str
+    input_event: str
+
+    @staticmethod
+    def of(loop: str) -> "ServiceNames":
+        """The names of loop ``loop`` (1 to 64 of ``A-Z a-z 0-9 - _``)."""
+        if not _LOOP_NAME.match(loop):
+            raise ProtocolError(
+                f"loop name {loop!r} is invalid: use 1 to 64 characters from A-Z, a-z, 0-9, '-' and '_'"
+            )
+        base = f"stabilizer/{loop}"
+        return ServiceNames(
+            state=f"{base}/state",
+            input=f"{base}/input",
+            gain=f"{base}/gain",
+            telemetry=f"{base}/telemetry",
+            state_event=f"{base}/state.event",
+            input_event=f"{base}/input.event",
+        )
+
+
+for _cls, _size in ((Header, 32), (StateMsg, 184), (InputMsg, 184), (GainMsg, 2112), (TelemetryMsg, 72)):
+    assert ctypes.sizeof(_cls) == _size and ctypes.alignment(_cls) == 8, _cls

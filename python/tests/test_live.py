@@ -1,0 +1,107 @@
+"""The package's plants against the real service, as real processes over
+real shared memory. Rates of 400 Hz and event waits keep these robust on a
+loaded 2-core machine."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from stabilizer_plant import LinearPlant, PlantError, run
+
+from conftest import REPO, python_plant
+
+A = [[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.3, 0.0, 1.1]]
+B = [[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]
+
+
+def assert_every_step_counted(v: dict) -> None:
+    c = v["step_latency"]
+    count = v["latency_ns"]["count"]
+    assert count == c["on_time"] + c["late"] + c["censored"] == v["steps"], c
+    assert v["estimator"]["plant_timing"]["telemetry_lost"] == 0
+
+
+def test_the_minimal_example_is_under_30_lines_and_is_stabilized(service) -> None:
+    script = REPO / "examples" / "minimal_plant.py"
+    assert len(script.read_text().splitlines()) < 30
+    svc = service()
+    plant = subprocess.run(python_plant(str(script), svc.loop), capture_output=True, text=True, timeout=90)
+    v, err = svc.finish()
+    assert plant.returncode == 0, plant.stderr
+    assert "outcome='finished'" in plant.stdout, plant.stdout
+    assert v["outcome"] == "finished", err
+    assert v["stabilized"] is True, err
+    assert (v["estimator"]["p"], v["estimator"]["r"]) == (3, 2)
+    assert v["settled_rms_norm"] < 0.5, v["settled_rms_norm"]
+    assert v["latency_source"] == "telemetry", err
+    assert v["estimator"]["plant_timing"]["protocol_version"] == 2
+    assert_every_step_counted(v)
+
+
+def test_an_object_plant_in_this_process_reports_what_the_service_saw(service) -> None:
+    svc = service()
+    plant = LinearPlant(A, B, noise_std=0.01, seed=3)
+    summary = run(plant, rate_hz=400, loop=svc.loop, verbose=False)
+    v, err = svc.finish()
+    assert summary.finished and v["outcome"] == "finished", err
+    assert v["stabilized"] is True, err
+    # The service saw every state the plant published before STOP, and
+    # the plant's account of each step is the service's.
+    c = v["step_latency"]
+    published = summary.on_time + summary.late + summary.censored
+    assert published == v["steps"] == summary.steps - summary.skipped_ticks, summary
+    assert (summary.on_time, summary.late, summary.censored) == (c["on_time"], c["late"], c["censored"])
+    assert summary.deadline_misses == v["deadline_misses"]
+    assert summary.steps_with_learned_gain > 0
+    assert summary.final_norm < 0.5
+    assert summary.peak_norm > 1e3 * summary.final_norm
+
+
+def test_a_protocol_1_plant_is_answered_without_telemetry(service) -> None:
+    svc = service()
+    summary = run(LinearPlant(A, B, seed=4), rate_hz=400, loop=svc.loop, protocol_version=1, verbose=False)
+    v, err = svc.finish()
+    assert summary.finished and v["stabilized"] is True, err
+    assert v["estimator"]["plant_timing"]["protocol_version"] == 1
+    assert v["latency_source"] == "none"
+
+
+def test_an_interrupted_plant_started_again_continues_the_run_as_a_new_session(service, tmp_path) -> None:
+    svc = service()
+    script = REPO / "examples" / "external_plant.py"
+    first = subprocess.Popen(python_plant(str(script), "--loop", svc.loop), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)  # well into the exploration
+    first.send_signal(signal.SIGINT)
+    out1, err1 = first.communicate(timeout=20)
+    assert first.returncode == 0, err1
+    s1 = json.loads(out1)
+    assert s1["outcome"] == "interrupted", s1
+    report = tmp_path / "second.json"
+    second = subprocess.run(python_plant(str(script), "--loop", svc.loop, "--report", str(report)), capture_output=True, text=True, timeout=90)
+    assert second.returncode == 0, second.stderr
+    s2 = json.loads(report.read_text())
+    v, err = svc.finish()
+    assert s2["finished"] and s2["session"] != s1["session"]
+    assert v["outcome"] == "finished" and v["stabilized"] is True, err
+    assert v["estimator"]["plant_restarts"] >= 1, v["estimator"]
+    assert s2["final_norm"] < 0.5
+
+
+def test_no_service_is_a_clear_error_within_the_timeout() -> None:
+    t = time.monotonic()
+    with pytest.raises(PlantError, match="no controller and estimator on loop `py-nobody`.*stabilizer run --plant external"):
+        run(LinearPlant(A, B), loop="py-nobody", connect_timeout=0.3, verbose=False)
+    assert time.monotonic() - t < 5.0
+
+
+def test_bad_arguments_say_what_to_do() -> None:
+    with pytest.raises(PlantError, match="miss_policy 'later' is unknown: use 'hold' or 'zero'"):
+        run(LinearPlant(A, B), miss_policy="later")
+    with pytest.raises(PlantError, match="out of range"):
+        run(LinearPlant(np.eye(17), np.ones((17, 1))))
