@@ -12,6 +12,7 @@ pub mod files;
 pub mod latency;
 pub mod launch;
 pub mod math;
+pub mod plant_api;
 pub mod plots;
 pub mod protocol;
 pub mod report;
