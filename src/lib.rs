@@ -13,6 +13,7 @@ pub mod latency;
 pub mod launch;
 pub mod math;
 pub mod placement;
+pub mod plant_api;
 pub mod plots;
 pub mod protocol;
 pub mod report;
