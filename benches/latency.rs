@@ -10,6 +10,7 @@
 //! Rows (each pinned, two processes on CPUs 0 and 1, and unpinned):
 //! - shm floor: two processes ping-pong a sequence number through one cache
 //!   line of a /dev/shm mapping, both spinning;
+//! - shm floor paced 1kHz: the floor under the loop's tick pattern;
 //! - iox2 bare paced 1kHz: bare iceoryx2 ping-pong of the loop's 184-byte
 //!   payload, paced like the plant (sleep, spin to the tick, one round
 //!   trip): the loop rows are also printed as ratios to it;
@@ -264,6 +265,10 @@ fn run(opts: &Opts) -> bool {
     if opts.wants("paced") || opts.wants("live") {
         let (w, n) = if quick { (200, 2_000) } else { (1_000, 30_000) };
         for pinned in [true, false] {
+            match transports::floor_paced(pinned, w, n, 1_000_000) {
+                Ok(h) => paced_rows.push(Row::from_hist("shm floor paced 1kHz", pinned, 0, &h)),
+                Err(e) => failed("shm floor paced 1kHz", pinned, 0, &e, &mut paced_rows),
+            }
             match transports::iox2_paced(pinned, 19, 1_000_000, w, n) {
                 Ok(h) => {
                     if pinned {
@@ -499,7 +504,10 @@ fn run(opts: &Opts) -> bool {
             "loop / bare iceoryx2 paced at 1 kHz (same 184-byte payload, same pinning; q = p50, p99, p99.9):"
         );
         for r in &live_rows {
-            if let Some(b) = paced_rows.iter().find(|b| b.pinned == r.pinned) {
+            if let Some(b) = paced_rows
+                .iter()
+                .find(|b| b.pinned == r.pinned && b.name.starts_with("iox2"))
+            {
                 let ratio = |i: usize| r.q[i] / b.q[i];
                 println!(
                     "  {:<24} {:<8}  p50 {:>6.2}x  p99 {:>6.2}x  p99.9 {:>6.2}x",

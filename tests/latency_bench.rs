@@ -22,6 +22,7 @@ const TIMEOUT: Duration = Duration::from_secs(1200);
 fn expected_rows() -> Vec<(String, usize)> {
     let mut v: Vec<(String, usize)> = vec![
         ("shm floor (1 cache line)".into(), 0),
+        ("shm floor paced 1kHz".into(), 0),
         ("iox2 bare paced 1kHz".into(), 19),
     ];
     for w in ["spin", "event", "adaptive"] {

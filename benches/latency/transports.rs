@@ -95,6 +95,17 @@ impl Drop for ShmPage {
 /// on plain loads (no pause), so this is the cost of moving one cache line
 /// there and back, plus two clock reads.
 pub fn floor(pinned: bool, warmup: usize, n: usize) -> Result<Hist, String> {
+    floor_impl(pinned, warmup, n, None)
+}
+
+/// The floor paced like the live loop's plant (sleep until 150 us before
+/// each tick of a `period_ns` grid, spin to it, one round trip): raw shared
+/// memory under the same tick pattern as the loop.
+pub fn floor_paced(pinned: bool, warmup: usize, n: usize, period_ns: u64) -> Result<Hist, String> {
+    floor_impl(pinned, warmup, n, Some(period_ns))
+}
+
+fn floor_impl(pinned: bool, warmup: usize, n: usize, pace_ns: Option<u64>) -> Result<Hist, String> {
     let path = format!("/dev/shm/stabilizer-bench-floor-{}", unique("f"));
     let page = ShmPage::map(&path, true).map_err(|e| format!("mmap {path}: {e}"))?;
     let (me, other) = cpus(pinned);
@@ -114,7 +125,11 @@ pub fn floor(pinned: bool, warmup: usize, n: usize) -> Result<Hist, String> {
     set_affinity(me);
     let mut h = Hist::ns();
     let mut result = Ok(());
+    let grid0 = now_ns() + 2_000_000;
     'outer: for i in 0..(warmup + n) as u64 {
+        if let Some(period) = pace_ns {
+            stabilizer::clock::sleep_then_spin_until_ns(grid0 + i * period, 150_000);
+        }
         let s = 2 * i + 1;
         let t0 = now_ns();
         seq.store(s, Ordering::Release);
