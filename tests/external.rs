@@ -303,7 +303,14 @@ fn repeated_and_backward_steps_are_ignored() {
 fn skipped_steps_are_counted_as_lost_and_never_fitted_across() {
     let (v, stderr) = misbehaving("skip", &["--misbehave", "skip", "--at", "100"]);
     assert_stabilized(&v, &stderr);
-    assert_eq!(v["estimator"]["lost_samples"], 10, "{stderr}");
+    // The 10 steps the plant never published, plus any tick it skipped
+    // after being descheduled (its overrun policy; reported by telemetry).
+    let skipped = v["skipped_ticks"].as_u64().unwrap();
+    assert_eq!(
+        v["estimator"]["lost_samples"].as_u64().unwrap(),
+        10 + skipped,
+        "{stderr}"
+    );
     assert!(
         stderr.contains("never arrived (gap not fitted)"),
         "{stderr}"
