@@ -234,10 +234,12 @@ fn an_external_plants_latency_and_misses_reach_the_report() {
         "{c}"
     );
     // The plant's MISSED_INPUT flags agree: each missed step flags the next state.
+    // (a tick skipped after a stall flags the next state too).
     let flags = t["missed_input_flags"].as_u64().unwrap();
+    let skipped = v["skipped_ticks"].as_u64().unwrap();
     assert!(
-        flags.abs_diff(late + censored) <= 1,
-        "{flags} flags, {late} late + {censored} censored"
+        flags + 1 >= late + censored && flags <= late + censored + skipped + 1,
+        "{flags} flags, {late} late + {censored} censored, {skipped} skipped"
     );
 }
 
