@@ -6,7 +6,7 @@
 //! rate_hz = 1000.0       # plant tick rate
 //! wait = "adaptive"      # spin | event | adaptive
 //! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
-//! overrun = "skip"       # skip | catch-up: after a stall past whole ticks
+//! overrun = "catch-up"   # catch-up | skip: after a stall past whole ticks
 //! rt = false             # plant and controller: mlockall + SCHED_FIFO
 //! settle_steps = 1000    # steps to keep running after the learned gain is applied
 //! seed = 1
@@ -169,7 +169,7 @@ impl Default for LoopConfig {
             rate_hz: 1000.0,
             wait: WaitStrategy::Adaptive,
             miss_policy: MissPolicy::Hold,
-            overrun: Overrun::Skip,
+            overrun: Overrun::CatchUp,
             rt: false,
             settle_steps: 1000,
             seed: 1,

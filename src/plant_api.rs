@@ -28,7 +28,7 @@
 use std::time::{Duration, Instant};
 
 use crate::clock::{now_ns, set_timer_slack_ns};
-use crate::config::MissPolicy;
+use crate::config::{MissPolicy, Overrun};
 use crate::latency::{Resolved, StepCounts, StepLatencies};
 use crate::protocol::{
     Header, INPUT_FLAG_FINAL, InputMsg, MAX_INPUTS, MAX_STATES, MIN_PROTOCOL_VERSION,
@@ -76,6 +76,10 @@ pub struct PlantConfig {
     /// The protocol version spoken: 2 (telemetry) or 1 (none; old plants).
     pub protocol: u32,
     pub miss_policy: MissPolicy,
+    /// After a stall past whole ticks: publish the owed ticks back to back
+    /// (`CatchUp`, the default, as the built-in plant) or step through them
+    /// unpublished with the miss policy's input (`Skip`, counted).
+    pub overrun: Overrun,
     /// How long to wait for a controller and an estimator.
     pub connect_timeout: Duration,
     /// Stop (with a STOP state) after this many steps regardless.
@@ -94,6 +98,7 @@ impl PlantConfig {
             rate_hz,
             protocol: PROTOCOL_VERSION,
             miss_policy: MissPolicy::Hold,
+            overrun: Overrun::CatchUp,
             connect_timeout: Duration::from_secs(60),
             max_steps: None,
             controller_timeout: Duration::from_secs(2),
@@ -352,7 +357,10 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     let mut publish_stop = true;
     loop {
         let mut tick = t0 + tick_index * period;
-        let passed = now_ns().saturating_sub(tick) / period;
+        let passed = match cfg.overrun {
+            Overrun::Skip => now_ns().saturating_sub(tick) / period,
+            Overrun::CatchUp => 0,
+        };
         if passed > 0 {
             // Descheduled past whole ticks: step through them with the miss
             // policy's input, unpublished, and keep the grid (counted).
