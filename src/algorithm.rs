@@ -455,6 +455,20 @@ impl Learner {
         }
     }
 
+    /// The noise variance per state the episodes' fits leave as residual
+    /// (row-weighted over the episodes that have degrees of freedom), for
+    /// the steady-state level the learned loop predicts ([`crate::settle`]).
+    pub fn noise_variance(&self) -> Option<f64> {
+        let (mut sum, mut w) = (0.0, 0.0);
+        for e in &self.episodes {
+            if let Some(v) = e.ls.residual_variance() {
+                sum += v * e.ls.rows() as f64;
+                w += e.ls.rows() as f64;
+            }
+        }
+        (w > 0.0).then(|| sum / w).filter(|v| v.is_finite())
+    }
+
     /// Rows used so far, per episode.
     pub fn episode_summaries(&self) -> Vec<EpisodeSummary> {
         self.episodes

@@ -539,6 +539,23 @@ impl BoundedLearner {
         self.last_confidence
     }
 
+    /// The noise variance per state the fit leaves as residual (pooled:
+    /// its residuals; two-stage: row-weighted over the gains' fits), for
+    /// the steady-state level the learned loop predicts ([`crate::settle`]).
+    pub fn noise_variance(&self) -> Option<f64> {
+        if self.strategy.estimator == Estimator::Pooled {
+            return self.pooled.residual_variance();
+        }
+        let (mut sum, mut w) = (0.0, 0.0);
+        for g in &self.gains {
+            if let Some(v) = g.fit.residual_variance() {
+                sum += v * g.fit.rows() as f64;
+                w += g.fit.rows() as f64;
+            }
+        }
+        (w > 0.0).then(|| sum / w).filter(|v| v.is_finite())
+    }
+
     /// Pairs in the pooled fit.
     pub fn rows(&self) -> usize {
         self.pooled.rows()

@@ -24,6 +24,7 @@ pub mod replay;
 pub mod report;
 pub mod roles;
 pub mod run_report;
+pub mod settle;
 pub mod sim;
 pub mod sweep;
 pub mod system;

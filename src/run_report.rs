@@ -56,8 +56,12 @@ pub struct RunReport {
     pub outcome: Outcome,
     /// The learned gain stabilizes the plant: rho(A0 + B0 L_hat) < 1 when
     /// the plant's truth is known, else the estimated rho < 1 and the state
-    /// norm settled after the switch.
+    /// settled at the steady-state level the fit predicts (`settle`).
     pub stabilized: bool,
+    /// Did the state settle at the level the learned closed loop and the
+    /// fit's residual noise predict (the Lyapunov equation), over enough
+    /// steps to tell? From the estimator's view of the states.
+    pub settle: Option<crate::settle::SettleVerdict>,
     pub steps: u64,
     /// Steps whose input missed its deadline (late + censored).
     pub deadline_misses: u64,
@@ -290,10 +294,8 @@ impl RunReport {
                 }
             }
         }
-        let settled = match (rep.settled_rms_norm, rep.exploration_rms_norm) {
-            (Some(s), Some(x)) => s < x,
-            _ => false,
-        };
+        rep.settle = estimator.as_ref().and_then(|e| e.settle.clone());
+        let settled = rep.settle.as_ref().is_some_and(|v| v.settled());
         rep.stabilized = match rep.true_rho {
             Some(rho) => rho < 1.0,
             None => rep.estimated_rho.is_some_and(|r| r < 1.0) && settled,
@@ -409,6 +411,17 @@ impl RunReport {
             f(self.settled_rms_norm, 3),
             self.steps_to_settle.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
         ));
+        if let Some(v) = &self.settle {
+            s.push_str(&format!(
+                "  settled: {} ({})\n",
+                match v.verdict.as_str() {
+                    "settled" => "yes",
+                    "not_yet_settled" => "not yet settled",
+                    _ => "unknown",
+                },
+                v.reason
+            ));
+        }
         s.push_str(&format!(
             "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows

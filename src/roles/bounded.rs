@@ -240,14 +240,6 @@ impl BoundedCore {
     }
 }
 
-/// Post-switch decay of the state norm.
-#[derive(Default)]
-struct Decay {
-    explo_sq: f64,
-    explo_n: u64,
-    after: Vec<f64>,
-}
-
 /// The I/O loop of the bounded estimator; `first` is the plant's first
 /// state (dimensions and time base known), `(q_cost, r_cost)` the LQR cost.
 #[allow(clippy::too_many_arguments)]
@@ -311,7 +303,7 @@ pub(crate) fn estimate_bounded(
     let mut pending_first = Some(first);
     let mut prev: Option<StateMsg> = None;
     let mut session = first.session;
-    let mut decay = Decay::default();
+    let mut decay = crate::settle::Decay::default();
     let mut peak: f64 = 0.0;
     loop {
         let mut stop = false;
@@ -409,10 +401,9 @@ pub(crate) fn estimate_bounded(
                 if report.switch_step.is_none() {
                     report.switch_step = Some(s.saturating_sub(1));
                 }
-                decay.after.push(xnorm);
+                decay.after_switch(xnorm);
             } else if core.learner_id(msg.applied_gain_id).is_some() {
-                decay.explo_sq += xnorm * xnorm;
-                decay.explo_n += 1;
+                decay.exploring(xnorm);
                 peak = peak.max(xnorm);
             }
             prev = Some(msg);
@@ -527,7 +518,12 @@ fn on_decision(core: &BoundedCore, g: &WireGain, report: &mut EstimatorReport, m
     }
 }
 
-fn fill_report(core: &BoundedCore, report: &mut EstimatorReport, decay: &Decay, peak: f64) {
+fn fill_report(
+    core: &BoundedCore,
+    report: &mut EstimatorReport,
+    decay: &crate::settle::Decay,
+    peak: f64,
+) {
     let l = core.learner();
     let counts = l.counts();
     report.strategy = l.strategy().label();
@@ -557,22 +553,10 @@ fn fill_report(core: &BoundedCore, report: &mut EstimatorReport, decay: &Decay, 
     if let Some(why) = l.failure() {
         report.error = Some(why.to_string());
     }
-    if decay.explo_n > 0 {
-        report.exploration_rms_norm = Some((decay.explo_sq / decay.explo_n as f64).sqrt());
-    }
-    if let Some(&first_after) = decay.after.first() {
-        report.norm_at_switch = Some(first_after);
-        if decay.after.len() > 4 {
-            let tail = &decay.after[decay.after.len() - (decay.after.len() / 10).max(4)..];
-            let settled = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt();
-            report.settled_rms_norm = Some(settled);
-            report.steps_to_settle = decay
-                .after
-                .iter()
-                .position(|x| *x <= 3.0 * settled)
-                .map(|i| i as u64);
-        }
-    }
+    let predicted = l
+        .commitment()
+        .and_then(|c| crate::settle::predicted_rms(&c.theta_hat, &c.lqr.l, l.noise_variance()));
+    super::estimator::record_settle(report, decay, predicted);
 }
 
 #[cfg(test)]

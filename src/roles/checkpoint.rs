@@ -26,11 +26,13 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::estimator::{EstimatorReport, Session};
+use super::estimator::EstimatorReport;
+use super::paper::{LastState, PaperState, Phase, Session};
 use crate::algorithm::{Learner, LearnerConfig, Method, RestoreError};
 
-/// The checkpoint format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The checkpoint format this build writes and reads. Version 2: the
+/// core's phase and the report's counters instead of the whole report.
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Larger files are refused unread (a real checkpoint is a few KiB).
 pub const MAX_CHECKPOINT_BYTES: u64 = 16 << 20;
@@ -138,11 +140,73 @@ pub(crate) struct Checkpoint {
     pub r: usize,
     pub learner: Learner,
     pub session: Session,
-    pub learned: Option<Vec<f64>>,
+    pub phase: Phase,
+    /// Step the final gain was scheduled for.
+    pub final_scheduled: Option<u64>,
     /// The last state processed: (step, session, applied gain, flags, x).
     pub last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
-    pub report: EstimatorReport,
+    pub counters: Counters,
     pub written_ns: u64,
+}
+
+/// The tallies of the run so far that a resumed estimator continues (the
+/// report's counters and the switch's timing); nothing the estimator
+/// decides on.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Counters {
+    pub samples: u64,
+    pub lost_samples: u64,
+    pub out_of_order: u64,
+    pub off_schedule_pairs: u64,
+    pub rejected_states: u64,
+    pub plant_silences: u64,
+    pub plant_restarts: u64,
+    pub checkpoints_written: u64,
+    pub schedule_start: u64,
+    pub switch_step: Option<u64>,
+    pub last_sample_ns: Option<u64>,
+    pub last_sample_seen_ns: Option<u64>,
+    pub learned_published_ns: Option<u64>,
+    pub fit_ns: Option<u64>,
+}
+
+impl Counters {
+    pub(crate) fn of(r: &EstimatorReport) -> Self {
+        Counters {
+            samples: r.samples,
+            lost_samples: r.lost_samples,
+            out_of_order: r.out_of_order,
+            off_schedule_pairs: r.off_schedule_pairs,
+            rejected_states: r.rejected_states,
+            plant_silences: r.plant_silences,
+            plant_restarts: r.plant_restarts,
+            checkpoints_written: r.checkpoints_written,
+            schedule_start: r.schedule_start,
+            switch_step: r.switch_step,
+            last_sample_ns: r.last_sample_ns,
+            last_sample_seen_ns: r.last_sample_seen_ns,
+            learned_published_ns: r.learned_published_ns,
+            fit_ns: r.fit_ns,
+        }
+    }
+
+    /// Continues these tallies in `r`.
+    pub(crate) fn restore_into(&self, r: &mut EstimatorReport) {
+        r.samples = self.samples;
+        r.lost_samples = self.lost_samples;
+        r.out_of_order = self.out_of_order;
+        r.off_schedule_pairs = self.off_schedule_pairs;
+        r.rejected_states = self.rejected_states;
+        r.plant_silences = self.plant_silences;
+        r.plant_restarts = self.plant_restarts;
+        r.checkpoints_written = self.checkpoints_written;
+        r.schedule_start = self.schedule_start;
+        r.switch_step = self.switch_step;
+        r.last_sample_ns = self.last_sample_ns;
+        r.last_sample_seen_ns = self.last_sample_seen_ns;
+        r.learned_published_ns = self.learned_published_ns;
+        r.fit_ns = self.fit_ns;
+    }
 }
 
 /// Only the version, read first so that a file of another format is
@@ -161,6 +225,51 @@ pub(crate) fn wall_ns() -> u64 {
 }
 
 impl Checkpoint {
+    /// The checkpoint of run `id` at this point: the core's state and the
+    /// report's tallies.
+    pub(crate) fn new(id: &RunIdentity, state: PaperState, report: &EstimatorReport) -> Self {
+        Checkpoint {
+            format_version: FORMAT_VERSION,
+            loop_name: id.loop_name.clone(),
+            method: id.method,
+            episodes: id.episodes,
+            sigma: id.sigma,
+            horizon: id.horizon,
+            seed: id.seed,
+            p: id.p,
+            r: id.r,
+            learner: state.learner,
+            session: state.session,
+            phase: state.phase,
+            final_scheduled: state.final_scheduled,
+            last_state: state
+                .last
+                .map(|l| (l.step, l.session, l.applied_gain_id, l.flags, l.x)),
+            counters: Counters::of(report),
+            written_ns: wall_ns(),
+        }
+    }
+
+    /// The core's state saved here.
+    pub(crate) fn state(&self) -> PaperState {
+        PaperState {
+            learner: self.learner.clone(),
+            session: self.session.clone(),
+            phase: self.phase.clone(),
+            last: self
+                .last_state
+                .clone()
+                .map(|(step, session, applied_gain_id, flags, x)| LastState {
+                    step,
+                    session,
+                    applied_gain_id,
+                    flags,
+                    x,
+                }),
+            final_scheduled: self.final_scheduled,
+        }
+    }
+
     /// Writes the checkpoint to `path` (atomically, mode 0600, never
     /// through a symbolic link).
     pub(crate) fn save(&self, path: &Path) -> Result<(), CheckpointError> {
@@ -296,16 +405,29 @@ impl Checkpoint {
                 s.base, s.first_id
             )));
         }
-        if let Some(l) = &self.learned {
-            if !l.is_empty() && l.len() != p * r {
+        if let Phase::Learned(fit) = &self.phase {
+            let l = &fit.gain;
+            if l.len() != p * r {
                 return Err(invalid(format!(
                     "the learned gain has {} entries, expected {} (r x p = {r} x {p})",
                     l.len(),
                     p * r
                 )));
             }
-            if !l.iter().all(|v| v.is_finite()) {
-                return Err(non_finite("learned"));
+            let numbers = l
+                .iter()
+                .chain(fit.theta_hat.iter().flatten())
+                .chain(fit.learned_gain.iter().flatten())
+                .chain(fit.riccati_k.iter().flatten())
+                .chain(std::iter::once(&fit.estimated_rho))
+                .chain(fit.predicted_rms_norm.iter());
+            if !numbers.into_iter().all(|v| v.is_finite()) {
+                return Err(non_finite("phase.Learned"));
+            }
+            if let Some(e) = fit.skipped_episodes.iter().find(|e| **e >= k) {
+                return Err(invalid(format!(
+                    "skipped episode {e} out of range for k = {k}"
+                )));
             }
         }
         if let Some((step, _, gain, _, x)) = &self.last_state {
@@ -324,13 +446,7 @@ impl Checkpoint {
                 )));
             }
         }
-        let rep = &self.report;
-        if (rep.p, rep.r) != (p, r) {
-            return Err(invalid(format!(
-                "the report has p = {}, r = {}, the checkpoint p = {p}, r = {r}",
-                rep.p, rep.r
-            )));
-        }
+        let rep = &self.counters;
         let counters = [
             ("samples", rep.samples),
             ("lost_samples", rep.lost_samples),
@@ -340,13 +456,12 @@ impl Checkpoint {
             ("plant_silences", rep.plant_silences),
             ("plant_restarts", rep.plant_restarts),
             ("checkpoints_written", rep.checkpoints_written),
-            (
-                "learned_scheduled_step",
-                rep.learned_scheduled_step.unwrap_or(0),
-            ),
+            ("schedule_start", rep.schedule_start),
+            ("switch_step", rep.switch_step.unwrap_or(0)),
+            ("final_scheduled", self.final_scheduled.unwrap_or(0)),
         ];
         if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
-            return Err(invalid(format!("report.{name} = {v} out of range")));
+            return Err(invalid(format!("counters.{name} = {v} out of range")));
         }
         Ok(())
     }
@@ -513,13 +628,12 @@ mod tests {
                 sent: 2,
                 learned_sent: false,
             },
-            learned: None,
+            phase: Phase::Exploring,
+            final_scheduled: None,
             last_state: Some((50, 0xF00D_0000_0000_0003, 1, 0, vec![0.5, -0.25])),
-            report: EstimatorReport {
-                p: P,
-                r: R,
+            counters: Counters {
                 samples: 11,
-                ..EstimatorReport::default()
+                ..Counters::default()
             },
             written_ns: wall_ns(),
         }
@@ -554,7 +668,8 @@ mod tests {
         assert_eq!(back.format_version, FORMAT_VERSION);
         assert_eq!(back.last_state, ck.last_state);
         assert_eq!(back.session.sent, 2);
-        assert_eq!(back.report.samples, 11);
+        assert_eq!(back.counters.samples, 11);
+        assert_eq!(back.state().last.map(|l| l.step), Some(50));
         // The fitted statistics survive exactly.
         assert_eq!(
             serde_json::to_string(&back.learner).unwrap(),
@@ -571,9 +686,9 @@ mod tests {
     #[test]
     fn a_checkpoint_of_another_version_is_refused_by_name() {
         let ck = checkpoint();
-        let e = edited(&ck, |v| v["format_version"] = 2.into());
+        let e = edited(&ck, |v| v["format_version"] = 1.into());
         assert!(
-            matches!(&e, CheckpointError::Version { found, expected: FORMAT_VERSION, .. } if found == "format version 2"),
+            matches!(&e, CheckpointError::Version { found, expected: FORMAT_VERSION, .. } if found == "format version 1"),
             "{e}"
         );
         assert!(e.to_string().contains("another build"), "{e}");
@@ -612,7 +727,12 @@ mod tests {
         });
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(e.to_string().contains("expected p = 2"), "{e}");
-        let e = edited(&ck, |v| v["learned"] = serde_json::json!([1.0, 2.0, 3.0]));
+        let e = edited(&ck, |v| {
+            v["phase"] = serde_json::json!({"Learned": {
+                "gain": [1.0, 2.0, 3.0], "theta_hat": [], "learned_gain": [],
+                "riccati_k": [], "estimated_rho": 0.5, "skipped_episodes": [],
+                "predicted_rms_norm": null}})
+        });
         assert!(e.to_string().contains("learned gain has 3 entries"), "{e}");
         let e = edited(&ck, |v| {
             v["learner"]["episodes"][1]["ls"]["r"]
@@ -634,8 +754,8 @@ mod tests {
             e.to_string().contains("session.sent = 4 exceeds k = 3"),
             "{e}"
         );
-        let e = edited(&ck, |v| v["report"]["lost_samples"] = u64::MAX.into());
-        assert!(e.to_string().contains("report.lost_samples"), "{e}");
+        let e = edited(&ck, |v| v["counters"]["lost_samples"] = u64::MAX.into());
+        assert!(e.to_string().contains("counters.lost_samples"), "{e}");
         let e = edited(&ck, |v| {
             v["learner"]["episodes"][0]["ls"]["rows"] = 1000.into()
         });

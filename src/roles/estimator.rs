@@ -12,16 +12,16 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{Checkpoint, FORMAT_VERSION, RunIdentity, wall_ns};
+use super::bounded::Arrival;
+use super::checkpoint::{Checkpoint, RunIdentity};
+use super::intake::{Incoming, Intake, over_safety_bound};
+use super::paper::{PaperCore, PaperPair, Phase, Regime, Timing};
 use super::{RateLimitedLog, RoleError, log};
-use crate::algorithm::{Learner, LearnerConfig, Method, Observation};
+use crate::algorithm::{Learner, LearnerConfig, Method};
 use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::math::norm2 as norm;
-use crate::math::scaled::ScaledVec;
-use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT,
-    STATE_FLAG_STOP, StateMsg,
-};
+use crate::outcome::Outcome;
+use crate::protocol::{GainMsg, STATE_FLAG_STOP, StateMsg};
 use crate::report::matrix_rows;
 use crate::transport::{Publisher, Role, STATE_BUFFER, Transport};
 
@@ -169,6 +169,11 @@ pub struct EstimatorReport {
     /// It was below the margin (false: committed at the budget).
     #[serde(default)]
     pub confident: Option<bool>,
+    /// Did the state settle at the steady-state level the fit predicts
+    /// (the Lyapunov equation of the learned closed loop and the fit's
+    /// residual noise)? `None` before the switch.
+    #[serde(default)]
+    pub settle: Option<crate::settle::SettleVerdict>,
 }
 
 /// Runs until the plant's final state or a signal.
@@ -211,65 +216,6 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
     super::write_report(opts.report.as_deref(), &report)?;
     result.map(|_| report)
-}
-
-fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
-    // nalgebra stores column-major: the transpose's storage is m row-major.
-    m.transpose().as_slice().to_vec()
-}
-
-/// The learned gain `l` (row-major) for session `sess`, applying from `apply`.
-fn learned_gain_msg(
-    opts: &EstimatorOptions,
-    (p, r): (usize, usize),
-    sess: &Session,
-    apply: u64,
-    l: &[f64],
-) -> GainMsg {
-    GainMsg::new(
-        Header::new(p, r, apply, now_ns(), 0),
-        sess.first_id + opts.episodes as u64,
-        GAIN_KIND_LEARNED,
-        u32::MAX,
-        opts.settle_steps,
-        sess.id,
-        l,
-    )
-}
-
-/// The schedule of one plant session: learner time `t = step - base`.
-#[derive(Clone, Serialize, Deserialize)]
-pub(crate) struct Session {
-    pub(crate) id: u64,
-    pub(crate) base: i64,
-    /// Pairs with learner time below this were covered by an earlier
-    /// session (or its lead-in) and are not fitted.
-    pub(crate) t_floor: u64,
-    /// Gain id of episode 0 in this session (episode e has `first_id + e`,
-    /// the learned gain `first_id + k`).
-    pub(crate) first_id: u64,
-    /// Exploration episodes whose gain was published in this session.
-    pub(crate) sent: usize,
-    pub(crate) learned_sent: bool,
-}
-
-impl Session {
-    fn t_of(&self, step: u64) -> Option<u64> {
-        let t = step as i64 - self.base;
-        (t >= 0).then_some(t as u64)
-    }
-
-    fn step_of(&self, t: u64) -> u64 {
-        (self.base + t as i64).max(0) as u64
-    }
-}
-
-/// Post-switch decay of the state norm, from the states the estimator sees.
-#[derive(Default)]
-struct Decay {
-    explo_sq: f64,
-    explo_n: u64,
-    after: Vec<f64>,
 }
 
 fn estimate(
@@ -359,106 +305,91 @@ fn estimate(
             (q_cost, r_cost),
         );
     }
+
+    estimate_paper(
+        opts,
+        transport,
+        state_sub,
+        gain_pub,
+        telemetry,
+        report,
+        first,
+        (q_cost, r_cost),
+    )
+}
+
+/// The settle metrics of `decay` and the verdict against the steady state
+/// `predicted` by the fit, into the report (both schedules).
+pub(crate) fn record_settle(
+    report: &mut EstimatorReport,
+    decay: &crate::settle::Decay,
+    predicted: Option<f64>,
+) {
+    let m = decay.metrics();
+    report.norm_at_switch = m.norm_at_switch;
+    report.exploration_rms_norm = m.exploration_rms_norm;
+    report.settled_rms_norm = m.settled_rms_norm;
+    report.steps_to_settle = m.steps_to_settle;
+    if m.norm_at_switch.is_some() {
+        report.settle = Some(crate::settle::verdict(decay.after(), predicted));
+    }
+}
+
+/// The I/O loop of the paper's schedule around [`PaperCore`]: receive,
+/// decide, act (publish gains, checkpoint), report. `first` is the
+/// plant's first state, `(q_cost, r_cost)` the LQR cost.
+#[allow(clippy::too_many_arguments)]
+fn estimate_paper(
+    opts: &EstimatorOptions,
+    transport: &Transport,
+    state_sub: &crate::transport::Subscriber<StateMsg>,
+    gain_pub: &Publisher<GainMsg>,
+    telemetry: &mut super::telemetry::TelemetryWatch,
+    report: &mut EstimatorReport,
+    first: StateMsg,
+    (q_cost, r_cost): (DMatrix<f64>, DMatrix<f64>),
+) -> Result<(), RoleError> {
+    let (p, r) = (first.header.p as usize, first.header.r as usize);
     report.strategy = opts.strategy.label();
-    let cfg = LearnerConfig {
+    let id = RunIdentity {
+        loop_name: opts.loop_name.clone(),
         method: opts.method,
         episodes: opts.episodes,
         sigma: opts.sigma,
         horizon: opts.horizon,
-        noise_floor: opts.noise_floor,
+        seed: opts.seed,
+        p,
+        r,
     };
-    let checkpoint = match &opts.state_file {
-        None => None,
-        Some(path) => {
-            let id = RunIdentity {
-                loop_name: opts.loop_name.clone(),
-                method: opts.method,
-                episodes: opts.episodes,
-                sigma: opts.sigma,
-                horizon: opts.horizon,
-                seed: opts.seed,
-                p,
-                r,
-            };
-            match Checkpoint::load(path, &id, opts.plant_timeout) {
-                Ok(ck) => ck,
-                Err(e) => {
-                    log("estimator", &format!("refusing to resume: {e}"));
-                    report.checkpoint_refused = Some(e.to_string());
-                    None
-                }
-            }
-        }
-    };
-    let mut learner = match &checkpoint {
-        Some(ck) => ck.learner.clone(),
-        None => {
-            let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-            Learner::new(cfg, &q_cost, &r_cost, &mut rng)?
-        }
-    };
-    let n = learner.episode_len() as u64;
-    let k = opts.episodes as u64;
-    let total = k * n;
+    let checkpoint = opts.state_file.as_ref().and_then(|path| {
+        Checkpoint::load(path, &id, opts.plant_timeout).unwrap_or_else(|e| {
+            log("estimator", &format!("refusing to resume: {e}"));
+            report.checkpoint_refused = Some(e.to_string());
+            None
+        })
+    });
     let period = first.period_ns.max(1);
     report.plant_period_ns = period;
-    let lead = if opts.lead_steps > 0 {
-        opts.lead_steps
-    } else {
-        (20_000_000 / period).max(10)
+    let timing = Timing {
+        lead: if opts.lead_steps > 0 {
+            opts.lead_steps
+        } else {
+            (20_000_000 / period).max(10)
+        },
+        switch_delay: if opts.switch_delay_steps > 0 {
+            opts.switch_delay_steps
+        } else {
+            2_000_000_u64.div_ceil(period).max(1)
+        },
+        settle_steps: opts.settle_steps,
     };
-    let switch_delay = if opts.switch_delay_steps > 0 {
-        opts.switch_delay_steps
-    } else {
-        2_000_000_u64.div_ceil(period).max(1)
-    };
-    let s0 = first.header.step + lead;
-    report.episode_len = n as usize;
-    report.schedule_start = s0;
-    if let Some(ck) = &checkpoint {
-        // Keep the counters of the run so far; this process's own fields stay.
-        let mine = (report.pid, report.cleaned_dead_nodes, report.cost.clone());
-        *report = ck.report.clone();
-        (report.pid, report.cleaned_dead_nodes, report.cost) = mine;
-        report.resumed_from_checkpoint = true;
-        report.resumed_rows = learner
-            .episode_summaries()
-            .iter()
-            .map(|e| e.used_rows)
-            .sum();
-        report.outcome = String::new();
-    }
-    report.sp_redraws = learner.redraws();
-    report.exploration_gains = learner.gains().iter().map(matrix_rows).collect();
-    log(
-        "estimator",
-        &format!(
-            "plant has p = {p}, r = {r}; episodes of {n} steps from step {s0} (learned gain scheduled at step {})",
-            s0 + total + switch_delay
-        ),
-    );
-    let gains: Vec<Vec<f64>> = learner.gains().iter().map(row_major).collect();
-    let send_gain = |sess: &Session, episode: usize, apply: u64| -> Result<(), RoleError> {
-        let msg = GainMsg::new(
-            Header::new(p, r, apply, now_ns(), 0),
-            sess.first_id + episode as u64,
-            GAIN_KIND_EXPLORATION,
-            episode as u32,
-            0,
-            sess.id,
-            &gains[episode],
-        );
-        gain_pub.send(&msg)?;
-        Ok(())
-    };
-    let mut learned: Option<Vec<f64>> = None;
-    let mut prev: Option<StateMsg> = None;
-    let mut sess = match checkpoint {
+    let (mut core, send) = match checkpoint {
         Some(ck) => {
-            learned = ck.learned;
-            prev = ck.last_state.map(|(step, session, gain, flags, x)| {
-                StateMsg::new(Header::new(p, r, step, 0, flags), period, gain, session, &x)
-            });
+            ck.counters.restore_into(report);
+            report.resumed_from_checkpoint = true;
+            let (core, send) =
+                PaperCore::resume(ck.state(), first.header.step, first.session, timing);
+            report.resumed_rows = core.rows();
             log(
                 "estimator",
                 &format!(
@@ -468,318 +399,175 @@ fn estimate(
                         .map(|f| f.display().to_string())
                         .unwrap_or_default(),
                     report.resumed_rows,
-                    prev.as_ref().map(|m| m.header.step).unwrap_or(0)
+                    core.last_step().unwrap_or(0)
                 ),
             );
-            let sess = ck.session;
-            // Re-send the schedule of this session (same ids: the
-            // controller ignores what it already has).
-            if sess.id == first.session {
-                if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
-                    let apply = report
-                        .learned_scheduled_step
-                        .unwrap_or(first.header.step + 1);
-                    gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, apply, l))?;
-                } else {
-                    let t_now = sess.t_of(first.header.step).unwrap_or(0);
-                    let from = ((t_now / n.max(1)) as usize).min(sess.sent.saturating_sub(1));
-                    for e in from..sess.sent {
-                        send_gain(&sess, e, sess.step_of(e as u64 * n))?;
-                    }
-                }
-            }
-            sess
+            (core, send)
         }
-        None => Session {
-            id: first.session,
-            base: s0 as i64,
-            t_floor: 0,
-            first_id: 1,
-            sent: 0,
-            learned_sent: false,
-        },
+        None => {
+            let cfg = LearnerConfig {
+                method: opts.method,
+                episodes: opts.episodes,
+                sigma: opts.sigma,
+                horizon: opts.horizon,
+                noise_floor: opts.noise_floor,
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+            let learner = Learner::new(cfg, &q_cost, &r_cost, &mut rng)?;
+            report.schedule_start = first.header.step + timing.lead;
+            PaperCore::new(learner, first.header.step, first.session, timing)
+        }
     };
-    // Episodes 0 and 1 at once, each later one an episode ahead.
-    while sess.sent < opts.episodes.min(2) {
-        send_gain(&sess, sess.sent, sess.step_of(sess.sent as u64 * n))?;
-        sess.sent += 1;
+    let n = core.episode_len();
+    report.episode_len = n as usize;
+    report.sp_redraws = core.learner().redraws();
+    report.exploration_gains = core.learner().gains().iter().map(matrix_rows).collect();
+    log(
+        "estimator",
+        &format!(
+            "plant has p = {p}, r = {r}; episodes of {n} steps from step {} (learned gain scheduled at step {})",
+            report.schedule_start,
+            report.schedule_start + core.total() + timing.switch_delay
+        ),
+    );
+    for g in &send {
+        gain_pub.send(&g.msg(p, r))?;
     }
+    let mut intake = Intake::new(first, opts);
     let mut rejects = RateLimitedLog::default();
     let mut last_checkpoint = now_ns();
-    let mut checkpoint_episode = prev
-        .as_ref()
-        .and_then(|m| sess.t_of(m.header.step))
-        .map(|t| t / n.max(1));
-    let mut pending_first = Some(first);
-    let mut latest_ts = first.header.timestamp_ns;
-    let mut latest_step = first.header.step;
-    let mut last_rx = now_ns();
-    let mut silent = false;
-    let mut decay = Decay::default();
-    loop {
+    let mut checkpoint_episode = core.last_episode();
+    let (mut latest_ts, mut latest_step) = (first.header.timestamp_ns, first.header.step);
+    let mut decay = crate::settle::Decay::default();
+    let outcome = loop {
         let mut stop = false;
-        loop {
-            let msg = match pending_first.take() {
-                Some(m) => m,
-                None => match state_sub.receive()? {
-                    Some(s) => *s,
-                    None => break,
-                },
-            };
-            report.samples += 1;
-            last_rx = now_ns();
-            if silent {
-                silent = false;
-                log(
-                    "estimator",
-                    &format!("the plant is back (state {})", msg.header.step),
-                );
-            }
-            if let Err(e) = msg.validate(Some((p, r))) {
-                report.rejected_states += 1;
-                rejects.log(
-                    "estimator",
-                    "invalid_state",
-                    &format!("refused state {}: {e}", msg.header.step),
-                );
-                continue;
-            }
-            telemetry.saw_state(&msg);
-            if msg.header.flags & STATE_FLAG_STOP != 0 {
-                stop = true;
-                continue;
-            }
-            let s = msg.header.step;
-            if msg.session != sess.id {
-                // The plant restarted: its steps start over. Keep every
-                // fitted row; resume the schedule where the data stopped.
-                report.plant_restarts += 1;
-                let t_resume = prev
-                    .as_ref()
-                    .and_then(|pv| sess.t_of(pv.header.step))
-                    .map_or(sess.t_floor, |t| (t + 1).max(sess.t_floor));
-                let new_first_id = sess.first_id + k + 1;
-                sess = Session {
-                    id: msg.session,
-                    base: (s + lead) as i64 - t_resume as i64,
-                    t_floor: t_resume,
-                    first_id: new_first_id,
-                    sent: 0,
-                    learned_sent: false,
-                };
-                prev = None;
-                log(
-                    "estimator",
-                    &format!(
-                        "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {t_resume} from plant step {}",
-                        learner
-                            .episode_summaries()
-                            .iter()
-                            .map(|e| e.used_rows)
-                            .sum::<usize>(),
-                        s + lead
-                    ),
-                );
-                if learned.is_none() && t_resume < total {
-                    let e = (t_resume / n) as usize;
-                    send_gain(&sess, e, s + lead)?;
-                    sess.sent = e + 1;
-                } else {
-                    // Exploration is over (or all its data is in and the fit
-                    // follows at once): the new plant gets the learned gain
-                    // only (none if the fit failed: the controller keeps its
-                    // current gain), never an exploration gain again. It
-                    // is scheduled `lead` steps ahead, as a resumed
-                    // exploration gain is: the controller holds its current
-                    // gain until then, and the switch lands on schedule.
-                    if let Some(l) = learned.as_ref().filter(|l| !l.is_empty()) {
-                        gain_pub.send(&learned_gain_msg(opts, (p, r), &sess, s + lead, l))?;
-                        sess.learned_sent = true;
-                    }
-                    sess.sent = opts.episodes;
-                }
-            }
-            latest_ts = msg.header.timestamp_ns;
-            latest_step = s;
-            let xnorm = norm(&msg.x[..p]);
-            if xnorm > opts.safety_bound {
-                log(
-                    "estimator",
-                    &format!(
-                        "state norm {xnorm:.3e} at step {s} exceeds the safety bound {:.1e}: stopping (diverged)",
-                        opts.safety_bound
-                    ),
-                );
-                report.outcome = "diverged".into();
-                stop = true;
-                break;
-            }
-            if let Some(pv) = &prev {
-                let ps = pv.header.step;
-                if s <= ps {
-                    report.out_of_order += 1;
-                    rejects.log(
-                        "estimator",
-                        "out_of_order",
-                        &format!("state {s} after {ps}: ignored"),
-                    );
+        let mut diverged = false;
+        while let Some(incoming) = intake.next(state_sub, telemetry, report, &mut rejects)? {
+            let msg = match incoming {
+                Incoming::Stop => {
+                    stop = true;
                     continue;
                 }
-                if s > ps + 1 {
-                    report.lost_samples += s - ps - 1;
+                Incoming::State(m) => m,
+            };
+            let s = msg.header.step;
+            (latest_ts, latest_step) = (msg.header.timestamp_ns, s);
+            let xnorm = norm(&msg.x[..p]);
+            if over_safety_bound(opts, xnorm, s) {
+                (stop, diverged) = (true, true);
+                break;
+            }
+            let d = core.on_state(&msg);
+            if let Some(rs) = d.restart {
+                report.plant_restarts += 1;
+                log(
+                    "estimator",
+                    &format!(
+                        "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {} from plant step {}",
+                        core.rows(),
+                        rs.t_resume,
+                        rs.apply_from
+                    ),
+                );
+            }
+            for g in &d.send {
+                gain_pub.send(&g.msg(p, r))?;
+            }
+            match d.arrival {
+                Arrival::OutOfOrder => {
+                    report.out_of_order += 1;
+                    rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
+                    continue;
+                }
+                Arrival::Gap(lost) => {
+                    report.lost_samples += lost;
                     rejects.log(
                         "estimator",
                         "lost_samples",
                         &format!(
                             "states {}..{} never arrived (gap not fitted)",
-                            ps + 1,
+                            s - lost,
                             s - 1
                         ),
                     );
-                } else if let Some(t) = sess.t_of(ps).filter(|t| *t >= sess.t_floor && *t < total) {
-                    // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
-                    let episode = t / n;
-                    let expected_gain = sess.first_id + episode;
-                    if msg.applied_gain_id != expected_gain
-                        || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
-                    {
-                        report.off_schedule_pairs += 1;
-                        rejects.log(
-                            "estimator",
-                            "off_schedule",
-                            &format!(
-                                "step {ps}: input used gain {} but episode {episode} scheduled gain {expected_gain}; pair not fitted",
-                                msg.applied_gain_id
-                            ),
-                        );
-                    } else {
-                        let xa = ScaledVec::from_plain(&pv.x[..p]);
-                        let xb = ScaledVec::from_plain(&msg.x[..p]);
-                        if learner.observe(t, &xa, &xb) == Observation::DroppedNonFinite {
-                            rejects.log(
-                                "estimator",
-                                "non_finite",
-                                &format!("step {ps}: non-finite pair dropped"),
-                            );
-                        }
-                    }
                 }
+                Arrival::First | Arrival::Next => {}
             }
-            // Norms for the report: during exploration and after the switch.
-            let learned_id = sess.first_id + k;
-            if learned.is_some() && msg.applied_gain_id == learned_id {
-                if report.switch_step.is_none() {
-                    report.switch_step = Some(s.saturating_sub(1));
+            match d.pair {
+                Some(PaperPair::OffSchedule {
+                    episode,
+                    expected,
+                    applied,
+                }) => {
+                    report.off_schedule_pairs += 1;
+                    rejects.log(
+                        "estimator",
+                        "off_schedule",
+                        &format!(
+                            "step {}: input used gain {applied} but episode {episode} scheduled gain {expected}; pair not fitted",
+                            s - 1
+                        ),
+                    );
                 }
-                decay.after.push(xnorm);
-            } else if sess.t_of(s).is_some_and(|t| t < total) && learned.is_none() {
-                decay.explo_sq += xnorm * xnorm;
-                decay.explo_n += 1;
+                Some(PaperPair::NonFinite) => rejects.log(
+                    "estimator",
+                    "non_finite",
+                    &format!("step {}: non-finite pair dropped", s - 1),
+                ),
+                Some(PaperPair::Fitted) | None => {}
             }
-            prev = Some(msg);
-            // Send the next exploration gain one episode ahead.
-            if let Some(t) = sess.t_of(s) {
-                while sess.sent < opts.episodes && t + n >= sess.sent as u64 * n {
-                    let apply = sess.step_of(sess.sent as u64 * n);
-                    send_gain(&sess, sess.sent, apply)?;
-                    sess.sent += 1;
+            match d.regime {
+                Regime::AfterSwitch => {
+                    report.switch_step.get_or_insert(s.saturating_sub(1));
+                    decay.after_switch(xnorm);
                 }
-                if learned.is_none() && t >= total {
-                    report.last_sample_seen_ns = Some(now_ns());
-                    report.last_sample_ns = Some(msg.header.timestamp_ns);
-                    let apply = s + switch_delay;
-                    if let Some(l) =
-                        finish_learning(opts, &learner, gain_pub, (p, r), apply, &sess, report)?
-                    {
-                        learned = Some(l);
-                        sess.learned_sent = true;
-                    } else {
-                        // The fit failed: keep the last exploration gain; stop learning.
-                        learned = Some(Vec::new());
-                    }
-                }
+                Regime::Exploration => decay.exploring(xnorm),
+                Regime::Other => {}
+            }
+            if d.fit_due {
+                report.last_sample_seen_ns = Some(now_ns());
+                report.last_sample_ns = Some(msg.header.timestamp_ns);
+                let t0 = now_ns();
+                let g = core.commit(s + timing.switch_delay);
+                let msg = g.msg(p, r);
+                gain_pub.send(&msg)?;
+                let published = msg.header.timestamp_ns;
+                report.fit_ns = Some(published - t0);
+                report.learned_published_ns = Some(published);
+                log_commit(core.phase(), g.apply_from, published - t0);
             }
         }
         // The plant publishes a step's telemetry before its next state (and
         // all of it before its final state), so this poll has it.
         telemetry.poll(Some((p, r)), &mut rejects)?;
         if stop {
-            if report.outcome == "diverged" {
-                // Reported above.
-            } else if learned.is_none() {
-                report.outcome = "stopped".into();
-                log(
-                    "estimator",
-                    "the plant stopped before the exploration ended",
-                );
-            } else if report.outcome.is_empty() {
-                report.outcome = "finished".into();
-            }
-            break;
+            break match (diverged, core.phase()) {
+                (true, _) => Outcome::Diverged,
+                (false, Phase::Exploring) => {
+                    log(
+                        "estimator",
+                        "the plant stopped before the exploration ended",
+                    );
+                    Outcome::Stopped
+                }
+                (false, Phase::FitFailed { .. }) => Outcome::FitFailed,
+                (false, Phase::Learned(_)) => Outcome::Finished,
+            };
         }
         if transport.stop_requested() {
-            report.outcome = "stopped".into();
-            break;
+            break Outcome::Stopped;
         }
-        // A plant that published before and has gone quiet.
-        let quiet = now_ns().saturating_sub(last_rx);
-        if quiet > opts.silence.as_nanos() as u64 && !silent {
-            silent = true;
-            report.plant_silences += 1;
-            log(
-                "estimator",
-                &format!(
-                    "the plant is silent (no state for {:.0} ms after step {latest_step}): keeping the fitted data, waiting up to {:.0} s for it to return",
-                    quiet as f64 / 1e6,
-                    opts.plant_timeout.as_secs_f64()
-                ),
-            );
-            transport.cleanup_dead_nodes();
-        }
-        if quiet > opts.plant_timeout.as_nanos() as u64 {
-            log(
-                "estimator",
-                "the plant did not return: stopping (plant_lost)",
-            );
-            report.outcome = "plant_lost".into();
-            break;
+        if intake.lost(opts, transport, report) {
+            break Outcome::PlantLost;
         }
         gain_pub.update_connections();
         // Checkpoint at every episode boundary and every `checkpoint_every`.
         if let Some(path) = &opts.state_file {
-            let episode_now = prev
-                .as_ref()
-                .and_then(|m| sess.t_of(m.header.step))
-                .map(|t| t / n.max(1));
+            let episode_now = core.last_episode();
             let due =
                 now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64;
             if due || episode_now != checkpoint_episode {
-                let ck = Checkpoint {
-                    format_version: FORMAT_VERSION,
-                    loop_name: opts.loop_name.clone(),
-                    method: opts.method,
-                    episodes: opts.episodes,
-                    sigma: opts.sigma,
-                    horizon: opts.horizon,
-                    seed: opts.seed,
-                    p,
-                    r,
-                    learner: learner.clone(),
-                    session: sess.clone(),
-                    learned: learned.clone(),
-                    last_state: prev.as_ref().map(|m| {
-                        (
-                            m.header.step,
-                            m.session,
-                            m.applied_gain_id,
-                            m.header.flags,
-                            m.x[..p].to_vec(),
-                        )
-                    }),
-                    report: report.clone(),
-                    written_ns: wall_ns(),
-                };
-                match ck.save(path) {
+                match Checkpoint::new(&id, core.state(), report).save(path) {
                     Ok(()) => report.checkpoints_written += 1,
                     Err(e) => rejects.log("estimator", "checkpoint", &e.to_string()),
                 }
@@ -790,108 +578,76 @@ fn estimate(
         // Sleep; close to the last exploration sample, in short naps so the
         // learned gain follows it quickly.
         let now = now_ns();
-        let nap = if learned.is_none() && !silent {
-            let due_t = sess.step_of(total);
-            let due = latest_ts + due_t.saturating_sub(latest_step) * period;
-            if due > now + 3_000_000 {
-                opts.poll.min(Duration::from_nanos(due - now - 2_000_000))
-            } else {
-                Duration::from_micros(20)
+        let nap = match core.exploration_end() {
+            Some(end) if !intake.is_silent() => {
+                let due = latest_ts + end.saturating_sub(latest_step) * period;
+                if due > now + 3_000_000 {
+                    opts.poll.min(Duration::from_nanos(due - now - 2_000_000))
+                } else {
+                    Duration::from_micros(20)
+                }
             }
-        } else {
-            opts.poll
+            _ => opts.poll,
         };
         if !transport.sleep(nap) {
-            report.outcome = "stopped".into();
-            break;
+            break Outcome::Stopped;
+        }
+    };
+    report.outcome = outcome.name().into();
+    if let Some(path) = &opts.state_file {
+        // The run is over: nothing to resume.
+        if matches!(
+            outcome,
+            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed
+        ) {
+            let _ = std::fs::remove_file(path);
         }
     }
-    let summaries = learner.episode_summaries();
+    let summaries = core.learner().episode_summaries();
     report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
     report.dropped_rows = summaries
         .iter()
         .map(|e| e.dropped_growth + e.dropped_nonfinite)
         .sum();
     report.rejections = rejects.counts();
-    if let Some(path) = &opts.state_file {
-        // The run is over: nothing to resume.
-        if matches!(
-            report.outcome.as_str(),
-            "finished" | "diverged" | "fit_failed"
-        ) {
-            let _ = std::fs::remove_file(path);
+    report.phase = Some(core.phase().name().into());
+    report.learned_scheduled_step = core.final_scheduled();
+    let predicted = match core.phase() {
+        Phase::Learned(fit) => {
+            report.theta_hat = Some(fit.theta_hat.clone());
+            report.learned_gain = Some(fit.learned_gain.clone());
+            report.riccati_k = Some(fit.riccati_k.clone());
+            report.estimated_rho = Some(fit.estimated_rho);
+            report.skipped_episodes = fit.skipped_episodes.clone();
+            fit.predicted_rms_norm
         }
-    }
-    if decay.explo_n > 0 {
-        report.exploration_rms_norm = Some((decay.explo_sq / decay.explo_n as f64).sqrt());
-    }
-    if let Some(&first_after) = decay.after.first() {
-        report.norm_at_switch = Some(first_after);
-        if decay.after.len() > 4 {
-            let tail = &decay.after[decay.after.len() - (decay.after.len() / 10).max(4)..];
-            let settled = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt();
-            report.settled_rms_norm = Some(settled);
-            report.steps_to_settle = decay
-                .after
-                .iter()
-                .position(|x| *x <= 3.0 * settled)
-                .map(|i| i as u64);
+        Phase::FitFailed { error } => {
+            report.error = Some(error.clone());
+            None
         }
-    }
+        Phase::Exploring => None,
+    };
+    record_settle(report, &decay, predicted);
     Ok(())
 }
 
-/// Fits theta and publishes `L(theta_hat)`; the gain (row-major) on success.
-fn finish_learning(
-    opts: &EstimatorOptions,
-    learner: &Learner,
-    gain_pub: &Publisher<GainMsg>,
-    (p, r): (usize, usize),
-    apply_from: u64,
-    sess: &Session,
-    report: &mut EstimatorReport,
-) -> Result<Option<Vec<f64>>, RoleError> {
-    let t = now_ns();
-    match learner.finish() {
-        Ok(learned) => {
-            let l = row_major(learned.gain());
-            let msg = learned_gain_msg(opts, (p, r), sess, apply_from, &l);
-            gain_pub.send(&msg)?;
-            let published = msg.header.timestamp_ns;
-            report.fit_ns = Some(published - t);
-            report.learned_published_ns = Some(published);
-            report.learned_scheduled_step = Some(apply_from);
-            report.theta_hat = Some(matrix_rows(&learned.theta_hat));
-            report.learned_gain = Some(matrix_rows(learned.gain()));
-            report.riccati_k = Some(matrix_rows(&learned.lqr.k));
-            report.estimated_rho = Some(learned.estimated_rho);
-            report.skipped_episodes = learned.skipped_episodes.clone();
-            log(
-                "estimator",
-                &format!(
-                    "learned gain published for step {apply_from} (estimated closed-loop rho {:.3}, fit {:.1} us)",
-                    learned.estimated_rho,
-                    (published - t) as f64 / 1e3
-                ),
-            );
-            Ok(Some(l))
-        }
-        Err(e) => {
-            // Never keep a random gain: the safe input is zero (the paper's
-            // schedule has no estimate to recover with), sent as the final
-            // gain so the run ends after its settle steps.
-            let zero = vec![0.0; p * r];
-            gain_pub.send(&learned_gain_msg(opts, (p, r), sess, apply_from, &zero))?;
-            report.outcome = "fit_failed".into();
-            report.error = Some(e.to_string());
-            report.learned_scheduled_step = Some(apply_from);
-            log(
-                "estimator",
-                &format!(
-                    "the fit failed: {e}; applying zero input (the safe input) from step {apply_from}, never the last random exploration gain"
-                ),
-            );
-            Ok(None)
-        }
+/// Logs the final gain just published.
+fn log_commit(phase: &Phase, apply_from: u64, fit_ns: u64) {
+    match phase {
+        Phase::Learned(fit) => log(
+            "estimator",
+            &format!(
+                "learned gain published for step {apply_from} (estimated closed-loop rho {:.3}, fit {:.1} us)",
+                fit.estimated_rho,
+                fit_ns as f64 / 1e3
+            ),
+        ),
+        Phase::FitFailed { error } => log(
+            "estimator",
+            &format!(
+                "the fit failed: {error}; applying zero input (the safe input) from step {apply_from}, never the last random exploration gain"
+            ),
+        ),
+        Phase::Exploring => {}
     }
 }

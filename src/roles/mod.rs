@@ -6,7 +6,9 @@ pub mod bounded;
 pub mod checkpoint;
 pub mod controller;
 pub mod estimator;
+pub(crate) mod intake;
 pub mod liveness;
+pub mod paper;
 pub mod plant;
 pub mod telemetry;
 

@@ -1,0 +1,780 @@
+//! The pure core of the estimator on the paper's schedule
+//! (`--exploration paper`): `k` episodes of `n = floor(T/k)` steps, each
+//! under its own random gain, then `L(theta_hat)`. [`PaperCore`] decides
+//! everything: which gains to send and when, what an incoming state means
+//! (a pair to fit, one off schedule, a gap, a new plant session), when the
+//! fit is due, and what a restarted plant or estimator must be sent again.
+//! It does no I/O; [`super::estimator`] is its thin loop (receive, decide,
+//! act, report) and [`super::checkpoint`] saves its [`PaperState`].
+//!
+//! Time: the learner's time `t = step - base` of the current plant
+//! session ([`Session`]); exploration covers `t` in `[0, k n)`. Wire gain
+//! ids: episode `e` of a session is `first_id + e`, its final gain
+//! `first_id + k`; a new session moves `first_id` by `k + 1`, so ids
+//! never repeat within a run.
+
+use serde::{Deserialize, Serialize};
+
+use super::bounded::{Arrival, WireGain, arrival};
+use crate::algorithm::{Learner, Observation};
+use crate::math::scaled::ScaledVec;
+use crate::protocol::{
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_MISSED_INPUT, StateMsg,
+};
+use crate::report::matrix_rows;
+
+/// The schedule of one plant session: learner time `t = step - base`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Session {
+    pub(crate) id: u64,
+    pub(crate) base: i64,
+    /// Pairs with learner time below this were covered by an earlier
+    /// session (or its lead-in) and are not fitted.
+    pub(crate) t_floor: u64,
+    /// Gain id of episode 0 in this session (episode e has `first_id + e`,
+    /// the learned gain `first_id + k`).
+    pub(crate) first_id: u64,
+    /// Exploration episodes whose gain was published in this session.
+    pub(crate) sent: usize,
+    pub(crate) learned_sent: bool,
+}
+
+impl Session {
+    pub(crate) fn t_of(&self, step: u64) -> Option<u64> {
+        let t = step as i64 - self.base;
+        (t >= 0).then_some(t as u64)
+    }
+
+    pub(crate) fn step_of(&self, t: u64) -> u64 {
+        (self.base + t as i64).max(0) as u64
+    }
+}
+
+/// What the fit produced, kept for the report and for re-sending.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitSummary {
+    /// `L(theta_hat)`, r x p row-major.
+    pub gain: Vec<f64>,
+    pub theta_hat: Vec<Vec<f64>>,
+    pub learned_gain: Vec<Vec<f64>>,
+    pub riccati_k: Vec<Vec<f64>>,
+    pub estimated_rho: f64,
+    pub skipped_episodes: Vec<usize>,
+    /// The steady-state RMS of ||x|| the fit predicts under its gain
+    /// ([`crate::settle::predicted_rms`]).
+    pub predicted_rms_norm: Option<f64>,
+}
+
+/// Where the learning stands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Phase {
+    /// Episodes are running (or the lead-in before them).
+    Exploring,
+    /// `L(theta_hat)` was published as the final gain.
+    Learned(FitSummary),
+    /// The fit failed: the safe input (zero) was published as the final
+    /// gain, never the last random exploration gain.
+    FitFailed { error: String },
+}
+
+impl Phase {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Phase::Exploring => "exploring",
+            Phase::Learned(_) => "learned",
+            Phase::FitFailed { .. } => "fit_failed",
+        }
+    }
+}
+
+/// The last state the core processed (the first half of the next pair).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct LastState {
+    pub step: u64,
+    pub session: u64,
+    pub applied_gain_id: u64,
+    pub flags: u32,
+    pub x: Vec<f64>,
+}
+
+/// Everything a restarted estimator needs to resume (see [`super::checkpoint`]).
+#[derive(Debug, Clone)]
+pub(crate) struct PaperState {
+    pub learner: Learner,
+    pub session: Session,
+    pub phase: Phase,
+    pub last: Option<LastState>,
+    /// Step the final gain was scheduled for, in the session it was fitted in.
+    pub final_scheduled: Option<u64>,
+}
+
+/// The schedule's timing, in plant steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Timing {
+    /// Steps between the first state seen (or a new session's first state)
+    /// and the gain that starts there.
+    pub lead: u64,
+    /// Steps between the last exploration sample and the final gain's step.
+    pub switch_delay: u64,
+    /// Steps the plant keeps running under the final gain.
+    pub settle_steps: u64,
+}
+
+/// What a pair `(x(s-1), x(s))` inside the exploration meant for the fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PaperPair {
+    Fitted,
+    /// A pair with a non-finite number: dropped.
+    NonFinite,
+    /// Its input was not the scheduled gain (deadline miss, late gain,
+    /// no gain): not fitted.
+    OffSchedule {
+        episode: u64,
+        expected: u64,
+        applied: u64,
+    },
+}
+
+/// Which part of the run a state belongs to, for the settle metrics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Regime {
+    /// Inside the exploration window, before any final gain.
+    Exploration,
+    /// Produced under this session's final gain.
+    AfterSwitch,
+    /// Lead-in, the steps before the switch lands, other sessions' gains.
+    Other,
+}
+
+/// A new plant session began with the state just seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Restart {
+    /// Learner time the schedule resumes at.
+    pub t_resume: u64,
+    /// Step the re-sent gain applies from.
+    pub apply_from: u64,
+}
+
+/// The core's decision on one incoming state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateStep {
+    pub restart: Option<Restart>,
+    pub arrival: Arrival,
+    pub pair: Option<PaperPair>,
+    pub regime: Regime,
+    /// Gains to publish now, in order.
+    pub send: Vec<WireGain>,
+    /// The last exploration sample is in: call [`PaperCore::commit`].
+    pub fit_due: bool,
+}
+
+/// The pure core of the paper-schedule estimator.
+#[derive(Debug, Clone)]
+pub struct PaperCore {
+    learner: Learner,
+    n: u64,
+    k: u64,
+    timing: Timing,
+    session: Session,
+    phase: Phase,
+    last: Option<LastState>,
+    final_scheduled: Option<u64>,
+    /// Gains (row-major) of the k episodes.
+    gains: Vec<Vec<f64>>,
+}
+
+fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
+    m.transpose().as_slice().to_vec()
+}
+
+impl PaperCore {
+    fn build(state: PaperState, timing: Timing) -> Self {
+        let n = state.learner.episode_len() as u64;
+        let k = state.learner.config().episodes as u64;
+        let gains = state.learner.gains().iter().map(row_major).collect();
+        PaperCore {
+            learner: state.learner,
+            n: n.max(1),
+            k,
+            timing,
+            session: state.session,
+            phase: state.phase,
+            last: state.last,
+            final_scheduled: state.final_scheduled,
+            gains,
+        }
+    }
+
+    /// A fresh run: episode 0 starts `lead` steps after `first_step` (the
+    /// first state seen, of plant session `session`). Returns the core and
+    /// the gains to send now (episodes 0 and 1; each later one goes out an
+    /// episode ahead).
+    pub fn new(
+        learner: Learner,
+        first_step: u64,
+        session: u64,
+        timing: Timing,
+    ) -> (Self, Vec<WireGain>) {
+        let state = PaperState {
+            learner,
+            session: Session {
+                id: session,
+                base: (first_step + timing.lead) as i64,
+                t_floor: 0,
+                first_id: 1,
+                sent: 0,
+                learned_sent: false,
+            },
+            phase: Phase::Exploring,
+            last: None,
+            final_scheduled: None,
+        };
+        let mut core = Self::build(state, timing);
+        let send = core.top_up();
+        (core, send)
+    }
+
+    /// A restarted estimator resuming `state`; `first_step` and `session`
+    /// are the first state this incarnation saw. In the same plant session
+    /// the schedule is sent again (same ids: the controller ignores what it
+    /// already has): the final gain at its scheduled step, or the running
+    /// and later episodes' gains. A different session is handled by the
+    /// first [`PaperCore::on_state`] as a plant restart.
+    pub(crate) fn resume(
+        state: PaperState,
+        first_step: u64,
+        session: u64,
+        timing: Timing,
+    ) -> (Self, Vec<WireGain>) {
+        let mut core = Self::build(state, timing);
+        let mut send = Vec::new();
+        if core.session.id == session {
+            if core.phase == Phase::Exploring {
+                let t_now = core.session.t_of(first_step).unwrap_or(0);
+                let from = ((t_now / core.n) as usize).min(core.session.sent.saturating_sub(1));
+                for e in from..core.session.sent {
+                    send.push(core.exploration_gain(e, core.session.step_of(e as u64 * core.n)));
+                }
+            } else {
+                let apply = core.final_scheduled.unwrap_or(first_step + 1);
+                send.extend(core.final_gain(apply));
+            }
+        }
+        send.extend(core.top_up());
+        (core, send)
+    }
+
+    /// What a checkpoint saves.
+    pub(crate) fn state(&self) -> PaperState {
+        PaperState {
+            learner: self.learner.clone(),
+            session: self.session.clone(),
+            phase: self.phase.clone(),
+            last: self.last.clone(),
+            final_scheduled: self.final_scheduled,
+        }
+    }
+
+    pub fn learner(&self) -> &Learner {
+        &self.learner
+    }
+
+    pub fn phase(&self) -> &Phase {
+        &self.phase
+    }
+
+    pub fn episode_len(&self) -> u64 {
+        self.n
+    }
+
+    /// Steps of exploration: `k n`.
+    pub fn total(&self) -> u64 {
+        self.k * self.n
+    }
+
+    /// Step the final gain was scheduled for (in the session it was fitted in).
+    pub fn final_scheduled(&self) -> Option<u64> {
+        self.final_scheduled
+    }
+
+    /// Plant step at which this session's learner time `t` falls.
+    pub fn step_of(&self, t: u64) -> u64 {
+        self.session.step_of(t)
+    }
+
+    /// Step of the last exploration sample while exploring.
+    pub fn exploration_end(&self) -> Option<u64> {
+        (self.phase == Phase::Exploring).then(|| self.session.step_of(self.total()))
+    }
+
+    /// Episode of the last state processed (a checkpoint is due when it changes).
+    pub fn last_episode(&self) -> Option<u64> {
+        let last = self.last.as_ref()?;
+        self.session.t_of(last.step).map(|t| t / self.n)
+    }
+
+    /// Step of the last state processed.
+    pub fn last_step(&self) -> Option<u64> {
+        self.last.as_ref().map(|l| l.step)
+    }
+
+    /// Rows fitted so far over all episodes.
+    pub fn rows(&self) -> usize {
+        self.learner
+            .episode_summaries()
+            .iter()
+            .map(|e| e.used_rows)
+            .sum()
+    }
+
+    fn exploration_gain(&self, episode: usize, apply_from: u64) -> WireGain {
+        WireGain {
+            id: self.session.first_id + episode as u64,
+            kind: GAIN_KIND_EXPLORATION,
+            episode: episode as u32,
+            apply_from,
+            session: self.session.id,
+            settle_steps: 0,
+            l: self.gains[episode].clone(),
+        }
+    }
+
+    /// The final gain (learned, or zero after a failed fit) for this session.
+    fn final_gain(&self, apply_from: u64) -> Option<WireGain> {
+        let l = match &self.phase {
+            Phase::Exploring => return None,
+            Phase::Learned(fit) => fit.gain.clone(),
+            Phase::FitFailed { .. } => vec![0.0; self.learner.p() * self.learner.r()],
+        };
+        Some(WireGain {
+            id: self.session.first_id + self.k,
+            kind: GAIN_KIND_LEARNED,
+            episode: u32::MAX,
+            apply_from,
+            session: self.session.id,
+            settle_steps: self.timing.settle_steps,
+            l,
+        })
+    }
+
+    /// Episodes 0 and 1 at once.
+    fn top_up(&mut self) -> Vec<WireGain> {
+        let mut send = Vec::new();
+        if self.phase != Phase::Exploring {
+            return send;
+        }
+        while self.session.sent < (self.k as usize).min(2) {
+            let e = self.session.sent;
+            send.push(self.exploration_gain(e, self.session.step_of(e as u64 * self.n)));
+            self.session.sent += 1;
+        }
+        send
+    }
+
+    /// A state of a new plant session at `step`: keep every fitted row and
+    /// resume the schedule where the data stopped, `lead` steps ahead. After
+    /// the exploration the new plant gets the final gain only, never an
+    /// exploration gain again.
+    fn new_session(&mut self, session: u64, step: u64) -> (Restart, Vec<WireGain>) {
+        let t_resume = self
+            .last
+            .as_ref()
+            .and_then(|l| self.session.t_of(l.step))
+            .map_or(self.session.t_floor, |t| (t + 1).max(self.session.t_floor));
+        let apply_from = step + self.timing.lead;
+        self.session = Session {
+            id: session,
+            base: apply_from as i64 - t_resume as i64,
+            t_floor: t_resume,
+            first_id: self.session.first_id + self.k + 1,
+            sent: 0,
+            learned_sent: false,
+        };
+        self.last = None;
+        let mut send = Vec::new();
+        if self.phase == Phase::Exploring && t_resume < self.total() {
+            let e = (t_resume / self.n) as usize;
+            send.push(self.exploration_gain(e, apply_from));
+            self.session.sent = e + 1;
+        } else {
+            // Exploration is over (or all its data is in and the fit follows
+            // at once): the final gain, `lead` steps ahead as a resumed
+            // exploration gain is; the controller holds its gain until then.
+            if let Some(g) = self.final_gain(apply_from) {
+                send.push(g);
+                self.session.learned_sent = true;
+            }
+            self.session.sent = self.k as usize;
+        }
+        (
+            Restart {
+                t_resume,
+                apply_from,
+            },
+            send,
+        )
+    }
+
+    /// Decides on one valid, non-final state (already checked against the
+    /// plant's dimensions and the safety bound).
+    pub fn on_state(&mut self, msg: &StateMsg) -> StateStep {
+        let s = msg.header.step;
+        let p = self.learner.p();
+        let mut send = Vec::new();
+        let restart = (msg.session != self.session.id).then(|| {
+            let (restart, gains) = self.new_session(msg.session, s);
+            send.extend(gains);
+            restart
+        });
+        let total = self.total();
+        let arrival = arrival(self.last.as_ref().map(|l| l.step), s);
+        let mut pair = None;
+        match arrival {
+            Arrival::OutOfOrder => {
+                return StateStep {
+                    restart,
+                    arrival,
+                    pair,
+                    regime: Regime::Other,
+                    send,
+                    fit_due: false,
+                };
+            }
+            Arrival::Next => {
+                let ps = s - 1;
+                if let (Some(last), Some(t)) = (
+                    self.last.as_ref(),
+                    self.session
+                        .t_of(ps)
+                        .filter(|t| *t >= self.session.t_floor && *t < total),
+                ) {
+                    // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
+                    let episode = t / self.n;
+                    let expected = self.session.first_id + episode;
+                    pair = Some(
+                        if msg.applied_gain_id != expected
+                            || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
+                        {
+                            PaperPair::OffSchedule {
+                                episode,
+                                expected,
+                                applied: msg.applied_gain_id,
+                            }
+                        } else {
+                            let xa = ScaledVec::from_plain(&last.x);
+                            let xb = ScaledVec::from_plain(&msg.x[..p]);
+                            match self.learner.observe(t, &xa, &xb) {
+                                Observation::DroppedNonFinite => PaperPair::NonFinite,
+                                _ => PaperPair::Fitted,
+                            }
+                        },
+                    );
+                }
+            }
+            Arrival::First | Arrival::Gap(_) => {}
+        }
+        let exploring = self.phase == Phase::Exploring;
+        let regime = if !exploring && msg.applied_gain_id == self.session.first_id + self.k {
+            Regime::AfterSwitch
+        } else if exploring && self.session.t_of(s).is_some_and(|t| t < total) {
+            Regime::Exploration
+        } else {
+            Regime::Other
+        };
+        self.last = Some(LastState {
+            step: s,
+            session: msg.session,
+            applied_gain_id: msg.applied_gain_id,
+            flags: msg.header.flags,
+            x: msg.x[..p].to_vec(),
+        });
+        // The next exploration gain one episode ahead; the fit at the end.
+        let mut fit_due = false;
+        if let Some(t) = self.session.t_of(s) {
+            while exploring
+                && self.session.sent < self.k as usize
+                && t + self.n >= self.session.sent as u64 * self.n
+            {
+                let e = self.session.sent;
+                send.push(self.exploration_gain(e, self.session.step_of(e as u64 * self.n)));
+                self.session.sent += 1;
+            }
+            fit_due = exploring && t >= total;
+        }
+        StateStep {
+            restart,
+            arrival,
+            pair,
+            regime,
+            send,
+            fit_due,
+        }
+    }
+
+    /// Fits theta_hat and decides the final gain, applying from
+    /// `apply_from`: `L(theta_hat)`, or zero input (the safe input: the
+    /// paper's schedule has no estimate to recover with) when the fit
+    /// fails, never the last random exploration gain.
+    pub fn commit(&mut self, apply_from: u64) -> WireGain {
+        self.phase = match self.learner.finish() {
+            Ok(learned) => {
+                let predicted = crate::settle::predicted_rms(
+                    &learned.theta_hat,
+                    learned.gain(),
+                    self.learner.noise_variance(),
+                );
+                Phase::Learned(FitSummary {
+                    gain: row_major(learned.gain()),
+                    theta_hat: matrix_rows(&learned.theta_hat),
+                    learned_gain: matrix_rows(learned.gain()),
+                    riccati_k: matrix_rows(&learned.lqr.k),
+                    estimated_rho: learned.estimated_rho,
+                    skipped_episodes: learned.skipped_episodes.clone(),
+                    predicted_rms_norm: predicted,
+                })
+            }
+            Err(e) => Phase::FitFailed {
+                error: e.to_string(),
+            },
+        };
+        self.final_scheduled = Some(apply_from);
+        self.session.learned_sent = true;
+        self.final_gain(apply_from)
+            .expect("the phase was just set to a final one")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algorithm::{LearnerConfig, Method};
+    use crate::protocol::Header;
+    use crate::sim::SimPlant;
+    use crate::system::System;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    const TIMING: Timing = Timing {
+        lead: 10,
+        switch_delay: 2,
+        settle_steps: 50,
+    };
+
+    fn learner(seed: u64) -> Learner {
+        let sys = System::paper();
+        let cfg = LearnerConfig {
+            method: Method::Sf,
+            episodes: 4,
+            sigma: 1.0,
+            horizon: 200,
+            noise_floor: 1.0,
+        };
+        Learner::new(cfg, &sys.q, &sys.r, &mut ChaCha8Rng::seed_from_u64(seed)).unwrap()
+    }
+
+    fn state(step: u64, session: u64, applied: u64, x: &[f64]) -> StateMsg {
+        StateMsg::new(
+            Header::new(3, 3, step, 0, 0),
+            1_000_000,
+            applied,
+            session,
+            x,
+        )
+    }
+
+    /// A plant and a controller with the controller's rule (the latest
+    /// gain whose step has come, of the plant's session), driven by the
+    /// core; `restart_at`: the plant restarts (new session, steps from 0)
+    /// after that step. Returns the core, every gain sent, and the
+    /// (step, applied id) of every step.
+    fn run(seed: u64, mut restart_at: Option<u64>) -> (PaperCore, Vec<WireGain>, Vec<(u64, u64)>) {
+        let sys = System::paper();
+        let (mut core, mut sent) = PaperCore::new(learner(seed), 0, 1, TIMING);
+        let mut plant = SimPlant::new(&sys);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+        let mut applied_log = Vec::new();
+        let (mut x, mut applied, mut session, mut step) = (vec![0.0; 3], 0, 1, 0u64);
+        for _ in 0..600 {
+            let st = state(step, session, applied, &x);
+            let d = core.on_state(&st);
+            sent.extend(d.send);
+            if d.fit_due {
+                sent.push(core.commit(step + TIMING.switch_delay));
+            }
+            let g = sent
+                .iter()
+                .filter(|g| g.apply_from <= step && g.session == session)
+                .max_by_key(|g| (g.apply_from, g.id));
+            let (u, id) = match g {
+                Some(g) => (
+                    (0..3)
+                        .map(|i| (0..3).map(|j| g.l[i * 3 + j] * x[j]).sum())
+                        .collect::<Vec<f64>>(),
+                    g.id,
+                ),
+                None => (vec![0.0; 3], 0),
+            };
+            applied_log.push((step, id));
+            x = plant.step_input(&u, &mut rng).unwrap();
+            applied = id;
+            step += 1;
+            if restart_at == Some(step) {
+                restart_at = None;
+                session = 2;
+                step = 0;
+                applied = 0;
+                plant = SimPlant::new(&sys);
+                x = vec![0.0; 3];
+            }
+        }
+        (core, sent, applied_log)
+    }
+
+    #[test]
+    fn the_schedule_explores_k_episodes_then_switches_to_the_learned_gain() {
+        let (core, sent, applied) = run(1, None);
+        let Phase::Learned(fit) = core.phase() else {
+            panic!("phase {:?}", core.phase())
+        };
+        assert!(fit.estimated_rho < 1.0);
+        assert!(fit.predicted_rms_norm.is_some_and(|l| l > 0.0));
+        // Episodes 0..3 sent once each, each before its first step, then the learned gain.
+        let kinds: Vec<(u32, u64)> = sent.iter().map(|g| (g.episode, g.apply_from)).collect();
+        assert_eq!(
+            kinds,
+            vec![(0, 10), (1, 60), (2, 110), (3, 160), (u32::MAX, 212)],
+            "{kinds:?}"
+        );
+        // Every pair of the 200 exploration steps went to the fit (used, or
+        // dropped by the growth limit), none before or after.
+        let rows: usize = core
+            .learner()
+            .episode_summaries()
+            .iter()
+            .map(|e| e.used_rows + e.dropped_growth + e.dropped_nonfinite)
+            .sum();
+        assert_eq!(rows, 200);
+        // On schedule: each episode's gain applies from its first step.
+        for (step, id) in &applied {
+            let expect = match step {
+                0..10 => 0,
+                10..210 => 1 + (step - 10) / 50,
+                210..212 => 4,
+                _ => 5,
+            };
+            assert_eq!(*id, expect, "step {step}");
+        }
+    }
+
+    #[test]
+    fn a_plant_restarted_mid_exploration_resumes_where_the_data_stopped() {
+        let (core, sent, _) = run(2, Some(100));
+        assert!(
+            matches!(core.phase(), Phase::Learned(_)),
+            "{:?}",
+            core.phase()
+        );
+        let resent: Vec<&WireGain> = sent.iter().filter(|g| g.session == 2).collect();
+        // Learner time 90 (step 100 of session 1) is episode 1: resumed from
+        // step 0 + lead under new ids, then episodes 2 and 3, then learned.
+        assert_eq!(resent[0].episode, 1);
+        assert_eq!(resent[0].apply_from, 10);
+        assert!(resent.iter().all(|g| g.id > 5));
+        assert_eq!(resent.last().unwrap().kind, GAIN_KIND_LEARNED);
+        assert_eq!(resent.iter().filter(|g| g.episode == 0).count(), 0);
+    }
+
+    #[test]
+    fn a_plant_restarted_after_the_switch_gets_the_final_gain_only() {
+        let (core, sent, applied) = run(3, Some(300));
+        let resent: Vec<&WireGain> = sent.iter().filter(|g| g.session == 2).collect();
+        assert_eq!(resent.len(), 1, "{resent:?}");
+        assert_eq!(resent[0].kind, GAIN_KIND_LEARNED);
+        assert_eq!(resent[0].apply_from, TIMING.lead);
+        let Phase::Learned(fit) = core.phase() else {
+            panic!()
+        };
+        assert_eq!(resent[0].l, fit.gain);
+        // After the learned gain applied, only final gains ever did.
+        let first = applied.iter().position(|(_, id)| *id == 5).unwrap();
+        assert!(
+            applied[first..]
+                .iter()
+                .all(|(_, id)| *id == 5 || *id == 0 || *id == 10)
+        );
+    }
+
+    #[test]
+    fn off_schedule_pairs_and_gaps_are_not_fitted() {
+        let (mut core, sent) = PaperCore::new(learner(4), 0, 1, TIMING);
+        let g0 = sent[0].id;
+        let x = [1.0, 0.5, -0.5];
+        core.on_state(&state(10, 1, 0, &x));
+        // Input of step 10 used no gain: off schedule.
+        let d = core.on_state(&state(11, 1, 0, &x));
+        assert_eq!(
+            d.pair,
+            Some(PaperPair::OffSchedule {
+                episode: 0,
+                expected: g0,
+                applied: 0
+            })
+        );
+        let d = core.on_state(&state(12, 1, g0, &x));
+        assert_eq!(d.pair, Some(PaperPair::Fitted));
+        assert_eq!(d.regime, Regime::Exploration);
+        // A gap: no pair across it; a repeat: ignored.
+        let d = core.on_state(&state(15, 1, g0, &x));
+        assert_eq!((d.arrival, d.pair), (Arrival::Gap(2), None));
+        let d = core.on_state(&state(15, 1, g0, &x));
+        assert_eq!(d.arrival, Arrival::OutOfOrder);
+        // A missed input (the plant applied its miss policy): off schedule.
+        let mut m = state(16, 1, g0, &x);
+        m.header.flags |= STATE_FLAG_MISSED_INPUT;
+        assert!(matches!(
+            core.on_state(&m).pair,
+            Some(PaperPair::OffSchedule { .. })
+        ));
+        assert_eq!(core.rows(), 1);
+    }
+
+    #[test]
+    fn a_failed_fit_applies_zero_input_never_an_exploration_gain() {
+        // No data at all: the fit must fail.
+        let (mut core, _) = PaperCore::new(learner(5), 0, 1, TIMING);
+        let g = core.commit(300);
+        assert!(matches!(core.phase(), Phase::FitFailed { .. }));
+        assert_eq!(g.kind, GAIN_KIND_LEARNED);
+        assert!(g.l.iter().all(|v| *v == 0.0));
+        assert_eq!(core.final_scheduled(), Some(300));
+        // A restarted plant gets the zero gain again.
+        let d = core.on_state(&state(0, 9, 0, &[0.0; 3]));
+        assert_eq!(d.send.len(), 1);
+        assert!(d.send[0].l.iter().all(|v| *v == 0.0));
+        assert!(!d.fit_due);
+    }
+
+    #[test]
+    fn a_resumed_core_resends_its_schedule_with_the_same_ids() {
+        let (mut core, sent) = PaperCore::new(learner(6), 0, 1, TIMING);
+        let x = [0.1, 0.2, 0.3];
+        for s in 10..70 {
+            let d = core.on_state(&state(s, 1, 1 + (s >= 61) as u64, &x));
+            assert!(!d.fit_due);
+        }
+        let st = core.state();
+        let (again, resend) = PaperCore::resume(st.clone(), 80, 1, TIMING);
+        // Episode 1 runs (t = 70): episodes 1 and 2 again, same ids and steps.
+        let ids: Vec<u64> = resend.iter().map(|g| g.id).collect();
+        assert_eq!(ids, vec![2, 3], "{resend:?}");
+        assert_eq!(resend[0], sent[1]);
+        assert_eq!(again.rows(), core.rows());
+        // Another session: nothing now; the first state restarts it.
+        let (_, resend) = PaperCore::resume(st, 0, 77, TIMING);
+        assert!(resend.is_empty());
+        // After the commit, a resume re-sends the final gain at its step.
+        let g = core.commit(500);
+        let (_, resend) = PaperCore::resume(core.state(), 90, 1, TIMING);
+        assert_eq!(resend, vec![g]);
+    }
+}

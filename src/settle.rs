@@ -1,0 +1,285 @@
+//! How the state settles after the learned gain is switched in, measured
+//! the same way by the plant and the estimator, and the honest verdict for
+//! a plant whose truth is unknown: the state settled only when it came
+//! down to the steady-state level that the learned closed loop and the
+//! fit's residual noise predict (the discrete Lyapunov equation), over
+//! enough steps to tell. Pure: no I/O.
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+/// The settled level is the RMS of the last tenth of the post-switch
+/// norms, at least this many of them.
+const SETTLED_TAIL_MIN: usize = 4;
+
+/// The verdict looks at the last quarter of the post-switch norms, at
+/// least this many: a stationary process's RMS over 20 samples is within
+/// a factor of 3 of its level except with negligible probability.
+pub const VERDICT_TAIL_MIN: usize = 20;
+
+/// Fewer post-switch steps than this are too few to tell.
+pub const VERDICT_MIN_STEPS: usize = 2 * VERDICT_TAIL_MIN;
+
+/// The tail may sit this far above the predicted level and still count as
+/// settled: sampling spread of the RMS (about 1.5x at 20 samples) times
+/// the model error of a stabilizing fit (a true closed loop of spectral
+/// radius 0.8 where the fit says 0.5 raises the level 1.6x).
+pub const VERDICT_FACTOR: f64 = 3.0;
+
+/// Decay metrics of one run (all `None` until there is data for them).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SettleMetrics {
+    /// ||x|| of the first state with the learned gain applied.
+    pub norm_at_switch: Option<f64>,
+    /// RMS of ||x|| before the switch.
+    pub exploration_rms_norm: Option<f64>,
+    /// RMS of ||x|| over the last tenth of the post-switch states.
+    pub settled_rms_norm: Option<f64>,
+    /// Post-switch steps until ||x|| first fell below 3x the settled RMS.
+    pub steps_to_settle: Option<u64>,
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+/// The metrics of `exploration` (norms before the switch) and `after`
+/// (norms from the first state with the learned gain applied on).
+pub fn settle_metrics(exploration: &[f64], after: &[f64]) -> SettleMetrics {
+    let mut m = SettleMetrics {
+        exploration_rms_norm: (!exploration.is_empty()).then(|| rms(exploration)),
+        norm_at_switch: after.first().copied(),
+        ..SettleMetrics::default()
+    };
+    if after.len() > SETTLED_TAIL_MIN {
+        let tail = &after[after.len() - (after.len() / 10).max(SETTLED_TAIL_MIN)..];
+        let settled = rms(tail);
+        m.settled_rms_norm = Some(settled);
+        m.steps_to_settle = after
+            .iter()
+            .position(|x| *x <= 3.0 * settled)
+            .map(|i| i as u64);
+    }
+    m
+}
+
+/// The norms a role collects: under exploration, and after the switch.
+#[derive(Debug, Clone, Default)]
+pub struct Decay {
+    exploration: Vec<f64>,
+    after: Vec<f64>,
+}
+
+impl Decay {
+    pub fn exploring(&mut self, norm: f64) {
+        self.exploration.push(norm);
+    }
+
+    pub fn after_switch(&mut self, norm: f64) {
+        self.after.push(norm);
+    }
+
+    pub fn after(&self) -> &[f64] {
+        &self.after
+    }
+
+    pub fn metrics(&self) -> SettleMetrics {
+        settle_metrics(&self.exploration, &self.after)
+    }
+}
+
+/// RMS of ||x|| in the steady state of `x(t+1) = a_cl x(t) + w(t)` with
+/// white noise of variance `noise_var` in every state: `sqrt(trace P)`,
+/// `P = a_cl P a_cl' + noise_var I` (by doubling: `P = sum_j A^j W A'^j`
+/// in `log2` of the horizon steps). `None` when `a_cl` is not stable or
+/// the numbers leave f64.
+pub fn stationary_rms(a_cl: &DMatrix<f64>, noise_var: f64) -> Option<f64> {
+    let p = a_cl.nrows();
+    if p == 0 || a_cl.ncols() != p || !noise_var.is_finite() || noise_var < 0.0 {
+        return None;
+    }
+    if crate::math::spectral_radius(a_cl).is_none_or(|rho| rho >= 1.0) {
+        return None;
+    }
+    let mut pm = DMatrix::<f64>::identity(p, p) * noise_var;
+    let mut a = a_cl.clone();
+    for _ in 0..64 {
+        pm += &a * &pm * a.transpose();
+        a = &a * &a;
+        if !pm.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        if a.norm() < 1e-17 {
+            break;
+        }
+    }
+    let tr = pm.trace();
+    (tr.is_finite() && tr >= 0.0).then(|| tr.sqrt())
+}
+
+/// The steady-state RMS of ||x|| that the fit predicts for gain `l`:
+/// [`stationary_rms`] of `A_hat + B_hat l` (`theta_hat = [A_hat, B_hat]`)
+/// under the fit's residual noise variance.
+pub fn predicted_rms(
+    theta_hat: &DMatrix<f64>,
+    l: &DMatrix<f64>,
+    noise_var: Option<f64>,
+) -> Option<f64> {
+    let p = theta_hat.nrows();
+    let r = l.nrows();
+    if theta_hat.ncols() != p + r || l.ncols() != p {
+        return None;
+    }
+    let a_cl = theta_hat.columns(0, p) + theta_hat.columns(p, r) * l;
+    stationary_rms(&a_cl, noise_var?)
+}
+
+/// Whether the state settled where the learned closed loop predicts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct SettleVerdict {
+    /// `settled`, `not_yet_settled` or `unknown` (no prediction to compare with).
+    pub verdict: String,
+    /// The predicted steady-state RMS of ||x||.
+    pub predicted_rms_norm: Option<f64>,
+    /// RMS of ||x|| over the window judged (the last quarter of the
+    /// post-switch states, at least [`VERDICT_TAIL_MIN`]).
+    pub window_rms_norm: Option<f64>,
+    pub window_steps: usize,
+    /// Why, in words.
+    pub reason: String,
+}
+
+impl SettleVerdict {
+    pub fn settled(&self) -> bool {
+        self.verdict == "settled"
+    }
+}
+
+/// Judges the post-switch norms `after` against the predicted level.
+pub fn verdict(after: &[f64], predicted_rms: Option<f64>) -> SettleVerdict {
+    let Some(level) = predicted_rms.filter(|l| l.is_finite() && *l > 0.0) else {
+        return SettleVerdict {
+            verdict: "unknown".into(),
+            reason: "no steady-state level to compare with (no stable learned closed loop or no noise estimate)".into(),
+            window_steps: after.len(),
+            ..SettleVerdict::default()
+        };
+    };
+    if after.len() < VERDICT_MIN_STEPS {
+        return SettleVerdict {
+            verdict: "not_yet_settled".into(),
+            predicted_rms_norm: Some(level),
+            window_steps: after.len(),
+            reason: format!(
+                "only {} steps after the switch; at least {VERDICT_MIN_STEPS} are needed to tell (run longer: --settle-steps)",
+                after.len()
+            ),
+            ..SettleVerdict::default()
+        };
+    }
+    let window = &after[after.len() - (after.len() / 4).max(VERDICT_TAIL_MIN)..];
+    let w = rms(window);
+    let ok = w.is_finite() && w <= VERDICT_FACTOR * level;
+    SettleVerdict {
+        verdict: if ok { "settled" } else { "not_yet_settled" }.into(),
+        predicted_rms_norm: Some(level),
+        window_rms_norm: Some(w),
+        window_steps: window.len(),
+        reason: if ok {
+            format!(
+                "the last {} states have RMS norm {w:.3e}, within {VERDICT_FACTOR}x of the predicted steady state {level:.3e}",
+                window.len()
+            )
+        } else {
+            format!(
+                "the last {} states have RMS norm {w:.3e}, more than {VERDICT_FACTOR}x the predicted steady state {level:.3e}: the plant has not come down to its noise level",
+                window.len()
+            )
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    #[test]
+    fn the_stationary_level_matches_the_closed_form_and_a_long_simulation() {
+        // Scalar: E x^2 = v / (1 - a^2).
+        let a = DMatrix::from_element(1, 1, 0.8);
+        let l = stationary_rms(&a, 2.0).unwrap();
+        assert!((l - (2.0_f64 / (1.0 - 0.64)).sqrt()).abs() < 1e-12, "{l}");
+        // A 3-state closed loop: the level of a long simulation.
+        let a = DMatrix::from_row_slice(3, 3, &[0.5, 0.3, 0.0, -0.2, 0.4, 0.1, 0.0, 0.2, 0.6]);
+        let level = stationary_rms(&a, 0.25).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut x = nalgebra::DVector::<f64>::zeros(3);
+        let (mut sq, mut n) = (0.0, 0);
+        for t in 0..200_000 {
+            let w = nalgebra::DVector::from_fn(3, |_, _| {
+                0.5 * <StandardNormal as Distribution<f64>>::sample(&StandardNormal, &mut rng)
+            });
+            x = &a * x + w;
+            if t > 100 {
+                sq += x.norm_squared();
+                n += 1;
+            }
+        }
+        let sim = (sq / n as f64).sqrt();
+        assert!(
+            (sim / level - 1.0).abs() < 0.02,
+            "sim {sim}, Lyapunov {level}"
+        );
+        // Unstable or bad input: no level.
+        assert!(stationary_rms(&DMatrix::from_element(1, 1, 1.01), 1.0).is_none());
+        assert!(stationary_rms(&DMatrix::from_element(1, 1, 0.5), f64::NAN).is_none());
+    }
+
+    #[test]
+    fn a_state_still_far_above_the_noise_level_is_not_settled() {
+        // The case: a stop 89 steps after the switch at 7e16.
+        let after: Vec<f64> = (0..89).map(|i| 7e16 * 0.99_f64.powi(i)).collect();
+        let v = verdict(&after, Some(1.7));
+        assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
+        assert!(v.reason.contains("noise level"), "{}", v.reason);
+        // Too few steps to tell, whatever the level.
+        let v = verdict(&[1.0; 10], Some(1.0));
+        assert_eq!(v.verdict, "not_yet_settled");
+        assert!(v.reason.contains("--settle-steps"), "{}", v.reason);
+        // No prediction: unknown, never settled.
+        let v = verdict(&[1.0; 100], None);
+        assert_eq!(v.verdict, "unknown");
+        assert!(!v.settled());
+    }
+
+    #[test]
+    fn a_decay_down_to_the_noise_level_is_settled() {
+        let a = DMatrix::from_element(1, 1, 0.5);
+        let level = stationary_rms(&a, 1.0).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut x = 1e6;
+        let mut after = Vec::new();
+        for _ in 0..200 {
+            let w: f64 = StandardNormal.sample(&mut rng);
+            x = 0.5 * x + w;
+            after.push(f64::abs(x));
+        }
+        let v = verdict(&after, Some(level));
+        assert!(v.settled(), "{v:?}");
+        assert_eq!(v.window_steps, 50);
+    }
+
+    #[test]
+    fn metrics_take_the_tail_and_the_first_step_below_three_times_it() {
+        let explo = [3.0, 4.0];
+        let after: Vec<f64> = (0..40).map(|i| if i < 5 { 100.0 } else { 1.0 }).collect();
+        let m = settle_metrics(&explo, &after);
+        assert_eq!(m.norm_at_switch, Some(100.0));
+        assert!((m.exploration_rms_norm.unwrap() - 12.5_f64.sqrt()).abs() < 1e-12);
+        assert_eq!(m.settled_rms_norm, Some(1.0));
+        assert_eq!(m.steps_to_settle, Some(5));
+        assert_eq!(settle_metrics(&[], &[]), SettleMetrics::default());
+    }
+}
