@@ -222,7 +222,17 @@ struct Episode {
     ref_log2: Option<f64>,
     dropped_growth: usize,
     dropped_nonfinite: usize,
+    /// The same fit over the pairs still near the noise level (both
+    /// states within [`QUIET_LOG2`] of the noise floor): its residual is
+    /// the plant's noise, not the rounding of states that grew to 1e70.
+    /// Only the noise estimate ([`Learner::noise_variance`]) reads it.
+    quiet: OnlineLs,
 }
+
+/// Pairs whose states are below `2^QUIET_LOG2` (about 1e6) times the
+/// noise floor feed the noise estimate: rounding there is ~1e-10 of the
+/// noise.
+const QUIET_LOG2: f64 = 20.0;
 
 /// Per-episode outcome, for reports.
 #[derive(Debug, Clone, PartialEq)]
@@ -341,6 +351,7 @@ impl Learner {
                 ref_log2: None,
                 dropped_growth: 0,
                 dropped_nonfinite: 0,
+                quiet: OnlineLs::new(p, p),
             })
             .collect();
         Ok(Learner {
@@ -426,6 +437,13 @@ impl Learner {
             return Observation::DroppedNonFinite;
         }
         let lx = x.log2_norm();
+        let quiet_limit = self.cfg.noise_floor.log2() + QUIET_LOG2;
+        if lx <= quiet_limit && x_next.log2_norm() <= quiet_limit {
+            if let (Some(a), Some(b)) = (x.to_plain(), x_next.to_plain()) {
+                // A row that does not fit is only left out of the noise estimate.
+                let _ = ep.quiet.add_row(&a, &b, 0);
+            }
+        }
         let reference = *ep
             .ref_log2
             .get_or_insert_with(|| lx.max(self.cfg.noise_floor.log2()));
@@ -455,15 +473,19 @@ impl Learner {
         }
     }
 
-    /// The noise variance per state the episodes' fits leave as residual
-    /// (row-weighted over the episodes that have degrees of freedom), for
-    /// the steady-state level the learned loop predicts ([`crate::settle`]).
+    /// The noise variance per state, from the residuals of the episodes'
+    /// fits over their pairs near the noise level (row-weighted over the
+    /// episodes with degrees of freedom), for the steady-state level the
+    /// learned loop predicts ([`crate::settle`]). `None` when no episode
+    /// has more than `p` such pairs: the paper's schedule can leave the
+    /// noise level within a few steps, and the residual of states grown to
+    /// 1e70 measures rounding, not noise.
     pub fn noise_variance(&self) -> Option<f64> {
         let (mut sum, mut w) = (0.0, 0.0);
         for e in &self.episodes {
-            if let Some(v) = e.ls.residual_variance() {
-                sum += v * e.ls.rows() as f64;
-                w += e.ls.rows() as f64;
+            if let Some(v) = e.quiet.residual_variance() {
+                sum += v * e.quiet.rows() as f64;
+                w += e.quiet.rows() as f64;
             }
         }
         (w > 0.0).then(|| sum / w).filter(|v| v.is_finite())
@@ -578,7 +600,20 @@ impl Learner {
             ep.ls
                 .check_shape(p, p)
                 .map_err(|e| Inconsistent(format!("learner.episodes[{i}]: {e}")))?;
-            if !ep.ls.is_finite() || ep.ref_log2.is_some_and(|v| !v.is_finite()) {
+            ep.quiet
+                .check_shape(p, p)
+                .map_err(|e| Inconsistent(format!("learner.episodes[{i}].quiet: {e}")))?;
+            if ep.quiet.rows() > ep.ls.rows() + ep.dropped_growth {
+                return Err(Inconsistent(format!(
+                    "learner.episodes[{i}] has {} quiet pairs but {} pairs",
+                    ep.quiet.rows(),
+                    ep.ls.rows() + ep.dropped_growth
+                )));
+            }
+            if !ep.ls.is_finite()
+                || !ep.quiet.is_finite()
+                || ep.ref_log2.is_some_and(|v| !v.is_finite())
+            {
                 return Err(NonFinite(format!("learner.episodes[{i}]")));
             }
             let rows = ep.ls.rows() + ep.dropped_growth + ep.dropped_nonfinite;

@@ -173,8 +173,42 @@ fn assert_stabilized(v: &Value, stderr: &str) {
     assert!(settled < 5.0, "settled RMS {settled}; {stderr}");
 }
 
+/// The controller answers the newest state only: the one bad state is
+/// refused when it is the newest the controller sees, or it was overtaken
+/// by the next state before the controller woke (under load) and skipped
+/// unanswered. Either way it was never answered.
+fn assert_controller_refused_or_skipped(v: &Value, stderr: &str) {
+    let refused = count(v, "controller", "invalid_state");
+    let skipped = v["controller"]["skipped_states"].as_u64().unwrap_or(0);
+    assert!(
+        refused == 1 || (refused == 0 && skipped >= 1),
+        "controller refused {refused}, skipped {skipped}; {stderr}"
+    );
+}
+
 fn count(v: &Value, role: &str, kind: &str) -> u64 {
     v[role]["rejections"][kind].as_u64().unwrap_or(0)
+}
+
+/// A plant that stops 89 steps after the switch, its state still far
+/// above the noise level (the paper's schedule leaves it near 1e70), has
+/// not settled: the run is finished but not reported stabilized.
+#[test]
+fn a_plant_that_stops_before_it_settles_is_not_reported_stabilized() {
+    // 500 Hz: exploration 20..220, the switch a step later; the plant
+    // stops after 330 steps, about 110 steps of decay from ~1e70.
+    let (v, stderr) = misbehaving("short", &["--max-steps", "330"]);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert!(v["estimated_rho"].as_f64().unwrap() < 1.0, "{stderr}");
+    assert_eq!(v["stabilized"], false, "{stderr}");
+    let settle = &v["settle"];
+    assert_eq!(settle["verdict"], "not_yet_settled", "{settle}");
+    assert!(
+        settle["window_rms_norm"].as_f64().unwrap()
+            > 1e6 * settle["predicted_rms_norm"].as_f64().unwrap(),
+        "{settle}"
+    );
+    assert!(stderr.contains("not yet settled"), "{stderr}");
 }
 
 #[test]
@@ -265,7 +299,7 @@ fn a_protocol_1_plant_is_stabilized_without_telemetry() {
 fn non_finite_states_are_refused_and_counted() {
     let (v, stderr) = misbehaving("nan", &["--misbehave", "nan", "--at", "100"]);
     assert_stabilized(&v, &stderr);
-    assert_eq!(count(&v, "controller", "invalid_state"), 1);
+    assert_controller_refused_or_skipped(&v, &stderr);
     assert_eq!(count(&v, "estimator", "invalid_state"), 1);
     assert!(stderr.contains("x[1] is NaN"), "{stderr}");
 }
@@ -274,7 +308,7 @@ fn non_finite_states_are_refused_and_counted() {
 fn a_dimension_change_mid_run_is_refused() {
     let (v, stderr) = misbehaving("dims", &["--misbehave", "dims", "--at", "100"]);
     assert_stabilized(&v, &stderr);
-    assert_eq!(count(&v, "controller", "invalid_state"), 1);
+    assert_controller_refused_or_skipped(&v, &stderr);
     assert!(stderr.contains("dimensions changed"), "{stderr}");
 }
 

@@ -331,7 +331,20 @@ pub(crate) fn record_settle(
     report.settled_rms_norm = m.settled_rms_norm;
     report.steps_to_settle = m.steps_to_settle;
     if m.norm_at_switch.is_some() {
-        report.settle = Some(crate::settle::verdict(decay.after(), predicted));
+        let v = crate::settle::verdict(decay.after(), predicted);
+        log(
+            "estimator",
+            &format!(
+                "{}: {}",
+                match v.verdict.as_str() {
+                    "settled" => "settled",
+                    "not_yet_settled" => "not yet settled",
+                    _ => "settling unknown",
+                },
+                v.reason
+            ),
+        );
+        report.settle = Some(v);
     }
 }
 

@@ -637,7 +637,19 @@ mod tests {
             panic!("phase {:?}", core.phase())
         };
         assert!(fit.estimated_rho < 1.0);
-        assert!(fit.predicted_rms_norm.is_some_and(|l| l > 0.0));
+        // The noise estimate comes from the pairs near the noise level,
+        // not from the rounding of the states that grew large.
+        let sys = System::paper();
+        let v = core.learner().noise_variance().unwrap();
+        let truth = sys.noise_std * sys.noise_std;
+        assert!(
+            v > 0.3 * truth && v < 3.0 * truth,
+            "noise variance {v}, truth {truth}"
+        );
+        assert!(
+            fit.predicted_rms_norm
+                .is_some_and(|l| l > 0.0 && l < 10.0 * sys.noise_std)
+        );
         // Episodes 0..3 sent once each, each before its first step, then the learned gain.
         let kinds: Vec<(u32, u64)> = sent.iter().map(|g| (g.episode, g.apply_from)).collect();
         assert_eq!(
