@@ -13,9 +13,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::bounded::Arrival;
+use super::bounded::WireGain;
 use super::checkpoint::{Checkpoint, RunIdentity};
 use super::intake::{Incoming, Intake, over_safety_bound};
-use super::paper::{PaperCore, PaperPair, Phase, Regime, Timing};
+use super::paper::{PaperCore, PaperPair, Phase, Regime, StateStep, Timing};
 use super::{RateLimitedLog, RoleError, log};
 use crate::algorithm::{Learner, LearnerConfig, Method};
 use crate::clock::{now_ns, set_timer_slack_ns};
@@ -374,63 +375,10 @@ fn estimate_paper(
         p,
         r,
     };
-    let checkpoint = opts.state_file.as_ref().and_then(|path| {
-        Checkpoint::load(path, &id, opts.plant_timeout).unwrap_or_else(|e| {
-            log("estimator", &format!("refusing to resume: {e}"));
-            report.checkpoint_refused = Some(e.to_string());
-            None
-        })
-    });
     let period = first.period_ns.max(1);
     report.plant_period_ns = period;
-    let timing = Timing {
-        lead: if opts.lead_steps > 0 {
-            opts.lead_steps
-        } else {
-            (20_000_000 / period).max(10)
-        },
-        switch_delay: if opts.switch_delay_steps > 0 {
-            opts.switch_delay_steps
-        } else {
-            2_000_000_u64.div_ceil(period).max(1)
-        },
-        settle_steps: opts.settle_steps,
-    };
-    let (mut core, send) = match checkpoint {
-        Some(ck) => {
-            ck.counters.restore_into(report);
-            report.resumed_from_checkpoint = true;
-            let (core, send) =
-                PaperCore::resume(ck.state(), first.header.step, first.session, timing);
-            report.resumed_rows = core.rows();
-            log(
-                "estimator",
-                &format!(
-                    "resumed from checkpoint {}: {} rows fitted, last step {}; states since then are lost and not fitted across",
-                    opts.state_file
-                        .as_ref()
-                        .map(|f| f.display().to_string())
-                        .unwrap_or_default(),
-                    report.resumed_rows,
-                    core.last_step().unwrap_or(0)
-                ),
-            );
-            (core, send)
-        }
-        None => {
-            let cfg = LearnerConfig {
-                method: opts.method,
-                episodes: opts.episodes,
-                sigma: opts.sigma,
-                horizon: opts.horizon,
-                noise_floor: opts.noise_floor,
-            };
-            let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-            let learner = Learner::new(cfg, &q_cost, &r_cost, &mut rng)?;
-            report.schedule_start = first.header.step + timing.lead;
-            PaperCore::new(learner, first.header.step, first.session, timing)
-        }
-    };
+    let timing = paper_timing(opts, period);
+    let (mut core, send) = start_or_resume(opts, &id, &first, timing, (q_cost, r_cost), report)?;
     let n = core.episode_len();
     report.episode_len = n as usize;
     report.sp_redraws = core.learner().redraws();
@@ -471,71 +419,11 @@ fn estimate_paper(
                 break;
             }
             let d = core.on_state(&msg);
-            if let Some(rs) = d.restart {
-                report.plant_restarts += 1;
-                log(
-                    "estimator",
-                    &format!(
-                        "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {} from plant step {}",
-                        core.rows(),
-                        rs.t_resume,
-                        rs.apply_from
-                    ),
-                );
-            }
             for g in &d.send {
                 gain_pub.send(&g.msg(p, r))?;
             }
-            match d.arrival {
-                Arrival::OutOfOrder => {
-                    report.out_of_order += 1;
-                    rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
-                    continue;
-                }
-                Arrival::Gap(lost) => {
-                    report.lost_samples += lost;
-                    rejects.log(
-                        "estimator",
-                        "lost_samples",
-                        &format!(
-                            "states {}..{} never arrived (gap not fitted)",
-                            s - lost,
-                            s - 1
-                        ),
-                    );
-                }
-                Arrival::First | Arrival::Next => {}
-            }
-            match d.pair {
-                Some(PaperPair::OffSchedule {
-                    episode,
-                    expected,
-                    applied,
-                }) => {
-                    report.off_schedule_pairs += 1;
-                    rejects.log(
-                        "estimator",
-                        "off_schedule",
-                        &format!(
-                            "step {}: input used gain {applied} but episode {episode} scheduled gain {expected}; pair not fitted",
-                            s - 1
-                        ),
-                    );
-                }
-                Some(PaperPair::NonFinite) => rejects.log(
-                    "estimator",
-                    "non_finite",
-                    &format!("step {}: non-finite pair dropped", s - 1),
-                ),
-                Some(PaperPair::Fitted) | None => {}
-            }
-            match d.regime {
-                Regime::AfterSwitch => {
-                    report.switch_step.get_or_insert(s.saturating_sub(1));
-                    decay.after_switch(xnorm);
-                }
-                Regime::Exploration => decay.exploring(xnorm),
-                Regime::Other => {}
+            if !account(&d, s, xnorm, &core, report, &mut rejects, &mut decay) {
+                continue;
             }
             if d.fit_due {
                 report.last_sample_seen_ns = Some(now_ns());
@@ -606,6 +494,169 @@ fn estimate_paper(
             break Outcome::Stopped;
         }
     };
+    finish_report(opts, &core, outcome, &decay, &rejects, report);
+    Ok(())
+}
+
+/// The lead and switch delay of the paper's schedule (0 in the options:
+/// 20 ms worth of steps, at least 10; 2 ms worth, at least 1).
+fn paper_timing(opts: &EstimatorOptions, period: u64) -> Timing {
+    Timing {
+        lead: if opts.lead_steps > 0 {
+            opts.lead_steps
+        } else {
+            (20_000_000 / period).max(10)
+        },
+        switch_delay: if opts.switch_delay_steps > 0 {
+            opts.switch_delay_steps
+        } else {
+            2_000_000_u64.div_ceil(period).max(1)
+        },
+        settle_steps: opts.settle_steps,
+    }
+}
+
+/// The core of a fresh run, or of the checkpoint of this run if there is a
+/// valid one (its counters continue in `report`), and the gains to send now.
+fn start_or_resume(
+    opts: &EstimatorOptions,
+    id: &RunIdentity,
+    first: &StateMsg,
+    timing: Timing,
+    (q_cost, r_cost): (DMatrix<f64>, DMatrix<f64>),
+    report: &mut EstimatorReport,
+) -> Result<(PaperCore, Vec<WireGain>), RoleError> {
+    let checkpoint = opts.state_file.as_ref().and_then(|path| {
+        Checkpoint::load(path, id, opts.plant_timeout).unwrap_or_else(|e| {
+            log("estimator", &format!("refusing to resume: {e}"));
+            report.checkpoint_refused = Some(e.to_string());
+            None
+        })
+    });
+    Ok(match checkpoint {
+        Some(ck) => {
+            ck.counters.restore_into(report);
+            report.resumed_from_checkpoint = true;
+            let (core, send) =
+                PaperCore::resume(ck.state(), first.header.step, first.session, timing);
+            report.resumed_rows = core.rows();
+            log(
+                "estimator",
+                &format!(
+                    "resumed from checkpoint {}: {} rows fitted, last step {}; states since then are lost and not fitted across",
+                    opts.state_file
+                        .as_ref()
+                        .map(|f| f.display().to_string())
+                        .unwrap_or_default(),
+                    report.resumed_rows,
+                    core.last_step().unwrap_or(0)
+                ),
+            );
+            (core, send)
+        }
+        None => {
+            let cfg = LearnerConfig {
+                method: opts.method,
+                episodes: opts.episodes,
+                sigma: opts.sigma,
+                horizon: opts.horizon,
+                noise_floor: opts.noise_floor,
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+            let learner = Learner::new(cfg, &q_cost, &r_cost, &mut rng)?;
+            report.schedule_start = first.header.step + timing.lead;
+            PaperCore::new(learner, first.header.step, first.session, timing)
+        }
+    })
+}
+
+/// Counts and logs the core's decision on state `s` (norm `xnorm`) and
+/// feeds the settle metrics; `false` for a state to ignore (out of order).
+fn account(
+    d: &StateStep,
+    s: u64,
+    xnorm: f64,
+    core: &PaperCore,
+    report: &mut EstimatorReport,
+    rejects: &mut RateLimitedLog,
+    decay: &mut crate::settle::Decay,
+) -> bool {
+    if let Some(rs) = d.restart {
+        report.plant_restarts += 1;
+        log(
+            "estimator",
+            &format!(
+                "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {} from plant step {}",
+                core.rows(),
+                rs.t_resume,
+                rs.apply_from
+            ),
+        );
+    }
+    match d.arrival {
+        Arrival::OutOfOrder => {
+            report.out_of_order += 1;
+            rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
+            return false;
+        }
+        Arrival::Gap(lost) => {
+            report.lost_samples += lost;
+            rejects.log(
+                "estimator",
+                "lost_samples",
+                &format!(
+                    "states {}..{} never arrived (gap not fitted)",
+                    s - lost,
+                    s - 1
+                ),
+            );
+        }
+        Arrival::First | Arrival::Next => {}
+    }
+    match d.pair {
+        Some(PaperPair::OffSchedule {
+            episode,
+            expected,
+            applied,
+        }) => {
+            report.off_schedule_pairs += 1;
+            rejects.log(
+                "estimator",
+                "off_schedule",
+                &format!(
+                    "step {}: input used gain {applied} but episode {episode} scheduled gain {expected}; pair not fitted",
+                    s - 1
+                ),
+            );
+        }
+        Some(PaperPair::NonFinite) => rejects.log(
+            "estimator",
+            "non_finite",
+            &format!("step {}: non-finite pair dropped", s - 1),
+        ),
+        Some(PaperPair::Fitted) | None => {}
+    }
+    match d.regime {
+        Regime::AfterSwitch => {
+            report.switch_step.get_or_insert(s.saturating_sub(1));
+            decay.after_switch(xnorm);
+        }
+        Regime::Exploration => decay.exploring(xnorm),
+        Regime::Other => {}
+    }
+    true
+}
+
+/// The report of a finished loop, from the core's state; the checkpoint
+/// of a run that is over is removed.
+fn finish_report(
+    opts: &EstimatorOptions,
+    core: &PaperCore,
+    outcome: Outcome,
+    decay: &crate::settle::Decay,
+    rejects: &RateLimitedLog,
+    report: &mut EstimatorReport,
+) {
     report.outcome = outcome.name().into();
     if let Some(path) = &opts.state_file {
         // The run is over: nothing to resume.
@@ -640,8 +691,7 @@ fn estimate_paper(
         }
         Phase::Exploring => None,
     };
-    record_settle(report, &decay, predicted);
-    Ok(())
+    record_settle(report, decay, predicted);
 }
 
 /// Logs the final gain just published.
