@@ -548,16 +548,14 @@ fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<
     Ok(())
 }
 
-/// The picture of one live run: the state norm over time (log scale) with
-/// the episode boundaries and the gain switch marked, and the distribution
-/// of the step latency (CDF, log scale). Reads the plant's record CSV.
-pub fn write_run_plot(
-    report: &crate::run_report::RunReport,
-    record: &Path,
-    path: &Path,
-) -> Result<(), SweepError> {
-    ensure_font();
-    let err = plot_err(path);
+/// What the picture of a live run reads from the plant's record CSV:
+/// `(step, ||x||)` and the latencies of the steps answered in time.
+struct RunRecord {
+    norms: Vec<(f64, f64)>,
+    on_time_latencies: Vec<f64>,
+}
+
+fn read_record(record: &Path) -> Result<RunRecord, SweepError> {
     let text = std::fs::read_to_string(record).map_err(|source| SweepError::Io {
         path: record.display().to_string(),
         source,
@@ -575,8 +573,10 @@ pub fn write_run_plot(
             message: "not a plant record (missing step, latency_ns or missed columns)".into(),
         });
     };
-    let mut norms = Vec::new();
-    let mut lats = Vec::new();
+    let mut out = RunRecord {
+        norms: Vec::new(),
+        on_time_latencies: Vec::new(),
+    };
     for line in lines {
         let f: Vec<&str> = line.split(',').collect();
         let get = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
@@ -588,21 +588,36 @@ pub fn write_run_plot(
             .sum::<f64>()
             .sqrt();
         if n.is_finite() && n > 0.0 {
-            norms.push((step, n));
+            out.norms.push((step, n));
         }
         if get(c_miss) == Some(0.0) {
             if let Some(l) = get(c_lat) {
-                lats.push(l.max(1.0));
+                out.on_time_latencies.push(l.max(1.0));
             }
         }
     }
-    lats.sort_by(f64::total_cmp);
+    out.on_time_latencies.sort_by(f64::total_cmp);
+    Ok(out)
+}
+
+/// The picture of one live run: the state norm over time (log scale) with
+/// the episode boundaries and the gain switch marked, and the distribution
+/// of the step latency (CDF, log scale). Reads the plant's record CSV.
+pub fn write_run_plot(
+    report: &crate::run_report::RunReport,
+    record: &Path,
+    path: &Path,
+) -> Result<(), SweepError> {
+    ensure_font();
+    let err = plot_err(path);
+    let rec = read_record(record)?;
     // The distribution of every step (late and censored included) as the
     // plant's histogram has it; the record alone knows only the steps
     // answered in time.
     let points: Vec<(f64, f64)> = match report.plant.as_ref().map(|p| &p.latency_cdf) {
         Some(c) if !c.is_empty() => c.iter().map(|&(v, f)| (v.max(1) as f64, f)).collect(),
         _ => {
+            let lats = &rec.on_time_latencies;
             let n = lats.len().max(1) as f64;
             lats.iter()
                 .enumerate()
@@ -610,10 +625,25 @@ pub fn write_run_plot(
                 .collect()
         }
     };
-    let lats: Vec<f64> = points.iter().map(|p| p.0).collect();
     let root = BitMapBackend::new(path, (1400, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
     let (left, right) = root.split_horizontally(860);
+    draw_run_norms(&left, report, &rec.norms, path)?;
+    draw_latency_cdf(&right, &points, path)?;
+    root.present().map_err(&err)?;
+    Ok(())
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+
+/// The state norm over the run, episode boundaries, the switch.
+fn draw_run_norms(
+    area: &Area<'_>,
+    report: &crate::run_report::RunReport,
+    norms: &[(f64, f64)],
+    path: &Path,
+) -> Result<(), SweepError> {
+    let err = plot_err(path);
     let smax = norms.last().map_or(1.0, |p| p.0).max(1.0);
     let nmin = norms
         .iter()
@@ -625,7 +655,7 @@ pub fn write_run_plot(
         .map(|p| p.1)
         .fold(0.0_f64, f64::max)
         .max(nmin * 10.0);
-    let mut chart = ChartBuilder::on(&left)
+    let mut chart = ChartBuilder::on(area)
         .caption(
             format!(
                 "{} live run: state norm (k = {}, sigma = {}, T = {})",
@@ -649,7 +679,9 @@ pub fn write_run_plot(
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(&err)?;
-    if let Some(e) = &report.estimator {
+    // Fixed episodes (the paper's schedule) only: bounded episodes end at
+    // the peak bound, at steps the report does not list.
+    if let Some(e) = report.estimator.as_ref().filter(|e| e.episode_len > 0) {
         for i in 0..=e.episodes {
             let b = (e.schedule_start + (i * e.episode_len) as u64) as f64;
             chart
@@ -673,19 +705,36 @@ pub fn write_run_plot(
                 RGBColor(31, 90, 220).stroke_width(2),
             )
         });
-    chart
-        .draw_series(std::iter::once(PathElement::new(
-            vec![(0.0, nmin), (0.0, nmin)],
-            RGBColor(120, 120, 120),
-        )))
-        .map_err(&err)?
-        .label("episode boundaries")
-        .legend(|(x, y)| {
-            PathElement::new(
-                vec![(x, y), (x + 20, y)],
-                RGBColor(120, 120, 120).stroke_width(1),
-            )
-        });
+    if report.estimator.as_ref().is_some_and(|e| e.episode_len > 0) {
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(0.0, nmin), (0.0, nmin)],
+                RGBColor(120, 120, 120),
+            )))
+            .map_err(&err)?
+            .label("episode boundaries")
+            .legend(|(x, y)| {
+                PathElement::new(
+                    vec![(x, y), (x + 20, y)],
+                    RGBColor(120, 120, 120).stroke_width(1),
+                )
+            });
+    }
+    if let Some(level) = report.settle.as_ref().and_then(|v| v.predicted_rms_norm) {
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(0.0, level), (smax, level)],
+                RGBColor(230, 140, 0).stroke_width(2),
+            )))
+            .map_err(&err)?
+            .label(format!("predicted steady-state RMS {level:.2}"))
+            .legend(|(x, y)| {
+                PathElement::new(
+                    vec![(x, y), (x + 20, y)],
+                    RGBColor(230, 140, 0).stroke_width(2),
+                )
+            });
+    }
     if let Some(sw) = report.learned_applied_step {
         let x = sw as f64;
         chart
@@ -705,10 +754,21 @@ pub fn write_run_plot(
         .label_font(("sans-serif", 14))
         .draw()
         .map_err(&err)?;
+    Ok(())
+}
 
-    let lmin = lats.first().copied().unwrap_or(100.0).max(1.0);
-    let lmax = lats.last().copied().unwrap_or(1e4).max(lmin * 10.0);
-    let mut cdf = ChartBuilder::on(&right)
+/// The CDF of the step latency, `points` = (nanoseconds, fraction).
+fn draw_latency_cdf(area: &Area<'_>, points: &[(f64, f64)], path: &Path) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    // From the 0.1 % point (a histogram's CDF starts at its lowest
+    // bucket, 1 ns).
+    let lmin = points
+        .iter()
+        .find(|p| p.1 >= 1e-3)
+        .map_or(100.0, |p| p.0)
+        .max(1.0);
+    let lmax = points.last().map_or(1e4, |p| p.0).max(lmin * 10.0);
+    let mut cdf = ChartBuilder::on(area)
         .caption(
             "step latency, every step (x published -> u received)",
             ("sans-serif", 18),
@@ -730,6 +790,5 @@ pub fn write_run_plot(
         RGBColor(20, 150, 40).stroke_width(2),
     ))
     .map_err(&err)?;
-    root.present().map_err(&err)?;
     Ok(())
 }
