@@ -27,14 +27,18 @@
 
 use std::time::{Duration, Instant};
 
-use crate::clock::{now_ns, set_timer_slack_ns};
+use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
-use crate::latency::{Resolved, StepCounts, StepLatencies};
+use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, InputMsg, MAX_INPUTS, MAX_STATES, MIN_PROTOCOL_VERSION,
-    PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MAX_INPUTS, MAX_STATES,
+    MIN_PROTOCOL_VERSION, PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
+    TelemetryMsg,
 };
-use crate::transport::{Role, Transport, TransportError};
+use crate::report::{LatencyHistogram, LatencySummary};
+use crate::transport::{
+    Listener, Notifier, Publisher, Role, Subscriber, Transport, TransportError,
+};
 use crate::wait::{InputAction, InputWaiter};
 
 /// A plant: its dimensions, its initial state, and one step.
@@ -56,6 +60,71 @@ pub trait Plant {
     fn tamper(&mut self, _msg: &mut StateMsg) -> usize {
         1
     }
+    /// What the runner did (for recorders, metrics and logs; the built-in
+    /// plant records its CSV and settle metrics here). Ignored by default.
+    fn observe(&mut self, _event: &Event<'_>) {}
+}
+
+/// What the runner tells [`Plant::observe`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event<'a> {
+    /// The peers are there: this run's session, and when its first tick is.
+    Started { session: u64, first_tick_ns: u64 },
+    /// A step is decided and the plant is about to step: the state `x(t)`,
+    /// the input `u` it gets, and where `u` came from. `time_ns` is when
+    /// `x(t)` was published (a skipped tick: when it was due).
+    Step {
+        step: u64,
+        time_ns: u64,
+        x: &'a [f64],
+        u: &'a [f64],
+        input: StepInput,
+    },
+    /// The plant was descheduled past `count` whole ticks (overrun `skip`):
+    /// they are stepped unpublished from `first_step` on.
+    Skipped { first_step: u64, count: u64 },
+    /// An input was refused (counted in [`PlantRun::rejected_inputs`]).
+    Refused { input_step: u64, reason: Refusal },
+    /// An input of an earlier step that matched no missed step (a
+    /// duplicate), discarded (counted in [`PlantRun::stale_inputs`]).
+    Stale { input_step: u64 },
+}
+
+/// Where a step's input came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepInput {
+    /// `u(t)` arrived before the deadline.
+    OnTime {
+        gain_id: u64,
+        episode: u32,
+        latency_ns: u64,
+        /// The input carried the learned gain (`INPUT_FLAG_LEARNED`).
+        learned: bool,
+    },
+    /// No `u(t)` by the deadline: the miss policy's input.
+    Missed,
+    /// A tick passed over after a stall (overrun `skip`), not published.
+    Skipped,
+}
+
+/// Why an input was refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Refusal {
+    /// It failed validation (the protocol error, as text).
+    Invalid(String),
+    /// It is for a step after the current one (`now`).
+    Future { now: u64 },
+}
+
+/// What SIGINT/SIGTERM does to a running plant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OnSignal {
+    /// Go silent (no STOP): the service continues with the next start of
+    /// the plant, a new session. External plants.
+    GoSilent,
+    /// Publish the telemetry and a STOP state, so the service ends too
+    /// (the built-in plant, which the launcher stops with the run).
+    PublishStop,
 }
 
 /// What [`Plant::before_tick`] asks for.
@@ -89,10 +158,23 @@ pub struct PlantConfig {
     pub controller_timeout: Duration,
     /// After STOP, stay until the controller left, at most this long.
     pub linger: Duration,
+    /// How to wait for `u(t)`, and whether each state is notified.
+    pub wait: InputWaiter,
+    /// Sleep until this long before each tick, then spin to it.
+    pub wake_margin_ns: u64,
+    /// State subscribers to wait for before the first tick (controller
+    /// and estimator: 2).
+    pub min_subscribers: usize,
+    /// Stop as diverged (with a STOP of zeros) when `||x||` exceeds this;
+    /// a non-finite state always does.
+    pub safety_bound: f64,
+    /// What SIGINT/SIGTERM does.
+    pub on_signal: OnSignal,
 }
 
 impl PlantConfig {
-    /// Protocol 2, miss policy `hold`, 60 s to connect, no step limit.
+    /// Protocol 2, miss policy `hold`, 60 s to connect, no step limit, a
+    /// controller and an estimator, silent on a signal.
     pub fn new(loop_name: &str, rate_hz: f64) -> Self {
         PlantConfig {
             loop_name: loop_name.to_string(),
@@ -104,6 +186,11 @@ impl PlantConfig {
             max_steps: None,
             controller_timeout: Duration::from_secs(2),
             linger: Duration::from_secs(1),
+            wait: InputWaiter::external(),
+            wake_margin_ns: 150_000,
+            min_subscribers: 2,
+            safety_bound: f64::INFINITY,
+            on_signal: OnSignal::GoSilent,
         }
     }
 }
@@ -117,9 +204,11 @@ pub enum PlantOutcome {
     MaxSteps,
     /// The plant returned a non-finite state (a STOP with zeros was sent).
     Diverged,
-    /// SIGINT/SIGTERM: went silent.
+    /// SIGINT/SIGTERM: went silent, or published STOP
+    /// ([`OnSignal::PublishStop`]).
     Interrupted,
-    /// No controller for [`PlantConfig::controller_timeout`].
+    /// No controller for [`PlantConfig::controller_timeout`] (a
+    /// `Duration::MAX` timeout never ends a run).
     ControllerGone,
 }
 
@@ -135,6 +224,19 @@ pub struct PlantRun {
     pub counts: StepCounts,
     pub skipped_ticks: u64,
     pub rejected_inputs: u64,
+    /// Inputs of earlier steps that matched no missed step, discarded.
+    pub stale_inputs: u64,
+    /// Every published state's latency, by kind.
+    pub step_latency: StepLatencyReport,
+    /// (latency_ns, cumulative fraction) of every step.
+    pub latency_cdf: Vec<(u64, f64)>,
+    /// Actual minus scheduled tick time.
+    pub tick_jitter_ns: LatencySummary,
+    /// CLOCK_MONOTONIC time of the first tick (0 if none).
+    pub start_ns: u64,
+    /// Dead iceoryx2 nodes cleaned up when the plant joined the loop.
+    pub cleaned_dead_nodes: u64,
+    /// The last state (zeros if it was not finite).
     pub final_state: Vec<f64>,
 }
 
@@ -144,13 +246,14 @@ pub enum PlantApiError {
     #[error(transparent)]
     Transport(#[from] TransportError),
     #[error(
-        "no controller and estimator on loop `{loop_name}` within {secs:.0} s (input publishers: {publishers}, state subscribers: {subscribers} of 2); start `stabilizer run --plant external --loop {loop_name}` first, or raise connect_timeout"
+        "no controller and estimator on loop `{loop_name}` within {secs:.0} s (input publishers: {publishers}, state subscribers: {subscribers} of {needed}); start `stabilizer run --plant external --loop {loop_name}` first, or raise connect_timeout"
     )]
     NoPeers {
         loop_name: String,
         secs: f64,
         publishers: usize,
         subscribers: usize,
+        needed: usize,
     },
     #[error(
         "dimensions p = {p}, r = {r} are out of range: the protocol carries 1..={MAX_STATES} states and 1..={MAX_INPUTS} inputs"
@@ -271,7 +374,193 @@ fn checked_state(x: Vec<f64>, p: usize, step: u64) -> Result<Vec<f64>, PlantApiE
     Ok(x)
 }
 
-/// Runs `plant` on loop `cfg.loop_name` until the service ends the run (see the module docs).
+/// How many whole ticks have passed unpublished at `now` for the tick due
+/// at `tick` (pure): 0 unless the overrun policy is `skip`.
+pub fn overrun_ticks(overrun: Overrun, now: u64, tick: u64, period: u64) -> u64 {
+    match overrun {
+        Overrun::Skip => now.saturating_sub(tick) / period.max(1),
+        Overrun::CatchUp => 0,
+    }
+}
+
+/// The miss policy's input after a step without `u(t)`: the last input
+/// (`hold`) or zero (`zero`).
+pub fn apply_miss_policy(policy: MissPolicy, u: &mut [f64]) {
+    if policy == MissPolicy::Zero {
+        u.iter_mut().for_each(|v| *v = 0.0);
+    }
+}
+
+/// Whether the run ends after a step that left the state `x` (pure), and
+/// how: divergence (a non-finite state, or `||x||` above `safety_bound`)
+/// first, then an input flagged FINAL, a signal, the step limit.
+pub fn end_of_step(
+    x: &[f64],
+    safety_bound: f64,
+    final_seen: bool,
+    signal: bool,
+    steps: u64,
+    max_steps: Option<u64>,
+) -> Option<PlantOutcome> {
+    let n = crate::math::norm2(x);
+    if !x.iter().all(|v| v.is_finite()) || n.is_nan() || n > safety_bound {
+        Some(PlantOutcome::Diverged)
+    } else if final_seen {
+        Some(PlantOutcome::Finished)
+    } else if signal {
+        Some(PlantOutcome::Interrupted)
+    } else if max_steps.is_some_and(|m| steps >= m) {
+        Some(PlantOutcome::MaxSteps)
+    } else {
+        None
+    }
+}
+
+/// One step's inputs as they are received (pure): which one is `u(t)`,
+/// whether `u(t)` came after the deadline, whether any input up to this
+/// step asked to end the run (FINAL, however late it comes).
+#[derive(Debug, Clone)]
+pub struct StepInputs {
+    step: u64,
+    deadline: u64,
+    dims: (usize, usize),
+    on_time: Option<(u64, InputMsg)>,
+    late_arrival: Option<u64>,
+    final_seen: bool,
+}
+
+/// What became of one received input ([`StepInputs::offer`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Received {
+    /// `u(t)` before the deadline: it is applied.
+    OnTime,
+    /// `u(t)` after the deadline: a miss, with this true arrival.
+    LateForCurrent,
+    /// An input of this earlier step (late for a missed step, or stale).
+    Past(u64),
+    /// Refused.
+    Refused(Refusal),
+}
+
+impl StepInputs {
+    /// The inputs of `step` (deadline `deadline`) of a `dims` = (p, r) plant.
+    pub fn new(step: u64, deadline: u64, dims: (usize, usize)) -> Self {
+        StepInputs {
+            step,
+            deadline,
+            dims,
+            on_time: None,
+            late_arrival: None,
+            final_seen: false,
+        }
+    }
+
+    /// An input received at `recv`.
+    pub fn offer(&mut self, msg: &InputMsg, recv: u64) -> Received {
+        if let Err(e) = msg.validate(Some(self.dims)) {
+            return Received::Refused(Refusal::Invalid(e.to_string()));
+        }
+        if msg.header.step <= self.step && msg.header.flags & INPUT_FLAG_FINAL != 0 {
+            self.final_seen = true;
+        }
+        match classify_input(self.step, self.deadline, msg.header.step, recv) {
+            InputVerdict::OnTime => {
+                self.on_time = Some((recv, *msg));
+                Received::OnTime
+            }
+            InputVerdict::LateForCurrent => {
+                self.late_arrival = Some(recv);
+                Received::LateForCurrent
+            }
+            InputVerdict::Past(s) => Received::Past(s),
+            InputVerdict::Future => Received::Refused(Refusal::Future { now: self.step }),
+        }
+    }
+
+    /// Whether `u(t)` has been seen (on time or late): waiting is over.
+    pub fn decided(&self) -> bool {
+        self.on_time.is_some() || self.late_arrival.is_some()
+    }
+
+    /// Whether an input up to this step carried FINAL.
+    pub fn final_seen(&self) -> bool {
+        self.final_seen
+    }
+
+    /// `u(t)` with its arrival time, if it came on time.
+    pub fn on_time(&self) -> Option<&(u64, InputMsg)> {
+        self.on_time.as_ref()
+    }
+
+    /// When `u(t)` arrived after the deadline, if it did.
+    pub fn late_arrival(&self) -> Option<u64> {
+        self.late_arrival
+    }
+}
+
+/// The loop's ports on the transport.
+struct Ports {
+    transport: Transport,
+    state: Publisher<StateMsg>,
+    telemetry: Option<Publisher<TelemetryMsg>>,
+    input: Subscriber<InputMsg>,
+    notifier: Notifier,
+    listener: Listener,
+}
+
+impl Ports {
+    fn open(cfg: &PlantConfig) -> Result<Self, PlantApiError> {
+        let transport = Transport::open(&cfg.loop_name, Role::Plant)?;
+        Ok(Ports {
+            state: transport.state_publisher()?,
+            telemetry: if cfg.protocol >= 2 {
+                Some(transport.telemetry_publisher()?)
+            } else {
+                None
+            },
+            input: transport.input_subscriber()?,
+            notifier: transport.state_notifier()?,
+            listener: transport.input_listener()?,
+            transport,
+        })
+    }
+
+    /// Waits for a controller and `min_subscribers` state subscribers;
+    /// `false` if a signal came first.
+    fn wait_for_peers(&self, cfg: &PlantConfig) -> Result<bool, PlantApiError> {
+        let t = &self.transport;
+        let give_up = Instant::now() + cfg.connect_timeout;
+        while t.input_publishers() < 1 || t.state_subscribers() < cfg.min_subscribers {
+            if Instant::now() > give_up {
+                return Err(PlantApiError::NoPeers {
+                    loop_name: cfg.loop_name.clone(),
+                    secs: cfg.connect_timeout.as_secs_f64(),
+                    publishers: t.input_publishers(),
+                    subscribers: t.state_subscribers(),
+                    needed: cfg.min_subscribers,
+                });
+            }
+            if !t.sleep(Duration::from_millis(5)) {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// The step accounting of one run: every published state's latency, the
+/// telemetry still to send, the run's counters.
+struct Accounts {
+    steps: StepLatencies,
+    resolved: Vec<Resolved>,
+    jitter: LatencyHistogram,
+    run: PlantRun,
+}
+
+/// Runs `plant` on loop `cfg.loop_name` until the service ends the run (see
+/// the module docs). The loop of every tick: publish `x(t)`, receive
+/// inputs until `u(t)` or the deadline, decide the input (on time or the
+/// miss policy's), step the plant, report (telemetry, [`Plant::observe`]).
 pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantApiError> {
     let (p, r) = plant.dims();
     if !(1..=MAX_STATES).contains(&p) || !(1..=MAX_INPUTS).contains(&r) {
@@ -283,112 +572,81 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
         return Err(PlantApiError::Rate(cfg.rate_hz));
     }
-    let transport = Transport::open(&cfg.loop_name, Role::Plant)?;
+    let ports = Ports::open(cfg)?;
     set_timer_slack_ns(1); // precise wake-ups
-    let state_pub = transport.state_publisher()?;
-    let telemetry_pub = if cfg.protocol >= 2 {
-        Some(transport.telemetry_publisher()?)
-    } else {
-        None
+    let mut acct = Accounts {
+        steps: StepLatencies::new(),
+        resolved: Vec::with_capacity(crate::latency::MAX_PENDING + 1),
+        jitter: LatencyHistogram::new(),
+        run: PlantRun {
+            outcome: PlantOutcome::Interrupted,
+            steps: 0,
+            session: 0,
+            deadline_misses: 0,
+            counts: StepCounts::default(),
+            skipped_ticks: 0,
+            rejected_inputs: 0,
+            stale_inputs: 0,
+            step_latency: StepLatencyReport::default(),
+            latency_cdf: Vec::new(),
+            tick_jitter_ns: LatencySummary::default(),
+            start_ns: 0,
+            cleaned_dead_nodes: ports.transport.cleaned_dead_nodes(),
+            final_state: Vec::new(),
+        },
     };
-    let input_sub = transport.input_subscriber()?;
-    let notifier = transport.state_notifier()?;
-    let listener = transport.input_listener()?;
-
-    let give_up = Instant::now() + cfg.connect_timeout;
-    while transport.input_publishers() < 1 || transport.state_subscribers() < 2 {
-        if Instant::now() > give_up {
-            return Err(PlantApiError::NoPeers {
-                loop_name: cfg.loop_name.clone(),
-                secs: cfg.connect_timeout.as_secs_f64(),
-                publishers: transport.input_publishers(),
-                subscribers: transport.state_subscribers(),
-            });
-        }
-        if !transport.sleep(Duration::from_millis(5)) {
-            return Ok(PlantRun {
-                outcome: PlantOutcome::Interrupted,
-                steps: 0,
-                session: 0,
-                deadline_misses: 0,
-                counts: StepCounts::default(),
-                skipped_ticks: 0,
-                rejected_inputs: 0,
-                final_state: plant.initial_state(),
-            });
-        }
+    if !ports.wait_for_peers(cfg)? {
+        acct.run.final_state = plant.initial_state();
+        return Ok(acct.run);
     }
 
     let session = crate::roles::plant::new_session_id();
     let period = ((1e9 / cfg.rate_hz) as u64).max(1);
+    let dims = (p, r);
     let mut x = checked_state(plant.initial_state(), p, 0)?;
     let mut u = vec![0.0; r];
     let mut applied = 0_u64;
     let mut missed = false;
-    let mut steps = StepLatencies::new();
-    let mut resolved: Vec<Resolved> = Vec::new();
-    let mut run = PlantRun {
-        outcome: PlantOutcome::Finished,
-        steps: 0,
-        session,
-        deadline_misses: 0,
-        counts: StepCounts::default(),
-        skipped_ticks: 0,
-        rejected_inputs: 0,
-        final_state: Vec::new(),
-    };
-    let send_telemetry = |steps: &StepLatencies, resolved: &mut Vec<Resolved>, skipped: u64| {
-        let msgs = telemetry_samples(
-            resolved,
-            steps.counts().total(),
-            (cfg.protocol, p, r),
-            session,
-            skipped,
-            now_ns(),
-        );
-        match &telemetry_pub {
-            Some(tp) => msgs.iter().try_for_each(|m| tp.send(m).map(|_| ())),
-            None => Ok(()),
-        }
-    };
     let mut controller_gone_since: Option<Instant> = None;
     let mut t0 = now_ns() + 2 * period.max(1_000_000);
     let mut tick_index = 0_u64;
     let mut step = 0_u64;
-    let mut publish_stop = true;
-    loop {
+    acct.run.session = session;
+    acct.run.start_ns = t0;
+    plant.observe(&Event::Started {
+        session,
+        first_tick_ns: t0,
+    });
+    let outcome = loop {
         let mut tick = t0 + tick_index * period;
-        let passed = match cfg.overrun {
-            Overrun::Skip => now_ns().saturating_sub(tick) / period,
-            Overrun::CatchUp => 0,
-        };
+        let passed = overrun_ticks(cfg.overrun, now_ns(), tick, period);
         if passed > 0 {
             // Descheduled past whole ticks: step through them with the miss
             // policy's input, unpublished, and keep the grid (counted).
-            if cfg.miss_policy == MissPolicy::Zero {
-                u.iter_mut().for_each(|v| *v = 0.0);
-            }
-            for _ in 0..passed {
+            plant.observe(&Event::Skipped {
+                first_step: step,
+                count: passed,
+            });
+            apply_miss_policy(cfg.miss_policy, &mut u);
+            for i in 0..passed {
+                plant.observe(&Event::Step {
+                    step,
+                    time_ns: t0 + (tick_index + i) * period,
+                    x: &x,
+                    u: &u,
+                    input: StepInput::Skipped,
+                });
                 x = checked_state(plant.step(&x, &u), p, step)?;
                 step += 1;
             }
             tick_index += passed;
-            run.skipped_ticks += passed;
+            acct.run.skipped_ticks += passed;
             applied = 0;
             missed = true;
             tick = t0 + tick_index * period;
         }
-        while now_ns() < tick {
-            let left = tick.saturating_sub(now_ns());
-            if left > 200_000 && !transport.sleep(Duration::from_nanos(left - 150_000)) {
-                run.outcome = PlantOutcome::Interrupted;
-                publish_stop = false;
-                break;
-            }
-        }
-        if !publish_stop {
-            break;
-        }
+        sleep_then_spin_until_ns(tick, cfg.wake_margin_ns);
+        acct.jitter.record(now_ns().saturating_sub(tick));
         tick_index += 1;
         match plant.before_tick(step) {
             BeforeTick::Publish => {}
@@ -400,6 +658,8 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
                 tick = t0;
             }
         }
+
+        // Publish x(t).
         let pub_ts = now_ns();
         let flags = if missed { STATE_FLAG_MISSED_INPUT } else { 0 };
         let mut msg = StateMsg::new(
@@ -410,114 +670,96 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
             &x,
         );
         for _ in 0..plant.tamper(&mut msg) {
-            state_pub.send(&msg)?;
+            ports.state.send(&msg)?;
         }
-        notifier.notify()?;
+        if cfg.wait.notifies_each_state() {
+            ports.notifier.notify()?;
+        }
 
+        // Receive until u(t) or the deadline.
         let deadline = deadline_ns(tick, period);
-        let mut wait = InputWaiter::external().begin(pub_ts, deadline);
-        let mut got: Option<InputMsg> = None;
-        let mut late_arrival = None;
-        let mut final_seen = false;
-        loop {
-            while let Some(sample) = input_sub.receive()? {
-                let m: InputMsg = *sample;
-                drop(sample);
-                let recv = now_ns();
-                if m.validate(Some((p, r))).is_err() {
-                    run.rejected_inputs += 1;
-                    continue;
-                }
-                if m.header.step <= step && m.header.flags & INPUT_FLAG_FINAL != 0 {
-                    final_seen = true; // the run is over, however late the news
-                }
-                match classify_input(step, deadline, m.header.step, recv) {
-                    InputVerdict::OnTime => {
-                        steps.on_time(step, recv - pub_ts, &mut resolved);
-                        got = Some(m);
-                    }
-                    InputVerdict::LateForCurrent => late_arrival = Some(recv),
-                    InputVerdict::Past(s) => {
-                        steps.late_input(s, recv, &mut resolved);
-                    }
-                    InputVerdict::Future => run.rejected_inputs += 1,
-                }
-            }
-            if got.is_some() || late_arrival.is_some() {
-                break;
-            }
-            // Spin 50 us, then ppoll in slices of at most 1 ms (in case the
-            // controller does not notify) until 100 us before the deadline.
-            match wait.next(now_ns()) {
-                InputAction::Expired => break,
-                InputAction::Spin | InputAction::WakeController => std::hint::spin_loop(),
-                InputAction::BlockUntil(t) => {
-                    listener.wait_until(t)?;
-                    if transport.stop_requested() {
-                        break;
-                    }
-                }
-            }
-        }
-        if got.is_none() && transport.input_publishers() == 0 {
+        let inputs = receive(
+            &ports, plant, &cfg.wait, step, pub_ts, deadline, dims, &mut acct,
+        )?;
+
+        // Decide the input.
+        if inputs.on_time().is_none() && ports.transport.input_publishers() == 0 {
             if controller_gone_since
                 .get_or_insert_with(Instant::now)
                 .elapsed()
                 > cfg.controller_timeout
             {
-                run.outcome = PlantOutcome::ControllerGone;
-                publish_stop = false;
-                break;
+                break PlantOutcome::ControllerGone;
             }
         } else {
             controller_gone_since = None;
         }
-        match got {
-            Some(m) => {
+        let input = match inputs.on_time() {
+            Some((recv, m)) => {
+                let latency_ns = recv - pub_ts;
+                acct.steps.on_time(step, latency_ns, &mut acct.resolved);
                 u.copy_from_slice(&m.u[..r]);
                 applied = m.gain_id;
                 missed = false;
-                final_seen |= m.header.flags & INPUT_FLAG_FINAL != 0;
+                StepInput::OnTime {
+                    gain_id: m.gain_id,
+                    episode: m.episode,
+                    latency_ns,
+                    learned: m.header.flags & INPUT_FLAG_LEARNED != 0,
+                }
             }
             None => {
-                run.deadline_misses += 1;
-                steps.missed(step, pub_ts, deadline, &mut resolved);
-                if let Some(arrival) = late_arrival {
-                    steps.late_input(step, arrival, &mut resolved);
+                acct.run.deadline_misses += 1;
+                acct.steps
+                    .missed(step, pub_ts, deadline, &mut acct.resolved);
+                if let Some(arrival) = inputs.late_arrival() {
+                    acct.steps.late_input(step, arrival, &mut acct.resolved);
                 }
-                if cfg.miss_policy == MissPolicy::Zero {
-                    u.iter_mut().for_each(|v| *v = 0.0);
-                }
+                apply_miss_policy(cfg.miss_policy, &mut u);
                 applied = 0;
                 missed = true;
+                StepInput::Missed
             }
-        }
-        send_telemetry(&steps, &mut resolved, run.skipped_ticks)?;
+        };
+
+        // Act: step the plant.
+        plant.observe(&Event::Step {
+            step,
+            time_ns: pub_ts,
+            x: &x,
+            u: &u,
+            input,
+        });
         x = checked_state(plant.step(&x, &u), p, step)?;
         step += 1;
-        if !x.iter().all(|v| v.is_finite()) {
-            run.outcome = PlantOutcome::Diverged;
-            x = vec![0.0; p];
-            break;
+
+        // Report.
+        send_telemetry(&ports, cfg.protocol, dims, session, &mut acct)?;
+        let signal = ports.transport.stop_requested();
+        if let Some(end) = end_of_step(
+            &x,
+            cfg.safety_bound,
+            inputs.final_seen(),
+            signal,
+            step,
+            cfg.max_steps,
+        ) {
+            break end;
         }
-        if final_seen {
-            run.outcome = PlantOutcome::Finished;
-            break;
-        }
-        if cfg.max_steps.is_some_and(|m| step >= m) {
-            run.outcome = PlantOutcome::MaxSteps;
-            break;
-        }
-        if transport.stop_requested() {
-            run.outcome = PlantOutcome::Interrupted;
-            publish_stop = false;
-            break;
-        }
-    }
+    };
+
     // Pending steps will get no input now: their telemetry goes before
     // the STOP state, so the service has every step when it stops.
-    steps.finish(&mut resolved);
-    send_telemetry(&steps, &mut resolved, run.skipped_ticks)?;
+    acct.steps.finish(&mut acct.resolved);
+    send_telemetry(&ports, cfg.protocol, dims, session, &mut acct)?;
+    if !x.iter().all(|v| v.is_finite()) {
+        x = vec![0.0; p]; // the STOP state carries only finite values
+    }
+    let publish_stop = match outcome {
+        PlantOutcome::ControllerGone => false,
+        PlantOutcome::Interrupted => cfg.on_signal == OnSignal::PublishStop,
+        _ => true,
+    };
     if publish_stop {
         let stop = StateMsg::new(
             Header::with_version(cfg.protocol, p, r, step, now_ns(), STATE_FLAG_STOP),
@@ -526,19 +768,99 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
             session,
             &x,
         );
-        state_pub.send(&stop)?;
-        notifier.notify()?;
+        ports.state.send(&stop)?;
+        ports.notifier.notify()?;
         // Stay until the controller has read it and left (at most linger).
         let until = Instant::now() + cfg.linger;
-        while transport.input_publishers() > 0
+        while ports.transport.input_publishers() > 0
             && Instant::now() < until
-            && transport.sleep(Duration::from_millis(10))
+            && ports.transport.sleep(Duration::from_millis(10))
         {}
     }
+    let mut run = acct.run;
+    run.outcome = outcome;
     run.steps = step;
-    run.counts = steps.counts();
+    run.counts = acct.steps.counts();
+    run.step_latency = acct.steps.report();
+    run.latency_cdf = acct.steps.cdf();
+    run.tick_jitter_ns = acct.jitter.summary();
     run.final_state = x;
     Ok(run)
+}
+
+/// Receives inputs of step `step` until `u(t)` is seen or the deadline
+/// passes, waiting as `waiter` says. Inputs of earlier steps resolve those
+/// steps' late latencies; refused and stale inputs are counted and told
+/// to the plant.
+#[allow(clippy::too_many_arguments)]
+fn receive(
+    ports: &Ports,
+    plant: &mut dyn Plant,
+    waiter: &InputWaiter,
+    step: u64,
+    pub_ts: u64,
+    deadline: u64,
+    dims: (usize, usize),
+    acct: &mut Accounts,
+) -> Result<StepInputs, PlantApiError> {
+    let mut inputs = StepInputs::new(step, deadline, dims);
+    let mut wait = waiter.begin(pub_ts, deadline);
+    loop {
+        while let Some(sample) = ports.input.receive()? {
+            let recv = now_ns();
+            let msg: InputMsg = *sample;
+            drop(sample);
+            match inputs.offer(&msg, recv) {
+                Received::OnTime | Received::LateForCurrent => return Ok(inputs),
+                Received::Past(s) => {
+                    if !acct.steps.late_input(s, recv, &mut acct.resolved) {
+                        acct.run.stale_inputs += 1;
+                        plant.observe(&Event::Stale { input_step: s });
+                    }
+                }
+                Received::Refused(reason) => {
+                    acct.run.rejected_inputs += 1;
+                    plant.observe(&Event::Refused {
+                        input_step: msg.header.step,
+                        reason,
+                    });
+                }
+            }
+        }
+        match wait.next(now_ns()) {
+            InputAction::Expired => return Ok(inputs),
+            InputAction::Spin => std::hint::spin_loop(),
+            InputAction::WakeController => ports.notifier.notify()?,
+            InputAction::BlockUntil(t) => {
+                ports.listener.wait_until(t)?;
+            }
+        }
+    }
+}
+
+/// Publishes the telemetry of the steps resolved since the last call
+/// (protocol 2; nothing for protocol 1).
+fn send_telemetry(
+    ports: &Ports,
+    version: u32,
+    (p, r): (usize, usize),
+    session: u64,
+    acct: &mut Accounts,
+) -> Result<(), PlantApiError> {
+    let msgs = telemetry_samples(
+        &mut acct.resolved,
+        acct.steps.counts().total(),
+        (version, p, r),
+        session,
+        acct.run.skipped_ticks,
+        now_ns(),
+    );
+    if let Some(tp) = &ports.telemetry {
+        for m in &msgs {
+            tp.send(m)?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -582,6 +904,103 @@ mod tests {
             .collect();
         assert_eq!(got, vec![(7, 8, 2, 4), (8, 9, 0, 4)]);
         assert!(msgs.iter().all(|m| m.validate(Some((3, 1))).is_ok()));
+    }
+
+    fn input(step: u64, flags: u32, u: f64) -> InputMsg {
+        InputMsg::new(Header::new(2, 1, step, 0, flags), 0, 7, 3, &[u])
+    }
+
+    #[test]
+    fn a_step_takes_its_own_input_and_hears_final_from_any_step_up_to_it() {
+        let mut s = StepInputs::new(10, 1_000, (2, 1));
+        assert_eq!(s.offer(&input(8, 0, 0.5), 100), Received::Past(8));
+        assert!(!s.decided());
+        assert_eq!(
+            s.offer(&input(11, INPUT_FLAG_FINAL, 0.5), 100),
+            Received::Refused(Refusal::Future { now: 10 }),
+            "a future input is refused, and its FINAL does not count"
+        );
+        assert!(!s.final_seen());
+        assert_eq!(
+            s.offer(&input(9, INPUT_FLAG_FINAL, 0.5), 200),
+            Received::Past(9)
+        );
+        assert!(s.final_seen(), "FINAL on a late input still ends the run");
+        assert_eq!(s.offer(&input(10, 0, 0.25), 900), Received::OnTime);
+        assert!(s.decided());
+        let (recv, m) = s.on_time().copied().unwrap();
+        assert_eq!((recv, m.u[0], m.gain_id), (900, 0.25, 7));
+        assert_eq!(s.late_arrival(), None);
+    }
+
+    #[test]
+    fn an_input_after_the_deadline_is_a_miss_with_its_arrival_and_bad_ones_are_refused() {
+        let mut s = StepInputs::new(10, 1_000, (2, 1));
+        assert_eq!(s.offer(&input(10, 0, 0.5), 1_001), Received::LateForCurrent);
+        assert!(s.decided() && s.on_time().is_none());
+        assert_eq!(s.late_arrival(), Some(1_001));
+        let mut s = StepInputs::new(10, 1_000, (2, 1));
+        assert!(matches!(
+            s.offer(&input(10, 0, f64::NAN), 10),
+            Received::Refused(Refusal::Invalid(_))
+        ));
+        let wrong_dims = InputMsg::new(Header::new(3, 1, 10, 0, 0), 0, 1, 0, &[0.0]);
+        assert!(matches!(
+            s.offer(&wrong_dims, 10),
+            Received::Refused(Refusal::Invalid(_))
+        ));
+        assert!(!s.decided());
+    }
+
+    #[test]
+    fn only_the_skip_policy_passes_over_ticks_and_only_whole_ones() {
+        assert_eq!(overrun_ticks(Overrun::Skip, 1_000, 1_000, 100), 0);
+        assert_eq!(overrun_ticks(Overrun::Skip, 1_199, 1_000, 100), 1);
+        assert_eq!(overrun_ticks(Overrun::Skip, 1_300, 1_000, 100), 3);
+        assert_eq!(overrun_ticks(Overrun::Skip, 900, 1_000, 100), 0, "early");
+        assert_eq!(overrun_ticks(Overrun::CatchUp, 9_000, 1_000, 100), 0);
+    }
+
+    #[test]
+    fn the_miss_policy_holds_or_zeroes_the_input() {
+        let mut u = vec![0.5, -1.0];
+        apply_miss_policy(MissPolicy::Hold, &mut u);
+        assert_eq!(u, vec![0.5, -1.0]);
+        apply_miss_policy(MissPolicy::Zero, &mut u);
+        assert_eq!(u, vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_run_ends_on_divergence_first_then_final_signal_and_the_step_limit() {
+        let ok = [1.0, 2.0];
+        assert_eq!(end_of_step(&ok, 10.0, false, false, 5, Some(6)), None);
+        assert_eq!(
+            end_of_step(&ok, 2.0, true, true, 6, Some(6)),
+            Some(PlantOutcome::Diverged),
+            "||x|| = 2.24 is past the bound 2"
+        );
+        let inf = [f64::INFINITY, 0.0];
+        assert_eq!(
+            end_of_step(&inf, f64::INFINITY, false, false, 1, None),
+            Some(PlantOutcome::Diverged),
+            "a non-finite state diverges even without a bound"
+        );
+        assert_eq!(
+            end_of_step(&[f64::NAN], f64::INFINITY, false, false, 1, None),
+            Some(PlantOutcome::Diverged)
+        );
+        assert_eq!(
+            end_of_step(&ok, 10.0, true, true, 6, Some(6)),
+            Some(PlantOutcome::Finished)
+        );
+        assert_eq!(
+            end_of_step(&ok, 10.0, false, true, 6, Some(6)),
+            Some(PlantOutcome::Interrupted)
+        );
+        assert_eq!(
+            end_of_step(&ok, 10.0, false, false, 6, Some(6)),
+            Some(PlantOutcome::MaxSteps)
+        );
     }
 
     #[test]

@@ -168,6 +168,14 @@ impl InputWaiter {
         }
     }
 
+    /// Whether the plant notifies `state.event` after every state: with
+    /// `event` (the controller blocks on it), not with `spin` (it polls)
+    /// nor `adaptive` (it sleeps to the state's due time; the plant wakes
+    /// it only if the input is late, [`InputAction::WakeController`]).
+    pub fn notifies_each_state(&self) -> bool {
+        self.strategy == WaitStrategy::Event
+    }
+
     /// Starts the wait of one step: `x(t)` published at `pub_ts`.
     pub fn begin(&self, pub_ts: u64, deadline: u64) -> InputWait {
         let spin_until = match self.strategy {
@@ -276,6 +284,14 @@ mod tests {
             event.next(1),
             InputAction::BlockUntil(deadline - BUILTIN_WAKE_EARLY_NS)
         );
+    }
+
+    #[test]
+    fn only_event_waits_notify_each_state() {
+        assert!(InputWaiter::builtin(WaitStrategy::Event, 0).notifies_each_state());
+        assert!(!InputWaiter::builtin(WaitStrategy::Spin, 0).notifies_each_state());
+        assert!(!InputWaiter::builtin(WaitStrategy::Adaptive, 0).notifies_each_state());
+        assert!(InputWaiter::external().notifies_each_state());
     }
 
     #[test]

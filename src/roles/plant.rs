@@ -1,7 +1,8 @@
-//! The plant process: a fixed-rate clock (absolute deadlines: sleep to
-//! shortly before each tick, spin to the exact tick), publishes `x(t)`,
-//! waits for `u(t)` until the tick's deadline, steps the simulated plant,
-//! and measures the round trip of every step.
+//! The plant process: the simulated system as a [`Plant`] on
+//! [`crate::plant_api::run`], the one fixed-rate plant loop (absolute
+//! ticks, publish `x(t)`, collect `u(t)` until the deadline, step, account
+//! every step's latency), with what the built-in plant adds: the safety
+//! bound, the `--record` CSV, the settle metrics and the JSON report.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -12,21 +13,19 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::{RateLimitedLog, RoleError, log};
-use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
+use crate::clock::now_ns;
 use crate::config::{MissPolicy, Overrun, WaitStrategy};
-use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
+use crate::latency::StepLatencyReport;
 use crate::math::norm2 as norm;
 use crate::outcome::Outcome;
-use crate::plant_api::{InputVerdict, classify_input};
-use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MAX_INPUTS, MAX_STATES,
-    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg,
+use crate::plant_api::{
+    Event, OnSignal, Plant, PlantApiError, PlantConfig, PlantOutcome, Refusal, StepInput,
 };
-use crate::report::{LatencyHistogram, LatencySummary};
+use crate::protocol::{MAX_INPUTS, MAX_STATES};
+use crate::report::LatencySummary;
 use crate::sim::SimPlant;
 use crate::system::System;
-use crate::transport::{Role, Transport};
-use crate::wait::{InputAction, InputWaiter};
+use crate::wait::InputWaiter;
 
 /// How the plant runs.
 #[derive(Debug, Clone)]
@@ -122,9 +121,153 @@ pub struct PlantReport {
     pub rt: Option<crate::clock::RtSetup>,
 }
 
-/// Runs the plant until the final input, a signal, `max_steps`, or divergence.
+/// The built-in plant as a [`Plant`] of [`crate::plant_api::run`], the one
+/// fixed-rate plant loop: the simulated system, and what its report needs
+/// of the run (the norms of the settle metrics, the switch, the `--record`
+/// CSV, the logs).
+struct BuiltinPlant {
+    sim: SimPlant,
+    x0: Vec<f64>,
+    rng: ChaCha8Rng,
+    /// `||x(t)||` of every step, taken before it steps.
+    norms: Vec<f64>,
+    /// The last state the simulation returned (may be non-finite).
+    last: Vec<f64>,
+    first_tick_ns: u64,
+    /// The first step whose input carried the learned gain, and `||x||` then.
+    switch: Option<(u64, f64)>,
+    misses: u64,
+    skipped: u64,
+    miss_policy: MissPolicy,
+    rejects: RateLimitedLog,
+    recorder: Option<Recorder>,
+}
+
+impl Plant for BuiltinPlant {
+    fn dims(&self) -> (usize, usize) {
+        (self.sim.p(), self.sim.r())
+    }
+
+    fn initial_state(&mut self) -> Vec<f64> {
+        self.x0.clone()
+    }
+
+    /// One step of the simulation (it keeps the state itself); a
+    /// non-finite result becomes infinity (the safety bound then stops the
+    /// run as diverged).
+    fn step(&mut self, x: &[f64], u: &[f64]) -> Vec<f64> {
+        self.norms.push(norm(x));
+        self.last = match self.sim.step_input(u, &mut self.rng) {
+            Some(next) => next,
+            None => vec![f64::INFINITY; x.len()],
+        };
+        self.last.clone()
+    }
+
+    fn observe(&mut self, event: &Event<'_>) {
+        match event {
+            Event::Started { first_tick_ns, .. } => self.first_tick_ns = *first_tick_ns,
+            Event::Step {
+                step,
+                time_ns,
+                x,
+                u,
+                input,
+            } => {
+                let t = time_ns.saturating_sub(self.first_tick_ns);
+                self.on_step(*step, t, x, u, *input);
+            }
+            Event::Skipped { first_step, count } => {
+                if self.skipped == 0 {
+                    log(
+                        "plant",
+                        &format!(
+                            "descheduled past {count} tick(s): skipped them (overrun skip), next state at step {}",
+                            first_step + count
+                        ),
+                    );
+                }
+                self.skipped += count;
+            }
+            Event::Refused {
+                input_step,
+                reason: Refusal::Invalid(e),
+            } => self.rejects.log(
+                "plant",
+                "invalid_input",
+                &format!("refused input for step {input_step}: {e}"),
+            ),
+            Event::Refused {
+                input_step,
+                reason: Refusal::Future { now },
+            } => self.rejects.log(
+                "plant",
+                "future_input",
+                &format!("refused input for future step {input_step} (now at {now})"),
+            ),
+            Event::Stale { .. } => {}
+        }
+    }
+}
+
+impl BuiltinPlant {
+    fn new(system: &System, opts: &PlantOptions, recorder: Option<Recorder>) -> Self {
+        BuiltinPlant {
+            sim: SimPlant::new(system),
+            x0: system.x0.as_slice().to_vec(),
+            rng: ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0070_6c61_6e74),
+            norms: Vec::new(),
+            last: system.x0.as_slice().to_vec(),
+            first_tick_ns: 0,
+            switch: None,
+            misses: 0,
+            skipped: 0,
+            miss_policy: opts.miss_policy,
+            rejects: RateLimitedLog::default(),
+            recorder,
+        }
+    }
+
+    /// One decided step: its `--record` row, the switch, the miss log.
+    fn on_step(&mut self, step: u64, t: u64, x: &[f64], u: &[f64], input: StepInput) {
+        // The row's gain id, episode, latency and kind (0 on time, 1 missed, 2 skipped).
+        let (gain_id, episode, lat, kind) = match input {
+            StepInput::OnTime {
+                gain_id,
+                episode,
+                latency_ns,
+                learned,
+            } => {
+                if learned && self.switch.is_none() {
+                    self.switch = Some((step, norm(x)));
+                    log("plant", &format!("learned gain applied from step {step}"));
+                }
+                (gain_id, episode, latency_ns, 0)
+            }
+            StepInput::Missed => {
+                self.misses += 1;
+                if self.misses <= 5 {
+                    log(
+                        "plant",
+                        &format!(
+                            "deadline miss at step {step} ({:?} policy)",
+                            self.miss_policy
+                        ),
+                    );
+                }
+                (0, u32::MAX, 0, 1)
+            }
+            StepInput::Skipped => (0, u32::MAX, 0, 2),
+        };
+        if let Some(rec) = self.recorder.as_mut() {
+            rec.push(step, t, x, u, gain_id, episode, lat, kind);
+        }
+    }
+}
+
+/// Runs the plant until the final input, a signal, `max_steps`, or
+/// divergence, on [`crate::plant_api::run`]; writes its report.
 pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
-    set_timer_slack_ns(1);
     let (p, r) = (system.p(), system.r_dim());
     if p > crate::protocol::MAX_STATES || r > crate::protocol::MAX_INPUTS {
         return Err(RoleError::Invalid(format!(
@@ -133,30 +276,11 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             crate::protocol::MAX_INPUTS
         )));
     }
-    let transport = Transport::open(&opts.loop_name, Role::Plant)?;
-    let state_pub = transport.state_publisher()?;
-    let input_sub = transport.input_subscriber()?;
-    let state_notifier = transport.state_notifier()?;
-    let input_listener = transport.input_listener()?;
-    let telemetry_pub = transport.telemetry_publisher()?;
-    let mut report = PlantReport {
-        pid: std::process::id(),
-        p,
-        r,
-        rate_hz: 1e9 / opts.period_ns as f64,
-        wait: opts.wait.name().into(),
-        miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
-        overrun: opts.overrun.name().into(),
-        rt: opts.rt.clone(),
-        cleaned_dead_nodes: transport.cleaned_dead_nodes(),
-        ..PlantReport::default()
-    };
-    let mut recorder = match &opts.record {
+    let recorder = match &opts.record {
         Some(path) => Some(Recorder::start(path, p, r)?),
         None => None,
     };
-
-    // Wait for the controller (input publisher) and the subscribers.
+    let mut plant = BuiltinPlant::new(system, opts, recorder);
     log(
         "plant",
         &format!(
@@ -166,287 +290,100 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
             opts.min_subscribers
         ),
     );
-    let give_up = now_ns() + opts.connect_timeout.as_nanos() as u64;
-    while transport.input_publishers() < 1 || transport.state_subscribers() < opts.min_subscribers {
-        if now_ns() > give_up {
-            return Err(RoleError::Timeout(format!(
-                "no controller/estimator connected to loop `{}` within {:.0} s (input publishers: {}, state subscribers: {} of {}); start stabilizer-controller and stabilizer-estimator with --loop {}",
-                opts.loop_name,
-                opts.connect_timeout.as_secs_f64(),
-                transport.input_publishers(),
-                transport.state_subscribers(),
-                opts.min_subscribers,
-                opts.loop_name
-            )));
-        }
-        if !transport.sleep(Duration::from_millis(5)) {
-            report.outcome = Outcome::Stopped;
-            return finish(report, opts);
-        }
-    }
-    log(
-        "plant",
-        &format!(
-            "peers connected; ticking at {:.0} Hz, wait strategy {}",
-            report.rate_hz,
-            opts.wait.name()
-        ),
-    );
-
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x0070_6c61_6e74);
-    let mut plant = SimPlant::new(system);
-    let mut x = system.x0.as_slice().to_vec();
-    let mut u = vec![0.0; r];
-    let mut applied_gain_id = 0u64;
-    let mut missed_prev = false;
-    let mut steps = StepLatencies::new();
-    let mut resolved: Vec<Resolved> = Vec::with_capacity(crate::latency::MAX_PENDING + 1);
-    let mut jitter = LatencyHistogram::new();
-    let mut rejects = RateLimitedLog::default();
-    let mut norms: Vec<f64> = Vec::new();
-    let period = opts.period_ns;
-    let session = new_session_id();
     let cpu0 = crate::clock::cpu_time_ns();
-    let t0 = now_ns() + 2 * period.max(1_000_000);
-    report.start_ns = t0;
-    let mut step: u64 = 0;
-    let mut final_input = false;
-    let waiter = InputWaiter::builtin(opts.wait, opts.spin_budget_ns);
-    loop {
-        let mut tick = t0 + step * period;
-        if opts.overrun == Overrun::Skip {
-            // Descheduled past whole ticks: step the plant through them with
-            // the miss policy's input, unpublished, and keep the grid.
-            let now = now_ns();
-            let passed = now.saturating_sub(tick) / period.max(1);
-            if passed > 0 {
-                if opts.miss_policy == MissPolicy::Zero {
-                    u.iter_mut().for_each(|v| *v = 0.0);
-                }
-                for _ in 0..passed {
-                    if let Some(rec) = recorder.as_mut() {
-                        rec.push(step, t0 + step * period - t0, &x, &u, 0, u32::MAX, 0, 2);
-                    }
-                    norms.push(norm(&x));
-                    advance(&mut plant, &mut x, &u, &mut rng);
-                    step += 1;
-                }
-                report.skipped_ticks += passed;
-                applied_gain_id = 0;
-                missed_prev = true;
-                tick = t0 + step * period;
-                if report.skipped_ticks == passed {
-                    log(
-                        "plant",
-                        &format!(
-                            "descheduled past {passed} tick(s): skipped them (overrun skip), next state at step {step}"
-                        ),
-                    );
-                }
-            }
-        }
-        sleep_then_spin_until_ns(tick, opts.wake_margin_ns);
-        let now = now_ns();
-        jitter.record(now - tick);
-        let mut flags = 0;
-        if missed_prev {
-            flags |= STATE_FLAG_MISSED_INPUT;
-        }
-        let pub_ts = now_ns();
-        let msg = StateMsg::new(
-            Header::new(p, r, step, pub_ts, flags),
-            period,
-            applied_gain_id,
-            session,
-            &x,
-        );
-        state_pub.send(&msg)?;
-        if opts.wait == WaitStrategy::Event {
-            state_notifier.notify()?;
-        }
-        let deadline = crate::plant_api::deadline_ns(tick, period);
-        let mut late_current = None;
-        let mut final_requested = false;
-        let got = wait_input(
-            &input_sub,
-            &input_listener,
-            &state_notifier,
-            &waiter,
-            step,
-            pub_ts,
-            deadline,
-            (p, r),
-            &mut report,
-            &mut rejects,
-            (&mut steps, &mut resolved),
-            &mut late_current,
-            &mut final_requested,
-        )?;
-        match got {
-            Some((recv_ts, input)) => {
-                let lat_ns = recv_ts - pub_ts;
-                steps.on_time(step, lat_ns, &mut resolved);
-                u.copy_from_slice(&input.u[..r]);
-                applied_gain_id = input.gain_id;
-                missed_prev = false;
-                if input.header.flags & INPUT_FLAG_LEARNED != 0 && report.switch_step.is_none() {
-                    report.switch_step = Some(step);
-                    report.norm_at_switch = Some(norm(&x));
-                    log("plant", &format!("learned gain applied from step {step}"));
-                }
-                if input.header.flags & INPUT_FLAG_FINAL != 0 {
-                    final_input = true;
-                }
-                if let Some(rec) = recorder.as_mut() {
-                    rec.push(
-                        step,
-                        pub_ts - t0,
-                        &x,
-                        &u,
-                        input.gain_id,
-                        input.episode,
-                        lat_ns,
-                        0,
-                    );
-                }
-            }
-            None => {
-                report.deadline_misses += 1;
-                steps.missed(step, pub_ts, deadline, &mut resolved);
-                if let Some(arrival) = late_current.take() {
-                    steps.late_input(step, arrival, &mut resolved);
-                }
-                if opts.miss_policy == MissPolicy::Zero {
-                    u.iter_mut().for_each(|v| *v = 0.0);
-                }
-                applied_gain_id = 0;
-                missed_prev = true;
-                if report.deadline_misses <= 5 {
-                    log(
-                        "plant",
-                        &format!(
-                            "deadline miss at step {step} ({:?} policy)",
-                            opts.miss_policy
-                        ),
-                    );
-                }
-                if let Some(rec) = recorder.as_mut() {
-                    rec.push(step, pub_ts - t0, &x, &u, 0, u32::MAX, 0, 1);
-                }
-            }
-        }
-        final_input |= final_requested;
-        norms.push(norm(&x));
-        advance(&mut plant, &mut x, &u, &mut rng);
-        publish_telemetry(
-            &telemetry_pub,
-            (p, r),
-            session,
-            &mut resolved,
-            steps.counts(),
-            report.skipped_ticks,
-        )?;
-        step += 1;
-        let n = norm(&x);
-        let stop_reason = if n.is_nan() || n > opts.safety_bound {
-            Some(Outcome::Diverged)
-        } else if final_input {
-            Some(Outcome::Finished)
-        } else if transport.stop_requested() {
-            Some(Outcome::Stopped)
-        } else if opts.max_steps.is_some_and(|m| step >= m) {
-            Some(Outcome::Finished)
-        } else {
-            None
-        };
-        if let Some(reason) = stop_reason {
-            report.outcome = reason;
-            if reason == Outcome::Diverged {
-                log(
-                    "plant",
-                    &format!(
-                        "state norm {n:.3e} exceeds the safety bound {:.1e} at step {step}: stopping (diverged)",
-                        opts.safety_bound
-                    ),
-                );
-            }
-            // Steps still waiting for a late input will not get one now;
-            // their telemetry goes out before the final state, so the
-            // service has every step when it stops.
-            steps.finish(&mut resolved);
-            publish_telemetry(
-                &telemetry_pub,
-                (p, r),
-                session,
-                &mut resolved,
-                steps.counts(),
-                report.skipped_ticks,
-            )?;
-            // The final state; its values are only sent when finite.
-            let xs: Vec<f64> = if x.iter().all(|v| v.is_finite()) {
-                x.clone()
-            } else {
-                vec![0.0; p]
-            };
-            let stop = StateMsg::new(
-                Header::new(p, r, step, now_ns(), STATE_FLAG_STOP),
-                period,
-                applied_gain_id,
-                session,
-                &xs,
-            );
-            state_pub.send(&stop)?;
-            state_notifier.notify()?;
-            break;
-        }
+    let run =
+        crate::plant_api::run(&mut plant, &runner_config(opts)).map_err(|e| role_error(e, opts))?;
+    let mut report = PlantReport {
+        pid: std::process::id(),
+        outcome: match run.outcome {
+            PlantOutcome::Finished | PlantOutcome::MaxSteps => Outcome::Finished,
+            PlantOutcome::Diverged => Outcome::Diverged,
+            PlantOutcome::Interrupted | PlantOutcome::ControllerGone => Outcome::Stopped,
+        },
+        p,
+        r,
+        rate_hz: 1e9 / opts.period_ns as f64,
+        wait: opts.wait.name().into(),
+        miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
+        overrun: opts.overrun.name().into(),
+        rt: opts.rt.clone(),
+        cleaned_dead_nodes: run.cleaned_dead_nodes,
+        ..PlantReport::default()
+    };
+    if run.start_ns == 0 {
+        return finish(report, opts); // stopped before the peers came
     }
-    report.steps = step;
-    report.final_norm = norm(&x);
-    report.peak_norm = norms.iter().copied().fold(0.0, f64::max);
-    report.step_latency = steps.report();
-    report.latency_ns = report.step_latency.all;
-    report.latency_cdf = steps.cdf();
-    report.tick_jitter_ns = jitter.summary();
-    report.rejections = rejects.counts();
-    report.wall_time_ns = now_ns() - t0;
+    report.final_norm = norm(&plant.last);
+    if run.outcome == PlantOutcome::Diverged {
+        log(
+            "plant",
+            &format!(
+                "state norm {:.3e} exceeds the safety bound {:.1e} at step {}: stopping (diverged)",
+                report.final_norm, opts.safety_bound, run.steps
+            ),
+        );
+    }
+    report.wall_time_ns = now_ns() - run.start_ns;
     report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
-    settle_metrics(&mut report, &norms);
-    if let Some(rec) = recorder {
+    report.start_ns = run.start_ns;
+    report.steps = run.steps;
+    report.deadline_misses = run.deadline_misses;
+    report.skipped_ticks = run.skipped_ticks;
+    report.stale_inputs = run.stale_inputs;
+    report.rejected_inputs = run.rejected_inputs;
+    report.rejections = plant.rejects.counts();
+    report.step_latency = run.step_latency;
+    report.latency_ns = run.step_latency.all;
+    report.latency_cdf = run.latency_cdf;
+    report.tick_jitter_ns = run.tick_jitter_ns;
+    report.peak_norm = plant.norms.iter().copied().fold(0.0, f64::max);
+    if let Some((step, n)) = plant.switch {
+        report.switch_step = Some(step);
+        report.norm_at_switch = Some(n);
+    }
+    settle_metrics(&mut report, &plant.norms);
+    if let Some(rec) = plant.recorder.take() {
         report.record_rows_dropped = rec.finish()?;
     }
     finish(report, opts)
 }
 
-/// Publishes the telemetry of the steps resolved since the last call
-/// (the samples as [`crate::plant_api::telemetry_samples`] builds them).
-fn publish_telemetry(
-    publisher: &crate::transport::Publisher<TelemetryMsg>,
-    (p, r): (usize, usize),
-    session: u64,
-    resolved: &mut Vec<Resolved>,
-    counts: StepCounts,
-    skipped_ticks: u64,
-) -> Result<(), RoleError> {
-    let msgs = crate::plant_api::telemetry_samples(
-        resolved,
-        counts.total(),
-        (crate::protocol::PROTOCOL_VERSION, p, r),
-        session,
-        skipped_ticks,
-        now_ns(),
-    );
-    for msg in &msgs {
-        publisher.send(msg)?;
-    }
-    Ok(())
+/// The runner's settings for the built-in plant: its wait strategy and
+/// wake margin, the safety bound, a STOP on a signal (the launcher ends
+/// the run with one), no controller timeout and no linger (the launcher
+/// supervises the processes).
+fn runner_config(opts: &PlantOptions) -> PlantConfig {
+    let mut cfg = PlantConfig::new(&opts.loop_name, 1e9 / opts.period_ns.max(1) as f64);
+    cfg.miss_policy = opts.miss_policy;
+    cfg.overrun = opts.overrun;
+    cfg.connect_timeout = opts.connect_timeout;
+    cfg.max_steps = opts.max_steps;
+    cfg.controller_timeout = Duration::MAX;
+    cfg.linger = Duration::ZERO;
+    cfg.wait = InputWaiter::builtin(opts.wait, opts.spin_budget_ns);
+    cfg.wake_margin_ns = opts.wake_margin_ns;
+    cfg.min_subscribers = opts.min_subscribers;
+    cfg.safety_bound = opts.safety_bound;
+    cfg.on_signal = OnSignal::PublishStop;
+    cfg
 }
 
-/// One step of the simulated plant; a non-finite result becomes infinity
-/// (the safety check then stops the run as diverged).
-fn advance(plant: &mut SimPlant, x: &mut Vec<f64>, u: &[f64], rng: &mut ChaCha8Rng) {
-    match plant.step_input(u, rng) {
-        Some(next) => *x = next,
-        None => x.iter_mut().for_each(|v| *v = f64::INFINITY),
+/// The runner's errors as the plant process reports them.
+fn role_error(e: PlantApiError, opts: &PlantOptions) -> RoleError {
+    match e {
+        PlantApiError::Transport(e) => RoleError::Transport(e),
+        PlantApiError::NoPeers {
+            publishers,
+            subscribers,
+            ..
+        } => RoleError::Timeout(format!(
+            "no controller/estimator connected to loop `{}` within {:.0} s (input publishers: {publishers}, state subscribers: {subscribers} of {}); start stabilizer-controller and stabilizer-estimator with --loop {}",
+            opts.loop_name,
+            opts.connect_timeout.as_secs_f64(),
+            opts.min_subscribers,
+            opts.loop_name
+        )),
+        other => RoleError::Invalid(other.to_string()),
     }
 }
 
@@ -607,79 +544,113 @@ fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
     }
 }
 
-/// Collects `u(step)` until the deadline, waiting as [`InputWaiter`] says.
-/// Inputs of earlier steps resolve those steps' late latencies; an input
-/// for this step seen after the deadline is a miss with its true arrival
-/// (`late_current`); FINAL on any input up to this step ends the run
-/// (`final_requested`), however late it comes.
-#[allow(clippy::too_many_arguments)]
-fn wait_input(
-    sub: &crate::transport::Subscriber<InputMsg>,
-    listener: &crate::transport::Listener,
-    state_notifier: &crate::transport::Notifier,
-    waiter: &InputWaiter,
-    step: u64,
-    pub_ts: u64,
-    deadline: u64,
-    dims: (usize, usize),
-    report: &mut PlantReport,
-    rejects: &mut RateLimitedLog,
-    (steps, resolved): (&mut StepLatencies, &mut Vec<Resolved>),
-    late_current: &mut Option<u64>,
-    final_requested: &mut bool,
-) -> Result<Option<(u64, InputMsg)>, RoleError> {
-    let mut wait = waiter.begin(pub_ts, deadline);
-    loop {
-        while let Some(sample) = sub.receive()? {
-            let recv = now_ns();
-            let msg: InputMsg = *sample;
-            drop(sample);
-            if let Err(e) = msg.validate(Some(dims)) {
-                report.rejected_inputs += 1;
-                rejects.log(
-                    "plant",
-                    "invalid_input",
-                    &format!("refused input for step {}: {e}", msg.header.step),
-                );
-                continue;
-            }
-            if msg.header.step <= step && msg.header.flags & INPUT_FLAG_FINAL != 0 {
-                *final_requested = true;
-            }
-            match classify_input(step, deadline, msg.header.step, recv) {
-                InputVerdict::OnTime => return Ok(Some((recv, msg))),
-                InputVerdict::LateForCurrent => {
-                    // This process was not running in time to see it earlier.
-                    *late_current = Some(recv);
-                    return Ok(None);
-                }
-                InputVerdict::Past(s) => {
-                    if !steps.late_input(s, recv, resolved) {
-                        report.stale_inputs += 1;
-                    }
-                }
-                InputVerdict::Future => {
-                    report.rejected_inputs += 1;
-                    rejects.log(
-                        "plant",
-                        "future_input",
-                        &format!(
-                            "refused input for future step {} (now at {step})",
-                            msg.header.step
-                        ),
-                    );
-                }
-            }
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options() -> PlantOptions {
+        PlantOptions {
+            loop_name: "unit".into(),
+            period_ns: 2_000_000,
+            wait: WaitStrategy::Adaptive,
+            miss_policy: MissPolicy::Zero,
+            overrun: Overrun::Skip,
+            max_steps: None,
+            min_subscribers: 2,
+            connect_timeout: Duration::from_secs(1),
+            seed: 1,
+            safety_bound: 1e6,
+            record: None,
+            report: None,
+            rt: None,
+            wake_margin_ns: 100_000,
+            spin_budget_ns: 30_000,
         }
-        match wait.next(now_ns()) {
-            InputAction::Expired => return Ok(None),
-            InputAction::Spin => std::hint::spin_loop(),
-            InputAction::WakeController => {
-                state_notifier.notify()?;
-            }
-            InputAction::BlockUntil(t) => {
-                listener.wait_until(t)?;
-            }
+    }
+
+    fn on_time(gain_id: u64, learned: bool) -> StepInput {
+        StepInput::OnTime {
+            gain_id,
+            episode: 0,
+            latency_ns: 50_000,
+            learned,
         }
+    }
+
+    #[test]
+    fn the_builtin_plant_keeps_the_first_learned_step_and_every_norm() {
+        let system = System::paper();
+        let mut plant = BuiltinPlant::new(&system, &options(), None);
+        let (p, r) = plant.dims();
+        assert_eq!((p, r), (system.p(), system.r_dim()));
+        let mut x = plant.initial_state();
+        let u = vec![0.0; r];
+        let inputs = [
+            on_time(1, false),
+            StepInput::Missed,
+            on_time(2, true),
+            on_time(2, true),
+        ];
+        for (step, input) in inputs.into_iter().enumerate() {
+            plant.observe(&Event::Step {
+                step: step as u64,
+                time_ns: 0,
+                x: &x,
+                u: &u,
+                input,
+            });
+            x = plant.step(&x, &u);
+        }
+        let first_learned_norm = plant.norms[2];
+        assert_eq!(plant.switch, Some((2, first_learned_norm)));
+        assert_eq!(plant.norms.len(), 4, "one norm per step, before it steps");
+        assert_eq!(plant.misses, 1);
+        assert_eq!(plant.last, x);
+    }
+
+    #[test]
+    fn the_builtin_plant_counts_refusals_by_kind_and_skips() {
+        let system = System::paper();
+        let mut plant = BuiltinPlant::new(&system, &options(), None);
+        for _ in 0..2 {
+            plant.observe(&Event::Refused {
+                input_step: 4,
+                reason: Refusal::Future { now: 3 },
+            });
+        }
+        plant.observe(&Event::Refused {
+            input_step: 4,
+            reason: Refusal::Invalid("u[0] is NaN".into()),
+        });
+        plant.observe(&Event::Skipped {
+            first_step: 7,
+            count: 3,
+        });
+        plant.observe(&Event::Skipped {
+            first_step: 12,
+            count: 1,
+        });
+        let counts = plant.rejects.counts();
+        assert_eq!(counts.get("future_input"), Some(&2));
+        assert_eq!(counts.get("invalid_input"), Some(&1));
+        assert_eq!(plant.skipped, 4);
+    }
+
+    #[test]
+    fn the_runner_gets_the_builtin_plants_settings() {
+        let cfg = runner_config(&options());
+        assert_eq!(cfg.rate_hz, 500.0);
+        assert_eq!(
+            cfg.wait,
+            InputWaiter::builtin(WaitStrategy::Adaptive, 30_000)
+        );
+        assert_eq!(cfg.on_signal, OnSignal::PublishStop);
+        assert_eq!(cfg.controller_timeout, Duration::MAX);
+        assert_eq!(cfg.linger, Duration::ZERO);
+        assert_eq!((cfg.safety_bound, cfg.wake_margin_ns), (1e6, 100_000));
+        assert_eq!(
+            (cfg.overrun, cfg.miss_policy),
+            (Overrun::Skip, MissPolicy::Zero)
+        );
     }
 }
