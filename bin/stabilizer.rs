@@ -110,48 +110,7 @@ enum Command {
     /// One process of the live loop: the estimator (same as stabilizer-estimator).
     Estimator(stabilizer::cli::EstimatorArgs),
     /// Run the live loop: plant, controller and estimator as three processes over iceoryx2.
-    Run {
-        #[command(flatten)]
-        common: LoopArgs,
-        /// Print one JSON object instead of the human report.
-        #[arg(long)]
-        json: bool,
-        /// Draw the state norm over time and the latency distribution to this PNG.
-        #[arg(long)]
-        plot: Option<PathBuf>,
-        /// Write every step (step, time, x, u, gain, episode, latency) to this CSV.
-        #[arg(long)]
-        record: Option<PathBuf>,
-        /// Directory for the processes' reports, config and checkpoint; must be
-        /// yours and not writable by others (default: run-LOOP-PID in
-        /// $XDG_RUNTIME_DIR/stabilizer, else in $TMPDIR/stabilizer-UID).
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Give up after this many seconds.
-        #[arg(long, default_value_t = 600.0)]
-        timeout: f64,
-        /// Directory of the stabilizer-* binaries (default: next to this one).
-        #[arg(long)]
-        bin_dir: Option<PathBuf>,
-        /// Where the processes run: auto (plant and controller on distinct
-        /// CPUs, the estimator off the controller's CPU), none (the
-        /// scheduler decides), or PLANT,CONTROLLER[,ESTIMATOR] CPU numbers.
-        #[arg(long, default_value = "auto")]
-        cpus: stabilizer::placement::CpuChoice,
-        /// builtin: simulate the plant; external: start only the controller and
-        /// estimator and wait for your own plant process (docs/PROTOCOL.md).
-        #[arg(long, value_enum, default_value = "builtin")]
-        plant: PlantKind,
-        /// Supervise the children: restart one that dies (SIGKILL, crash).
-        #[arg(long)]
-        restart_on_crash: bool,
-        /// remote: the controller and estimator are on another host; start
-        /// only the plant and a plant-side bridge (needs --connect/--listen).
-        #[arg(long, value_enum, default_value = "local")]
-        learner: LearnerKind,
-        #[command(flatten)]
-        net: NetArgs,
-    },
+    Run(RunArgs),
     /// Forward one loop between this host's iceoryx2 domain and zenoh (the
     /// plant on one host, the controller and estimator on another).
     Bridge {
@@ -180,6 +139,51 @@ enum Command {
 }
 
 /// Where the bridge meets the other host's (zenoh).
+/// `stabilizer run`'s arguments.
+#[derive(clap::Args)]
+struct RunArgs {
+    #[command(flatten)]
+    common: LoopArgs,
+    /// Print one JSON object instead of the human report.
+    #[arg(long)]
+    json: bool,
+    /// Draw the state norm over time and the latency distribution to this PNG.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Write every step (step, time, x, u, gain, episode, latency) to this CSV.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Directory for the processes' reports, config and checkpoint; must be
+    /// yours and not writable by others (default: run-LOOP-PID in
+    /// $XDG_RUNTIME_DIR/stabilizer, else in $TMPDIR/stabilizer-UID).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 600.0)]
+    timeout: f64,
+    /// Directory of the stabilizer-* binaries (default: next to this one).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Where the processes run: auto (plant and controller on distinct
+    /// CPUs, the estimator off the controller's CPU), none (the
+    /// scheduler decides), or PLANT,CONTROLLER[,ESTIMATOR] CPU numbers.
+    #[arg(long, default_value = "auto")]
+    cpus: stabilizer::placement::CpuChoice,
+    /// builtin: simulate the plant; external: start only the controller and
+    /// estimator and wait for your own plant process (docs/PROTOCOL.md).
+    #[arg(long, value_enum, default_value = "builtin")]
+    plant: PlantKind,
+    /// Supervise the children: restart one that dies (SIGKILL, crash).
+    #[arg(long)]
+    restart_on_crash: bool,
+    /// remote: the controller and estimator are on another host; start
+    /// only the plant and a plant-side bridge (needs --connect/--listen).
+    #[arg(long, value_enum, default_value = "local")]
+    learner: LearnerKind,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
 #[derive(Debug, Clone, Default, clap::Args)]
 struct NetArgs {
     /// zenoh endpoint to connect to, e.g. tcp/192.168.1.20:7447 (repeatable).
@@ -275,43 +279,13 @@ fn real_main() -> Result<()> {
         Command::Plant(a) => std::process::exit(roles_main::plant_main(a)),
         Command::Controller(a) => std::process::exit(roles_main::controller_main(a)),
         Command::Estimator(a) => std::process::exit(roles_main::estimator_main(a)),
-        Command::Run {
-            common,
-            json,
-            plot,
-            record,
-            run_dir,
-            timeout,
-            bin_dir,
-            cpus,
-            plant,
-            restart_on_crash,
-            learner,
-            net,
-        } => {
-            if learner == LearnerKind::Remote {
-                if plant != PlantKind::Builtin {
-                    anyhow::bail!(
-                        "--learner remote runs the built-in plant here; --plant external/remote means the plant is elsewhere: use one or the other"
-                    );
-                }
-                return run_plant_host(common, json, record, run_dir, timeout, bin_dir, net);
-            }
-            let remote = (plant == PlantKind::Remote).then(|| net.endpoints());
-            run_loop(
-                common,
-                json,
-                plot,
-                record,
-                run_dir,
-                timeout,
-                bin_dir,
-                cpus,
-                plant != PlantKind::Builtin,
-                restart_on_crash,
-                remote,
-            )
-        }
+        Command::Run(args) => match (args.learner, args.plant) {
+            (LearnerKind::Remote, PlantKind::Builtin) => run_plant_host(args),
+            (LearnerKind::Remote, _) => anyhow::bail!(
+                "--learner remote runs the built-in plant here; --plant external/remote means the plant is elsewhere: use one or the other"
+            ),
+            _ => run_loop(args),
+        },
         Command::Bridge {
             side,
             loop_name,
@@ -343,41 +317,58 @@ fn real_main() -> Result<()> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_loop(
-    common: LoopArgs,
-    json: bool,
-    plot: Option<PathBuf>,
-    record: Option<PathBuf>,
-    run_dir: Option<PathBuf>,
-    timeout: f64,
-    bin_dir: Option<PathBuf>,
-    cpus: stabilizer::placement::CpuChoice,
-    external_plant: bool,
-    restart_on_crash: bool,
-    remote: Option<stabilizer::remote::Endpoints>,
-) -> Result<()> {
-    let mut config = common.resolve().context("reading the loop configuration")?;
-    stabilizer::transport::set_domain(config.domain.as_deref())?;
-    if external_plant && common.connect_timeout.is_none() {
-        // A person starts the external plant by hand: give them time.
-        config.connect_timeout_s = config.connect_timeout_s.max(120.0);
+/// What both `run` paths make of the arguments: the configuration (in
+/// its domain), the run directory, the binaries, the time limit.
+struct RunSetup {
+    config: stabilizer::config::LoopConfig,
+    run_dir: PathBuf,
+    bin_dir: PathBuf,
+    timeout: std::time::Duration,
+}
+
+impl RunSetup {
+    /// `human_peer`: a person starts the other side (an external plant, the
+    /// other host) by hand, so the connect timeout is at least 120 s
+    /// unless `--connect-timeout` says otherwise.
+    fn new(args: &RunArgs, human_peer: bool) -> Result<Self> {
+        let mut config = args
+            .common
+            .resolve()
+            .context("reading the loop configuration")?;
+        stabilizer::transport::set_domain(config.domain.as_deref())?;
+        if human_peer && args.common.connect_timeout.is_none() {
+            config.connect_timeout_s = config.connect_timeout_s.max(120.0);
+        }
+        let run_dir = match &args.run_dir {
+            Some(dir) => dir.clone(),
+            None => stabilizer::files::private_dir()
+                .context("preparing the private directory for the run's files")?
+                .join(format!("run-{}-{}", config.loop_name, std::process::id())),
+        };
+        Ok(RunSetup {
+            config,
+            run_dir,
+            bin_dir: args.bin_dir.clone().unwrap_or_else(launch::default_bin_dir),
+            timeout: std::time::Duration::from_secs_f64(args.timeout.max(1.0)),
+        })
     }
-    let run_dir = match run_dir {
-        Some(dir) => dir,
-        None => stabilizer::files::private_dir()
-            .context("preparing the private directory for the run's files")?
-            .join(format!("run-{}-{}", config.loop_name, std::process::id())),
-    };
+}
+
+fn run_loop(args: RunArgs) -> Result<()> {
+    let external_plant = args.plant != PlantKind::Builtin;
+    let remote = (args.plant == PlantKind::Remote).then(|| args.net.endpoints());
+    let json = args.json;
+    let setup = RunSetup::new(&args, external_plant)?;
     let opts = launch::RunOptions {
-        config,
-        bin_dir: bin_dir.unwrap_or_else(launch::default_bin_dir),
-        run_dir,
-        record,
-        plot,
-        timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
-        cpus,
+        config: setup.config,
+        bin_dir: setup.bin_dir,
+        run_dir: setup.run_dir,
+        record: args.record,
+        plot: args.plot,
+        timeout: setup.timeout,
+        cpus: args.cpus,
         external_plant,
-        restart_on_crash,
+        restart_on_crash: args.restart_on_crash,
     };
     // Everything that can be checked is checked before anything starts: a
     // bad configuration is one line and exit code 2, like a bad command line.
@@ -490,38 +481,20 @@ fn replay(file: PathBuf, common: LoopArgs, compare: Option<PathBuf>, json: bool)
     Ok(())
 }
 
-fn run_plant_host(
-    common: LoopArgs,
-    json: bool,
-    record: Option<PathBuf>,
-    run_dir: Option<PathBuf>,
-    timeout: f64,
-    bin_dir: Option<PathBuf>,
-    net: NetArgs,
-) -> Result<()> {
-    let mut config = common.resolve().context("reading the loop configuration")?;
-    stabilizer::transport::set_domain(config.domain.as_deref())?;
-    if common.connect_timeout.is_none() {
-        // The other host is started by a person: give them time.
-        config.connect_timeout_s = config.connect_timeout_s.max(120.0);
-    }
-    let run_dir = match run_dir {
-        Some(dir) => dir,
-        None => stabilizer::files::private_dir()
-            .context("preparing the private directory for the run's files")?
-            .join(format!("run-{}-{}", config.loop_name, std::process::id())),
-    };
+fn run_plant_host(args: RunArgs) -> Result<()> {
+    let setup = RunSetup::new(&args, true)?;
     eprintln!(
         "loop `{}`: starting the plant and a bridge to the controller's host over zenoh {:?} {:?}; the plant starts ticking when the other host (stabilizer run --plant remote ...) is ready, waiting up to {:.0} s",
-        config.loop_name, net.connect, net.listen, config.connect_timeout_s
+        setup.config.loop_name, args.net.connect, args.net.listen, setup.config.connect_timeout_s
     );
+    let json = args.json;
     let opts = stabilizer::remote::PlantHostOptions {
-        config,
-        bin_dir: bin_dir.unwrap_or_else(launch::default_bin_dir),
-        run_dir,
-        endpoints: net.endpoints(),
-        record,
-        timeout: std::time::Duration::from_secs_f64(timeout.max(1.0)),
+        config: setup.config,
+        bin_dir: setup.bin_dir,
+        run_dir: setup.run_dir,
+        endpoints: args.net.endpoints(),
+        record: args.record,
+        timeout: setup.timeout,
     };
     let report = stabilizer::remote::run_plant_host(&opts)?;
     if json {

@@ -312,16 +312,7 @@ fn run_paper<R: Rng + ?Sized>(
             return Ok(out);
         }
     };
-    out.error = spectral_norm(&(&theta_hat - system.theta())).unwrap_or(f64::INFINITY);
-    match lqr_from_theta(&theta_hat, &system.q, &system.r) {
-        Ok(sol) => {
-            let rho = spectral_radius(&(&system.a + &system.b * &sol.l)).unwrap_or(f64::INFINITY);
-            out.spectral_radius = rho;
-            out.stabilized = rho < 1.0;
-            out.steps_to_switch = Some(learner.total_steps() as u64);
-        }
-        Err(_) => out.failure = Some("no_learned_gain"),
-    }
+    judge_estimate(&mut out, system, &theta_hat, learner.total_steps() as u64);
     Ok(out)
 }
 
@@ -458,17 +449,24 @@ pub fn run_ce_replication<R: Rng + ?Sized>(
             return Ok(out);
         }
     };
-    out.error = spectral_norm(&(&theta_hat - system.theta())).unwrap_or(f64::INFINITY);
-    match lqr_from_theta(&theta_hat, &system.q, &system.r) {
+    judge_estimate(&mut out, system, &theta_hat, cfg.horizon as u64);
+    Ok(out)
+}
+
+/// What a replication's estimate `theta_hat` is worth against the truth:
+/// its error, and the true closed-loop rho of the gain it gives (switched
+/// to after `steps` steps), or `no_learned_gain`.
+fn judge_estimate(out: &mut Replication, system: &System, theta_hat: &DMatrix<f64>, steps: u64) {
+    out.error = spectral_norm(&(theta_hat - system.theta())).unwrap_or(f64::INFINITY);
+    match lqr_from_theta(theta_hat, &system.q, &system.r) {
         Ok(sol) => {
             let rho = spectral_radius(&(&system.a + &system.b * &sol.l)).unwrap_or(f64::INFINITY);
             out.spectral_radius = rho;
             out.stabilized = rho < 1.0;
-            out.steps_to_switch = Some(cfg.horizon as u64);
+            out.steps_to_switch = Some(steps);
         }
         Err(_) => out.failure = Some("no_learned_gain"),
     }
-    Ok(out)
 }
 
 fn failure_code(e: &AlgorithmError) -> &'static str {

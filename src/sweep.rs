@@ -326,13 +326,7 @@ impl SweepResult {
         sigma: f64,
         horizon: usize,
     ) -> Option<&Summary> {
-        self.summaries.iter().find(|s| {
-            s.combo.method == method
-                && (method == Method::Ce || s.combo.strategy == *strategy)
-                && s.combo.k == k
-                && s.combo.sigma == sigma
-                && s.combo.horizon == horizon
-        })
+        self.find(method, Some(strategy), k, sigma, horizon)
     }
 
     /// The summary of one combination (the first strategy that matches).
@@ -343,8 +337,22 @@ impl SweepResult {
         sigma: f64,
         horizon: usize,
     ) -> Option<&Summary> {
+        self.find(method, None, k, sigma, horizon)
+    }
+
+    /// The first summary of `method` at (k, sigma, horizon) under
+    /// `strategy` (any if `None`; the CE baseline has no strategy).
+    fn find(
+        &self,
+        method: Method,
+        strategy: Option<&Strategy>,
+        k: usize,
+        sigma: f64,
+        horizon: usize,
+    ) -> Option<&Summary> {
         self.summaries.iter().find(|s| {
             s.combo.method == method
+                && (method == Method::Ce || strategy.is_none_or(|st| s.combo.strategy == *st))
                 && s.combo.k == k
                 && s.combo.sigma == sigma
                 && s.combo.horizon == horizon
