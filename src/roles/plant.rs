@@ -293,13 +293,14 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
     let cpu0 = crate::clock::cpu_time_ns();
     let run =
         crate::plant_api::run(&mut plant, &runner_config(opts)).map_err(|e| role_error(e, opts))?;
-    let mut report = PlantReport {
+    let outcome = match run.outcome {
+        PlantOutcome::Finished | PlantOutcome::MaxSteps => Outcome::Finished,
+        PlantOutcome::Diverged => Outcome::Diverged,
+        PlantOutcome::Interrupted | PlantOutcome::ControllerGone => Outcome::Stopped,
+    };
+    let settings = PlantReport {
         pid: std::process::id(),
-        outcome: match run.outcome {
-            PlantOutcome::Finished | PlantOutcome::MaxSteps => Outcome::Finished,
-            PlantOutcome::Diverged => Outcome::Diverged,
-            PlantOutcome::Interrupted | PlantOutcome::ControllerGone => Outcome::Stopped,
-        },
+        outcome,
         p,
         r,
         rate_hz: 1e9 / opts.period_ns as f64,
@@ -311,36 +312,38 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         ..PlantReport::default()
     };
     if run.start_ns == 0 {
-        return finish(report, opts); // stopped before the peers came
+        return finish(settings, opts); // stopped before the peers came
     }
-    report.final_norm = norm(&plant.last);
+    let final_norm = norm(&plant.last);
     if run.outcome == PlantOutcome::Diverged {
         log(
             "plant",
             &format!(
-                "state norm {:.3e} exceeds the safety bound {:.1e} at step {}: stopping (diverged)",
-                report.final_norm, opts.safety_bound, run.steps
+                "state norm {final_norm:.3e} exceeds the safety bound {:.1e} at step {}: stopping (diverged)",
+                opts.safety_bound, run.steps
             ),
         );
     }
-    report.wall_time_ns = now_ns() - run.start_ns;
-    report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
-    report.start_ns = run.start_ns;
-    report.steps = run.steps;
-    report.deadline_misses = run.deadline_misses;
-    report.skipped_ticks = run.skipped_ticks;
-    report.stale_inputs = run.stale_inputs;
-    report.rejected_inputs = run.rejected_inputs;
-    report.rejections = plant.rejects.counts();
-    report.step_latency = run.step_latency;
-    report.latency_ns = run.step_latency.all;
-    report.latency_cdf = run.latency_cdf;
-    report.tick_jitter_ns = run.tick_jitter_ns;
-    report.peak_norm = plant.norms.iter().copied().fold(0.0, f64::max);
-    if let Some((step, n)) = plant.switch {
-        report.switch_step = Some(step);
-        report.norm_at_switch = Some(n);
-    }
+    let mut report = PlantReport {
+        steps: run.steps,
+        deadline_misses: run.deadline_misses,
+        latency_ns: run.step_latency.all,
+        step_latency: run.step_latency,
+        latency_cdf: run.latency_cdf,
+        skipped_ticks: run.skipped_ticks,
+        tick_jitter_ns: run.tick_jitter_ns,
+        stale_inputs: run.stale_inputs,
+        rejected_inputs: run.rejected_inputs,
+        rejections: plant.rejects.counts(),
+        switch_step: plant.switch.map(|(step, _)| step),
+        norm_at_switch: plant.switch.map(|(_, n)| n),
+        peak_norm: plant.norms.iter().copied().fold(0.0, f64::max),
+        final_norm,
+        cpu_time_ns: crate::clock::cpu_time_ns() - cpu0,
+        wall_time_ns: now_ns() - run.start_ns,
+        start_ns: run.start_ns,
+        ..settings
+    };
     settle_metrics(&mut report, &plant.norms);
     if let Some(rec) = plant.recorder.take() {
         report.record_rows_dropped = rec.finish()?;
