@@ -17,6 +17,13 @@
 //! - on SIGINT/SIGTERM goes silent (no STOP), so the service continues
 //!   with the next start of the plant (a new session).
 //!
+//! It is the one fixed-rate plant loop of the library: the built-in plant
+//! ([`crate::roles::plant`]) is a [`Plant`] run by [`run`] too, with its
+//! own settings ([`PlantConfig::wait`], `safety_bound`, `on_signal`, ...)
+//! and what it adds to the loop heard through [`Plant::observe`]. The
+//! loop's decisions are pure and unit-tested: [`StepInputs`] (which input
+//! is `u(t)`), [`overrun_ticks`], [`apply_miss_policy`], [`end_of_step`].
+//!
 //! ```no_run
 //! use stabilizer::plant_api::{run_plant, PlantConfig};
 //! let cfg = PlantConfig::new("lab", 400.0);
@@ -326,6 +333,11 @@ pub fn telemetry_samples(
         .collect()
 }
 
+/// A random nonzero id for this plant run (time and pid mixed).
+pub fn new_session_id() -> u64 {
+    crate::math::splitmix64(now_ns() ^ (u64::from(std::process::id()) << 32)) | 1
+}
+
 /// Runs the closure plant `step(x, u) -> x(t+1)` from `x0`; see [`run`].
 pub fn run_plant<F>(
     p: usize,
@@ -600,7 +612,7 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         return Ok(acct.run);
     }
 
-    let session = crate::roles::plant::new_session_id();
+    let session = new_session_id();
     let period = ((1e9 / cfg.rate_hz) as u64).max(1);
     let dims = (p, r);
     let mut x = checked_state(plant.initial_state(), p, 0)?;

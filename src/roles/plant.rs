@@ -390,11 +390,6 @@ fn role_error(e: PlantApiError, opts: &PlantOptions) -> RoleError {
     }
 }
 
-/// A random nonzero id for this plant run (time and pid mixed).
-pub fn new_session_id() -> u64 {
-    crate::math::splitmix64(now_ns() ^ (u64::from(std::process::id()) << 32)) | 1
-}
-
 fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
     super::write_report(opts.report.as_deref(), &report)?;
     Ok(report)
