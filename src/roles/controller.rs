@@ -354,6 +354,18 @@ impl ControllerCore {
         change
     }
 
+    /// A state that a newer one superseded before it was read (never
+    /// answered): still checked, so a refused state is counted however
+    /// late the controller woke. `Some` (kind, message) if it is invalid.
+    pub fn on_superseded(&mut self, state: &StateMsg) -> Option<(&'static str, String)> {
+        let e = state.validate(self.dims).err()?;
+        self.rejected_states += 1;
+        Some((
+            "invalid_state",
+            format!("refused state {}: {e}", state.header.step),
+        ))
+    }
+
     /// Decides what to do with the state `state` (of the session last
     /// given to [`Self::observe_session`]).
     pub fn on_state(&mut self, state: &StateMsg) -> StateDecision {
@@ -728,7 +740,10 @@ fn latest_state(
                 latest = Some(prev);
                 break;
             }
-            report.skipped_states += 1;
+            match core.on_superseded(&prev) {
+                Some((kind, message)) => rejects.log("controller", kind, &message),
+                None => report.skipped_states += 1,
+            }
         }
     }
     Ok(latest)
@@ -737,6 +752,23 @@ fn latest_state(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_superseded_invalid_state_is_still_refused_and_counted() {
+        let mut core = ControllerCore::new(f64::INFINITY, f64::INFINITY);
+        let good = StateMsg::new(Header::new(2, 1, 5, 1, 0), 1, 0, 9, &[0.1, 0.2]);
+        assert_eq!(
+            core.on_superseded(&good),
+            None,
+            "a valid one is only skipped"
+        );
+        let mut bad = good;
+        bad.x[1] = f64::NAN;
+        let (kind, message) = core.on_superseded(&bad).expect("refused");
+        assert_eq!(kind, "invalid_state");
+        assert!(message.contains("x[1] is NaN"), "{message}");
+        assert_eq!(core.rejected_states, 1);
+    }
     use crate::protocol::GAIN_KIND_EXPLORATION;
 
     const SESSION: u64 = 0x5e55;
