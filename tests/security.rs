@@ -184,9 +184,8 @@ fn tampered_checkpoints_are_refused_by_name_and_the_run_starts_over() {
     wait_ok(&mut est, "estimator");
     let ck: Value = serde_json::from_str(&text).unwrap();
     assert_eq!(
-        ck["format_version"],
-        stabilizer::roles::checkpoint::FORMAT_VERSION,
-        "the checkpoint carries this build's format version"
+        ck["format_version"], 2,
+        "this build writes checkpoint format 2"
     );
     let rows: u64 = ck["learner"]["episodes"]
         .as_array()
