@@ -173,15 +173,15 @@ fn assert_stabilized(v: &Value, stderr: &str) {
     assert!(settled < 5.0, "settled RMS {settled}; {stderr}");
 }
 
-/// The controller answers the newest state only: the one bad state is
-/// refused when it is the newest the controller sees, or it was overtaken
-/// by the next state before the controller woke (under load) and skipped
-/// unanswered. Either way it was never answered.
-fn assert_controller_refused_or_skipped(v: &Value, stderr: &str) {
+/// The controller answers the newest state only, but it checks every
+/// state it drains (`ControllerCore::on_superseded`): the one bad state is
+/// refused and counted even when the next state overtook it before the
+/// controller woke (under load, or catch-up ticks published back to back).
+fn assert_controller_refused_once(v: &Value, stderr: &str) {
     let refused = count(v, "controller", "invalid_state");
     let skipped = v["controller"]["skipped_states"].as_u64().unwrap_or(0);
-    assert!(
-        refused == 1 || (refused == 0 && skipped >= 1),
+    assert_eq!(
+        refused, 1,
         "controller refused {refused}, skipped {skipped}; {stderr}"
     );
 }
@@ -299,7 +299,7 @@ fn a_protocol_1_plant_is_stabilized_without_telemetry() {
 fn non_finite_states_are_refused_and_counted() {
     let (v, stderr) = misbehaving("nan", &["--misbehave", "nan", "--at", "100"]);
     assert_stabilized(&v, &stderr);
-    assert_controller_refused_or_skipped(&v, &stderr);
+    assert_controller_refused_once(&v, &stderr);
     assert_eq!(count(&v, "estimator", "invalid_state"), 1);
     assert!(stderr.contains("x[1] is NaN"), "{stderr}");
 }
@@ -308,7 +308,7 @@ fn non_finite_states_are_refused_and_counted() {
 fn a_dimension_change_mid_run_is_refused() {
     let (v, stderr) = misbehaving("dims", &["--misbehave", "dims", "--at", "100"]);
     assert_stabilized(&v, &stderr);
-    assert_controller_refused_or_skipped(&v, &stderr);
+    assert_controller_refused_once(&v, &stderr);
     assert!(stderr.contains("dimensions changed"), "{stderr}");
 }
 
