@@ -55,7 +55,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::algorithm::{AlgorithmError, LearnerConfig, MAX_REDRAWS, Method, min_episodes};
+use crate::algorithm::{
+    AlgorithmError, LearnerConfig, MAX_REDRAWS, Method, RestoreError, min_episodes,
+};
 use crate::math::dare::{DareSolution, lqr_from_theta};
 use crate::math::lstsq::OnlineLs;
 use crate::math::scaled::{ScaledVec, scale_pow2};
@@ -341,7 +343,9 @@ pub struct Commitment {
     pub theta_hat: DMatrix<f64>,
     /// The Riccati solution of theta_hat; `lqr.l` is the learned gain.
     pub lqr: DareSolution,
-    /// rho(A_hat + B_hat L_hat).
+    /// rho(A_hat + B_hat L_hat) (infinite when it could not be computed;
+    /// JSON has no infinity: written as `null`).
+    #[serde(with = "inf_as_null")]
     pub estimated_rho: f64,
     /// The `quantile` of rho(A_s + B_s L_hat) at the commit (pooled only).
     pub confidence_rho: Option<f64>,
@@ -386,7 +390,9 @@ pub struct BoundedLearner {
     current: usize,
     /// Rows under the current gain since it was issued.
     seg_rows: usize,
-    /// Smallest log2 ||x|| under the current recovery gain.
+    /// Smallest log2 ||x|| under the current recovery gain (infinite
+    /// before its first row: `null` in JSON).
+    #[serde(with = "inf_as_null")]
     rec_min_log2: f64,
     /// Learner time by which the learner commits or fails.
     deadline: u64,
@@ -394,6 +400,25 @@ pub struct BoundedLearner {
     last_confidence: Option<f64>,
     commitment: Option<Commitment>,
     failure: Option<String>,
+}
+
+/// An `f64` that may be `+inf` in JSON (which has no infinity): written as
+/// `null`, read back as `+inf`. Any other non-finite value is also written
+/// as `null` (the checkpoint's checks refuse what cannot be meant).
+mod inf_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_some(v)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
 }
 
 /// SplitMix64 finalizer.
@@ -483,6 +508,190 @@ impl BoundedLearner {
 
     pub fn config(&self) -> &LearnerConfig {
         &self.cfg
+    }
+
+    /// Checks a learner read back from a checkpoint: it was made for this
+    /// run (configuration, strategy, the plant's dimensions), every stored
+    /// number is finite, and every count and index is in range, so that
+    /// resuming it can neither panic nor compute with garbage.
+    pub fn check_restored(
+        &self,
+        cfg: &LearnerConfig,
+        strategy: &Strategy,
+        p: usize,
+        r: usize,
+    ) -> Result<(), RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let c = &self.cfg;
+        if (c.method, c.episodes, c.sigma, c.horizon)
+            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
+        {
+            return Err(Inconsistent(format!(
+                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
+                c.method,
+                c.episodes,
+                c.sigma,
+                c.horizon,
+                cfg.method,
+                cfg.episodes,
+                cfg.sigma,
+                cfg.horizon
+            )));
+        }
+        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
+            return Err(NonFinite(
+                "learner.cfg.noise_floor (or it is not positive)".into(),
+            ));
+        }
+        if &self.strategy != strategy {
+            return Err(Inconsistent(format!(
+                "the learner runs {} (peak bound {}); this run has {} (peak bound {})",
+                self.strategy.label(),
+                self.strategy.peak_bound,
+                strategy.label(),
+                strategy.peak_bound
+            )));
+        }
+        if (self.p, self.r) != (p, r) || p == 0 || r == 0 {
+            return Err(Inconsistent(format!(
+                "the learner has p = {}, r = {}; the plant has p = {p}, r = {r}",
+                self.p, self.r
+            )));
+        }
+        let shape = |what: &str, m: &DMatrix<f64>, rows: usize, cols: usize| {
+            if m.shape() != (rows, cols) {
+                Err(Inconsistent(format!(
+                    "{what} is {}x{}, expected {rows}x{cols}",
+                    m.nrows(),
+                    m.ncols()
+                )))
+            } else if !m.iter().all(|v| v.is_finite()) {
+                Err(NonFinite(what.to_string()))
+            } else {
+                Ok(())
+            }
+        };
+        let ls = |what: &str, f: &OnlineLs, n: usize| {
+            f.check_shape(n, p)
+                .map_err(|e| Inconsistent(format!("{what}: {e}")))?;
+            if f.is_finite() {
+                Ok(())
+            } else {
+                Err(NonFinite(what.to_string()))
+            }
+        };
+        shape("learner.q_cost", &self.q_cost, p, p)?;
+        shape("learner.r_cost", &self.r_cost, r, r)?;
+        ls("learner.pooled", &self.pooled, p + r)?;
+        // A run of 2 T steps issues at most one gain per step, plus the first.
+        let max_gains = 2 * c.horizon + 2;
+        if self.gains.is_empty() || self.gains.len() > max_gains {
+            return Err(Inconsistent(format!(
+                "{} gains issued, expected 1 to {max_gains} for T = {}",
+                self.gains.len(),
+                c.horizon
+            )));
+        }
+        let mut explorations = 0;
+        for (i, g) in self.gains.iter().enumerate() {
+            shape(&format!("learner.gains[{i}].gain"), &g.gain, r, p)?;
+            ls(&format!("learner.gains[{i}].fit"), &g.fit, p)?;
+            let final_gain = matches!(g.kind, GainKind::Learned | GainKind::Safe);
+            if final_gain != (i + 1 == self.gains.len() && self.is_done()) {
+                return Err(Inconsistent(format!(
+                    "learner.gains[{i}] is a {:?} gain in phase {}",
+                    g.kind,
+                    self.phase.name()
+                )));
+            }
+            match (g.kind, g.episode) {
+                (GainKind::Exploration, Some(e)) if e == explorations => explorations += 1,
+                (GainKind::Exploration, e) => {
+                    return Err(Inconsistent(format!(
+                        "learner.gains[{i}] is exploration episode {e:?}, expected {explorations}"
+                    )));
+                }
+                (_, None) => {}
+                (kind, Some(e)) => {
+                    return Err(Inconsistent(format!(
+                        "learner.gains[{i}] is a {kind:?} gain with an episode number {e}"
+                    )));
+                }
+            }
+        }
+        if self.current + 1 != self.gains.len() {
+            return Err(Inconsistent(format!(
+                "current gain {} of {} issued (the current gain is the last one)",
+                self.current,
+                self.gains.len()
+            )));
+        }
+        let current = self.gains[self.current].kind;
+        let phase_ok = match self.phase {
+            Phase::Exploring { episode } => {
+                current == GainKind::Exploration && episode + 1 == explorations
+            }
+            Phase::Recovering => current == GainKind::Recovery,
+            Phase::Learned => current == GainKind::Learned && self.commitment.is_some(),
+            Phase::FitFailed => current == GainKind::Safe && self.failure.is_some(),
+        };
+        if !phase_ok {
+            return Err(Inconsistent(format!(
+                "phase {} with a current {current:?} gain",
+                self.phase.name()
+            )));
+        }
+        let horizon = c.horizon as u64;
+        if self.deadline != horizon && self.deadline != 2 * horizon {
+            return Err(Inconsistent(format!(
+                "deadline {} for T = {horizon} (T or 2 T)",
+                self.deadline
+            )));
+        }
+        if self.seg_rows > max_gains || self.pooled.rows() > max_gains {
+            return Err(Inconsistent(format!(
+                "{} rows under the current gain and {} in all, more than a run of 2 T = {} steps has",
+                self.seg_rows,
+                self.pooled.rows(),
+                2 * horizon
+            )));
+        }
+        if self.rec_min_log2.is_nan() || self.rec_min_log2 == f64::NEG_INFINITY {
+            return Err(NonFinite("learner.rec_min_log2".into()));
+        }
+        if self.last_confidence.is_some_and(|v| v.is_nan()) {
+            return Err(NonFinite("learner.last_confidence".into()));
+        }
+        let n = &self.counts;
+        if [
+            n.episodes,
+            n.recoveries,
+            n.refits,
+            n.extensions,
+            n.confidence_checks,
+        ]
+        .iter()
+        .any(|v| *v > max_gains)
+            || n.redraws > max_gains * MAX_REDRAWS
+        {
+            return Err(Inconsistent(format!(
+                "counts out of range for T = {horizon}: {n:?}"
+            )));
+        }
+        if let Some(cm) = &self.commitment {
+            shape("learner.commitment.theta_hat", &cm.theta_hat, p, p + r)?;
+            shape("learner.commitment.lqr.k", &cm.lqr.k, p, p)?;
+            shape("learner.commitment.lqr.l", &cm.lqr.l, r, p)?;
+            if cm.lqr.l != self.gains[self.current].gain {
+                return Err(Inconsistent(
+                    "the committed gain is not the current gain".into(),
+                ));
+            }
+            if cm.estimated_rho.is_nan() || cm.confidence_rho.is_some_and(|v| v.is_nan()) {
+                return Err(NonFinite("learner.commitment".into()));
+            }
+        }
+        Ok(())
     }
 
     pub fn strategy(&self) -> &Strategy {

@@ -48,6 +48,136 @@ fn a_killed_estimator_resumes_from_its_checkpoint() {
     assert!(!l.dir.path().join("estimator.state.json").exists());
 }
 
+/// Polls the estimator's checkpoint until `ready` holds for it (at most
+/// 20 s); the checkpoint read.
+fn wait_for_checkpoint(l: &Loop, ready: impl Fn(&Value) -> bool) -> Value {
+    let end = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Ok(text) = std::fs::read_to_string(l.state_file())
+            && let Ok(v) = serde_json::from_str::<Value>(&text)
+            && ready(&v)
+        {
+            return v;
+        }
+        assert!(
+            std::time::Instant::now() < end,
+            "the checkpoint never reached the awaited state"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// The controller's switches: the learned gain is switched to once, last;
+/// no exploration gain after it.
+fn assert_learned_last(c: &Value) {
+    let switches = c["switches"].as_array().expect("switches");
+    let learned: Vec<usize> = switches
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s["kind"] == "learned")
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(learned, vec![switches.len() - 1], "{switches:?}");
+}
+
+#[test]
+fn a_bounded_estimator_killed_after_the_commit_resends_the_learned_gain() {
+    let l = Loop::new("f", "bnd-learned");
+    let mut est = l.start_with("estimator", 0, "bounded", 200, 400);
+    let mut ctl = l.start_with("controller", 0, "bounded", 200, 400);
+    let mut plant = l.start_with("plant", 0, "bounded", 200, 400);
+    // Committed, and the learned gain applied (the estimator saw a state
+    // under it): a stabilized plant that must not be explored again.
+    let ck = wait_for_checkpoint(&l, |v| {
+        v["core"]["learner"]["phase"] == "learned" && v["report"]["switch_step"].is_u64()
+    });
+    kill9(&mut est);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut est = l.start_with("estimator", 1, "bounded", 200, 400);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    wait_ok(&mut est, "estimator");
+    let e = l.report("estimator", 1);
+    assert_eq!(e["outcome"], "finished", "{e}");
+    assert_eq!(e["resumed_from_checkpoint"], true, "{e}");
+    assert_eq!(e["phase"], "learned", "{e}");
+    // The learned gain survives the kill (the checkpoint holds it
+    // column-major: [data, rows, cols]).
+    let saved = &ck["core"]["learner"]["commitment"]["lqr"]["l"];
+    let rows = saved[1].as_u64().unwrap() as usize;
+    let learned = e["learned_gain"].as_array().unwrap();
+    for (i, row) in learned.iter().enumerate() {
+        for (j, v) in row.as_array().unwrap().iter().enumerate() {
+            assert_eq!(v, &saved[0][j * rows + i], "{e}");
+        }
+    }
+    assert_eq!(e["out_of_order"], 0, "{e}");
+    let c = l.report("controller", 0);
+    assert_learned_last(&c);
+    assert_settled(&l.report("plant", 0));
+    assert!(
+        !l.state_file().exists(),
+        "a finished run's checkpoint is removed"
+    );
+}
+
+#[test]
+fn a_bounded_estimator_killed_mid_exploration_resumes_its_data_and_phase() {
+    // 50 Hz: the exploration lasts about a second, checkpoints come every
+    // 5 steps, so the kill lands inside it.
+    let l = Loop::new("f", "bnd-mid");
+    let mut est = l.start_with("estimator", 0, "bounded", 50, 200);
+    let mut ctl = l.start_with("controller", 0, "bounded", 50, 200);
+    let mut plant = l.start_with("plant", 0, "bounded", 50, 200);
+    // Past the first episode, not yet committed.
+    let ck = wait_for_checkpoint(&l, |v| {
+        let phase = &v["core"]["learner"]["phase"];
+        phase == "recovering"
+            || phase["exploring"]["episode"]
+                .as_u64()
+                .is_some_and(|e| e >= 1)
+    });
+    let rows_before = ck["core"]["learner"]["pooled"]["rows"].as_u64().unwrap();
+    kill9(&mut est);
+    std::thread::sleep(Duration::from_millis(200));
+    let mut est = l.start_with("estimator", 1, "bounded", 50, 200);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    wait_ok(&mut est, "estimator");
+    let e = l.report("estimator", 1);
+    assert_eq!(e["outcome"], "finished", "{e}");
+    assert_eq!(e["resumed_from_checkpoint"], true, "{e}");
+    assert_eq!(e["phase"], "learned", "{e}");
+    assert!(
+        e["resumed_rows"].as_u64().unwrap() >= rows_before && rows_before > 0,
+        "resumed with the rows fitted before the kill ({rows_before}): {e}"
+    );
+    assert!(
+        e["lost_samples"].as_u64().unwrap() > 0,
+        "the states missed while dead are reported lost: {e}"
+    );
+    assert_eq!(e["out_of_order"], 0, "{e}");
+    // The exploration went on where it was: episode numbers never go
+    // back, episode 0 is never explored again.
+    let c = l.report("controller", 0);
+    let episodes: Vec<u64> = c["switches"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["kind"] == "exploration")
+        .filter_map(|s| s["episode"].as_u64())
+        .filter(|e| *e != u64::from(u32::MAX))
+        .collect();
+    assert!(episodes.windows(2).all(|w| w[0] <= w[1]), "{episodes:?}");
+    assert_eq!(
+        episodes.iter().filter(|e| **e == 0).count(),
+        1,
+        "{episodes:?}"
+    );
+    assert_learned_last(&c);
+    assert_settled(&l.report("plant", 0));
+}
+
 #[test]
 fn a_killed_controller_is_replaced_and_picks_up_the_current_gain() {
     let l = Loop::new("f", "ctl");

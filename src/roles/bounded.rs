@@ -15,13 +15,15 @@ use std::time::Duration;
 use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
+use super::checkpoint::{BOUNDED_VARIANT, BoundedCheckpoint, FORMAT_VERSION, RunIdentity, wall_ns};
 use super::estimator::{EstimatorOptions, EstimatorReport};
 use super::liveness::{Liveness, Silence};
 use super::{RateLimitedLog, RoleError, log};
-use crate::algorithm::LearnerConfig;
+use crate::algorithm::{LearnerConfig, RestoreError};
 use crate::clock::now_ns;
-use crate::learn::{BoundedLearner, Decision, GainKind, Phase};
+use crate::learn::{BoundedLearner, Decision, GainKind, Phase, Strategy};
 use crate::math::norm2 as norm;
 use crate::math::scaled::ScaledVec;
 use crate::protocol::{
@@ -101,8 +103,9 @@ fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
     m.transpose().as_slice().to_vec()
 }
 
-/// The pure core of the bounded estimator.
-#[derive(Debug, Clone)]
+/// The pure core of the bounded estimator. Serializable: it is what a
+/// bounded checkpoint ([`super::checkpoint::BoundedCheckpoint`]) holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct BoundedCore {
     learner: BoundedLearner,
     session: u64,
@@ -146,6 +149,85 @@ impl BoundedCore {
 
     pub fn learner(&self) -> &BoundedLearner {
         &self.learner
+    }
+
+    /// Wire id of learner gain 0 in this session.
+    pub fn first_id(&self) -> u64 {
+        self.first_id
+    }
+
+    /// Checks a core read back from a checkpoint: the learner
+    /// ([`BoundedLearner::check_restored`]) and every id and step below
+    /// `max_count` (far from overflow in the id and step arithmetic).
+    pub fn check_restored(
+        &self,
+        cfg: &LearnerConfig,
+        strategy: &Strategy,
+        p: usize,
+        r: usize,
+        max_count: u64,
+    ) -> Result<(), RestoreError> {
+        self.learner.check_restored(cfg, strategy, p, r)?;
+        let ids = [
+            ("core.first_id", self.first_id),
+            ("core.t", self.t.unwrap_or(0)),
+            ("core.switch_delay", self.switch_delay),
+            ("core.settle_steps", self.settle_steps),
+            ("core.final_scheduled", self.final_scheduled.unwrap_or(0)),
+        ];
+        if let Some((name, v)) = ids.iter().find(|(_, v)| *v >= max_count) {
+            return Err(RestoreError::Inconsistent(format!(
+                "{name} = {v} out of range"
+            )));
+        }
+        if self.first_id == 0 {
+            return Err(RestoreError::Inconsistent(
+                "core.first_id = 0 (gain ids start at 1)".into(),
+            ));
+        }
+        if self.final_scheduled.is_some() != self.learner.is_done() {
+            return Err(RestoreError::Inconsistent(format!(
+                "a final gain {} in phase {}",
+                if self.final_scheduled.is_some() {
+                    "scheduled"
+                } else {
+                    "not scheduled"
+                },
+                self.learner.phase().name()
+            )));
+        }
+        Ok(())
+    }
+
+    /// What a restarted estimator sends on resuming this core (read back
+    /// from a checkpoint) for plant session `session`, whose next state
+    /// follows step `step`.
+    ///
+    /// * Learned (or failed safe): the final gain again, under its own id
+    ///   and schedule. The controller already has it (the checkpoint was
+    ///   written after it was sent) and ignores the repeat; a controller
+    ///   that lost it takes it. Nothing is explored again.
+    /// * Exploring or recovering: the old incarnation may have sent gains
+    ///   after its last checkpoint, which this core never issued; so every
+    ///   gain moves to ids above `id_floor` (and above every id the core
+    ///   has used), and the current gain is sent again under its new id
+    ///   from `step + 1 + switch_delay`. Pairs under the old ids are not
+    ///   fitted (their gain may not be the one this core knows).
+    ///
+    /// A different `session` (the plant restarted too) is
+    /// [`Self::on_new_session`]'s case.
+    pub fn resume(&mut self, session: u64, step: u64, id_floor: u64) -> WireGain {
+        if session != self.session {
+            let from = step + 1 + self.switch_delay;
+            return self.on_new_session(session, from);
+        }
+        if self.learner.is_done() {
+            let from = self.final_scheduled.unwrap_or(step + 1);
+            return self.wire(self.learner.current(), from);
+        }
+        let used = self.first_id + self.learner.gains().len() as u64;
+        self.first_id = id_floor.max(used + 2 * SESSION_STRIDE);
+        self.wire(self.learner.current(), step + 1 + self.switch_delay)
     }
 
     /// The wire message of learner gain `id`, applying from `apply_from`.
@@ -286,33 +368,89 @@ pub(crate) fn estimate_bounded(
         1_000_000_u64.div_ceil(period).max(1)
     };
     let s0 = first.header.step + lead;
-    report.schedule_start = s0;
-    let base = (super::checkpoint::wall_ns() / 1000).max(1);
-    let (mut core, g0) = BoundedCore::new(
-        learner,
-        first.session,
-        s0,
-        switch_delay,
-        opts.settle_steps,
-        base,
-    );
-    log(
-        "estimator",
-        &format!(
-            "plant has p = {p}, r = {r}; {} learner (peak bound {:.0e} x noise), exploring from step {s0}, budget T = {} steps",
-            opts.strategy.label(),
-            opts.strategy.peak_bound,
-            opts.horizon
-        ),
-    );
+    // Wire ids above every id an earlier incarnation can have sent.
+    let base = (wall_ns() / 1000).max(1);
+    let mut prev: Option<StateMsg> = None;
+    let mut peak: f64 = 0.0;
+    let (mut core, g0) = match load_checkpoint(opts, (p, r), report) {
+        Some(ck) => {
+            // Keep the counters of the run so far; this process's own fields stay.
+            let mine = (report.pid, report.cleaned_dead_nodes, report.cost.clone());
+            *report = ck.report;
+            (report.pid, report.cleaned_dead_nodes, report.cost) = mine;
+            report.resumed_from_checkpoint = true;
+            report.outcome = String::new();
+            let mut core = ck.core;
+            report.resumed_rows = core.learner().rows();
+            peak = ck.peak;
+            prev = ck.last_state.map(|(step, session, gain, flags, x)| {
+                StateMsg::new(Header::new(p, r, step, 0, flags), period, gain, session, &x)
+            });
+            if prev.as_ref().is_some_and(|m| m.session != first.session) {
+                // The plant restarted too: a new session.
+                report.plant_restarts += 1;
+                prev = None;
+            }
+            let g = core.resume(first.session, first.header.step, base);
+            log(
+                "estimator",
+                &format!(
+                    "resumed from checkpoint {}: {} rows fitted, phase {}, last step {}; {} from step {}",
+                    opts.state_file
+                        .as_ref()
+                        .map(|f| f.display().to_string())
+                        .unwrap_or_default(),
+                    report.resumed_rows,
+                    core.learner().phase().name(),
+                    prev.as_ref()
+                        .map_or("-".into(), |m| m.header.step.to_string()),
+                    if core.learner().is_done() {
+                        "the final gain is sent again (nothing is explored again)"
+                    } else {
+                        "the current gain is sent again under a new id"
+                    },
+                    g.apply_from
+                ),
+            );
+            (core, g)
+        }
+        None => {
+            report.schedule_start = s0;
+            log(
+                "estimator",
+                &format!(
+                    "plant has p = {p}, r = {r}; {} learner (peak bound {:.0e} x noise), exploring from step {s0}, budget T = {} steps",
+                    opts.strategy.label(),
+                    opts.strategy.peak_bound,
+                    opts.horizon
+                ),
+            );
+            BoundedCore::new(
+                learner,
+                first.session,
+                s0,
+                switch_delay,
+                opts.settle_steps,
+                base,
+            )
+        }
+    };
     gain_pub.send(&g0.msg(p, r))?;
     let mut rejects = RateLimitedLog::default();
+    let mut last_checkpoint = now_ns();
+    save_checkpoint(
+        opts,
+        (p, r),
+        &core,
+        prev.as_ref(),
+        peak,
+        report,
+        &mut rejects,
+    );
     let mut liveness = Liveness::new(opts.silence, opts.plant_timeout, now_ns());
     let mut pending_first = Some(first);
-    let mut prev: Option<StateMsg> = None;
     let mut session = first.session;
     let mut decay = Decay::default();
-    let mut peak: f64 = 0.0;
     loop {
         let mut stop = false;
         loop {
@@ -324,6 +462,7 @@ pub(crate) fn estimate_bounded(
                 },
             };
             report.samples += 1;
+            let mut sent = false;
             if liveness.heard(now_ns()) {
                 log(
                     "estimator",
@@ -359,6 +498,7 @@ pub(crate) fn estimate_bounded(
                     ),
                 );
                 gain_pub.send(&g.msg(p, r))?;
+                sent = true;
             }
             let xnorm = norm(&msg.x[..p]);
             if xnorm > opts.safety_bound {
@@ -400,6 +540,7 @@ pub(crate) fn estimate_bounded(
                     if let Some(g) = send {
                         gain_pub.send(&g.msg(p, r))?;
                         on_decision(&core, &g, report, &msg);
+                        sent = true;
                     }
                 }
             }
@@ -416,6 +557,19 @@ pub(crate) fn estimate_bounded(
                 peak = peak.max(xnorm);
             }
             prev = Some(msg);
+            if sent {
+                // After every gain sent: a restarted estimator knows it.
+                save_checkpoint(
+                    opts,
+                    (p, r),
+                    &core,
+                    prev.as_ref(),
+                    peak,
+                    report,
+                    &mut rejects,
+                );
+                last_checkpoint = now_ns();
+            }
         }
         telemetry.poll(Some((p, r)), &mut rejects)?;
         if stop {
@@ -458,6 +612,18 @@ pub(crate) fn estimate_bounded(
             Silence::Heard | Silence::NeverHeard { .. } => {}
         }
         gain_pub.update_connections();
+        if now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64 {
+            save_checkpoint(
+                opts,
+                (p, r),
+                &core,
+                prev.as_ref(),
+                peak,
+                report,
+                &mut rejects,
+            );
+            last_checkpoint = now_ns();
+        }
         // Short naps while learning (a decision should follow its state
         // within the switch delay), the usual poll afterwards.
         let nap = if core.learner().is_done() {
@@ -471,7 +637,100 @@ pub(crate) fn estimate_bounded(
         }
     }
     fill_report(&core, report, &decay, peak);
+    report.rejections = rejects.counts();
+    if let Some(path) = &opts.state_file {
+        // The run is over: nothing to resume.
+        if matches!(
+            report.outcome.as_str(),
+            "finished" | "diverged" | "fit_failed"
+        ) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
     Ok(())
+}
+
+/// The run's identity, as its checkpoint must match it.
+fn run_identity(opts: &EstimatorOptions, (p, r): (usize, usize)) -> RunIdentity {
+    RunIdentity {
+        loop_name: opts.loop_name.clone(),
+        method: opts.method,
+        episodes: opts.episodes,
+        sigma: opts.sigma,
+        horizon: opts.horizon,
+        seed: opts.seed,
+        p,
+        r,
+    }
+}
+
+/// The checkpoint to resume, if `--state-file` names one this run may
+/// resume; a refused one is logged and reported (the run starts over).
+fn load_checkpoint(
+    opts: &EstimatorOptions,
+    dims: (usize, usize),
+    report: &mut EstimatorReport,
+) -> Option<BoundedCheckpoint> {
+    let path = opts.state_file.as_ref()?;
+    match BoundedCheckpoint::load(
+        path,
+        &run_identity(opts, dims),
+        &opts.strategy,
+        opts.plant_timeout,
+    ) {
+        Ok(ck) => ck,
+        Err(e) => {
+            log("estimator", &format!("refusing to resume: {e}"));
+            report.checkpoint_refused = Some(e.to_string());
+            None
+        }
+    }
+}
+
+/// Writes the checkpoint (if `--state-file` is given): the core, the last
+/// state processed, the peak so far and the report so far.
+fn save_checkpoint(
+    opts: &EstimatorOptions,
+    (p, r): (usize, usize),
+    core: &BoundedCore,
+    prev: Option<&StateMsg>,
+    peak: f64,
+    report: &mut EstimatorReport,
+    rejects: &mut RateLimitedLog,
+) {
+    let Some(path) = &opts.state_file else {
+        return;
+    };
+    let ck = BoundedCheckpoint {
+        format_version: FORMAT_VERSION,
+        exploration: BOUNDED_VARIANT.into(),
+        loop_name: opts.loop_name.clone(),
+        method: opts.method,
+        episodes: opts.episodes,
+        sigma: opts.sigma,
+        horizon: opts.horizon,
+        seed: opts.seed,
+        p,
+        r,
+        strategy: opts.strategy,
+        core: core.clone(),
+        last_state: prev.map(|m| {
+            (
+                m.header.step,
+                m.session,
+                m.applied_gain_id,
+                m.header.flags,
+                m.x[..p].to_vec(),
+            )
+        }),
+        peak,
+        report: report.clone(),
+        written_ns: wall_ns(),
+    };
+    match ck.save(path) {
+        Ok(()) => report.checkpoints_written += 1,
+        Err(e) => rejects.log("estimator", "checkpoint", &e.to_string()),
+    }
 }
 
 /// Logs a decision and records the final one in the report.
@@ -725,5 +984,76 @@ mod tests {
         assert_eq!(c.learner().rows(), 0);
         assert_eq!(c.on_pair(2, &x, g0.id, false, &x).0, PairUse::Fitted);
         assert_eq!(c.learner().rows(), 1);
+    }
+
+    /// A core through a JSON round trip, as a checkpoint stores it.
+    fn through_json(c: &BoundedCore) -> BoundedCore {
+        serde_json::from_str(&serde_json::to_string(c).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn a_resumed_core_continues_its_exploration_under_new_ids() {
+        let sys = System::paper();
+        let (mut core, g0) = core(4);
+        let mut plant = SimPlant::new(&sys);
+        let mut rng = ChaCha8Rng::seed_from_u64(104);
+        let mut x = vec![0.0; 3];
+        let mut current = g0;
+        let mut step = 0u64;
+        // Until the second exploration gain is out: mid-exploration.
+        while core.learner().gains().len() < 2 {
+            let u: Vec<f64> = (0..3)
+                .map(|i| (0..3).map(|j| current.l[i * 3 + j] * x[j]).sum())
+                .collect();
+            let next = plant.step_input(&u, &mut rng).unwrap();
+            if let (_, Some(g)) = core.on_pair(step, &x, current.id, false, &next) {
+                current = g;
+            }
+            x = next;
+            step += 1;
+        }
+        let rows = core.learner().rows();
+        let used = core.wire(core.learner().current(), 0).id;
+        let mut resumed = through_json(&core);
+        assert_eq!(resumed.learner().rows(), rows, "the data survives");
+        let g = resumed.resume(7, step, 5);
+        // The current gain again, from the next step on, under a new id
+        // above every id the old incarnation used.
+        assert_eq!(g.l, current.l);
+        assert_eq!(g.apply_from, step + 1 + 2);
+        assert!(g.id > used + SESSION_STRIDE, "{} vs {used}", g.id);
+        assert_eq!(g.kind, GAIN_KIND_EXPLORATION);
+        // A pair under an old id is not fitted; under the new one it is.
+        assert_eq!(
+            resumed.on_pair(step, &x, current.id, false, &x).0,
+            PairUse::NotLearning
+        );
+        assert_eq!(
+            resumed.on_pair(step + 1, &x, g.id, false, &x).0,
+            PairUse::Fitted
+        );
+        assert_eq!(resumed.learner().rows(), rows + 1);
+    }
+
+    #[test]
+    fn a_resumed_learned_core_sends_the_final_gain_again_and_explores_nothing() {
+        let (core, sent, _, _) = run(2, None);
+        assert_eq!(core.learner().phase(), Phase::Learned);
+        let learned = sent.last().unwrap().clone();
+        let mut resumed = through_json(&core);
+        let g = resumed.resume(7, learned.apply_from + 50, 1 << 40);
+        // The same message: the controller ignores the repeat.
+        assert_eq!(g, learned);
+        assert_eq!(resumed.final_wire_id(), Some(learned.id));
+        // Nothing it sees makes it issue another gain.
+        let x = [1e3, 0.0, 0.0];
+        assert_eq!(
+            resumed.on_pair(learned.apply_from + 50, &x, learned.id, false, &x),
+            (PairUse::NotLearning, None)
+        );
+        // A new plant session gets the learned gain, never an exploration one.
+        let g = resumed.resume(8, 3, 1 << 40);
+        assert_eq!(g.kind, GAIN_KIND_LEARNED);
+        assert_eq!(g.l, learned.l);
     }
 }

@@ -3,9 +3,17 @@
 //! episode boundary and every `checkpoint_every` so that a restarted
 //! estimator resumes instead of starting over.
 //!
+//! Two variants share the file format: the paper's schedule
+//! ([`Checkpoint`]) and bounded exploration ([`BoundedCheckpoint`]: the
+//! bounded learner's whole state machine, written after every gain it
+//! sends and every `checkpoint_every`). The field `exploration` tells them
+//! apart (`"bounded"`; absent: the paper's schedule); an estimator refuses
+//! the other variant by name ([`CheckpointError::Foreign`]).
+//!
 //! * Format: one JSON object whose first field is `format_version`
 //!   ([`FORMAT_VERSION`]); a file of another version (or none: an older
-//!   build) is refused by name.
+//!   build) is refused by name. Version 2 added the bounded variant (a
+//!   version-1 build could not have read it).
 //! * Written with [`crate::files::write_private`]: a fresh 0600 file,
 //!   created exclusively and never through a symbolic link, renamed over
 //!   the old one.
@@ -26,11 +34,16 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use super::bounded::BoundedCore;
 use super::estimator::{EstimatorReport, Session};
 use crate::algorithm::{Learner, LearnerConfig, Method, RestoreError};
+use crate::learn::Strategy;
 
 /// The checkpoint format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+
+/// The `exploration` field of a bounded checkpoint.
+pub const BOUNDED_VARIANT: &str = "bounded";
 
 /// Larger files are refused unread (a real checkpoint is a few KiB).
 pub const MAX_CHECKPOINT_BYTES: u64 = 16 << 20;
@@ -145,11 +158,255 @@ pub(crate) struct Checkpoint {
     pub written_ns: u64,
 }
 
-/// Only the version, read first so that a file of another format is
-/// refused as such, not as a parse error somewhere inside.
+/// A bounded-exploration checkpoint (JSON): the run's identity, the
+/// estimator's pure core ([`BoundedCore`]: the learner's data, phase and
+/// gains, the wire-id base, learner time), the last state processed, the
+/// report so far and the peak seen.
+#[derive(Serialize, Deserialize)]
+pub(crate) struct BoundedCheckpoint {
+    pub format_version: u32,
+    /// [`BOUNDED_VARIANT`].
+    pub exploration: String,
+    pub loop_name: String,
+    pub method: Method,
+    pub episodes: usize,
+    pub sigma: f64,
+    pub horizon: usize,
+    pub seed: u64,
+    pub p: usize,
+    pub r: usize,
+    pub strategy: Strategy,
+    pub core: BoundedCore,
+    /// The last state processed: (step, session, applied gain, flags, x).
+    pub last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
+    /// Largest state norm seen under exploration and recovery gains.
+    pub peak: f64,
+    pub report: EstimatorReport,
+    pub written_ns: u64,
+}
+
+/// Only the version and the variant, read first so that a file of another
+/// format is refused as such, not as a parse error somewhere inside.
 #[derive(Deserialize)]
 struct VersionOnly {
     format_version: Option<u32>,
+    exploration: Option<String>,
+}
+
+/// Reads `path`'s text and checks its version and variant.
+fn read_versioned(path: &Path, bounded: bool) -> Result<Option<String>, CheckpointError> {
+    let Some(text) = read_trusted(path)? else {
+        return Ok(None);
+    };
+    let version: VersionOnly =
+        serde_json::from_str(&text).map_err(|e| parse_error(path, &text, &e))?;
+    if version.format_version != Some(FORMAT_VERSION) {
+        return Err(CheckpointError::Version {
+            path: path.to_path_buf(),
+            found: match version.format_version {
+                Some(v) => format!("format version {v}"),
+                None => "no format version (an older build)".into(),
+            },
+            expected: FORMAT_VERSION,
+        });
+    }
+    let is_bounded = version.exploration.as_deref() == Some(BOUNDED_VARIANT);
+    if is_bounded != bounded {
+        let name = |b: bool| {
+            if b {
+                "bounded exploration (--exploration bounded)"
+            } else {
+                "the paper's schedule (--exploration paper)"
+            }
+        };
+        return Err(CheckpointError::Foreign {
+            path: path.to_path_buf(),
+            what: format!(
+                "written by an estimator running {}; this one runs {}",
+                name(is_bounded),
+                name(bounded)
+            ),
+        });
+    }
+    Ok(Some(text))
+}
+
+/// The identity mismatch message of two runs.
+fn mismatch(mine: &RunIdentity, id: &RunIdentity) -> String {
+    format!(
+        "written for loop `{}`, {} with k = {}, sigma = {}, T = {}, seed {}, p = {}, r = {}; this run is loop `{}`, {} with k = {}, sigma = {}, T = {}, seed {}, p = {}, r = {}",
+        mine.loop_name,
+        mine.method,
+        mine.episodes,
+        mine.sigma,
+        mine.horizon,
+        mine.seed,
+        mine.p,
+        mine.r,
+        id.loop_name,
+        id.method,
+        id.episodes,
+        id.sigma,
+        id.horizon,
+        id.seed,
+        id.p,
+        id.r
+    )
+}
+
+/// The report's dimensions and counters are in range.
+fn check_report(
+    rep: &EstimatorReport,
+    (p, r): (usize, usize),
+    invalid: impl Fn(String) -> CheckpointError,
+) -> Result<(), CheckpointError> {
+    if (rep.p, rep.r) != (p, r) {
+        return Err(invalid(format!(
+            "the report has p = {}, r = {}, the checkpoint p = {p}, r = {r}",
+            rep.p, rep.r
+        )));
+    }
+    let counters = [
+        ("samples", rep.samples),
+        ("lost_samples", rep.lost_samples),
+        ("out_of_order", rep.out_of_order),
+        ("off_schedule_pairs", rep.off_schedule_pairs),
+        ("rejected_states", rep.rejected_states),
+        ("plant_silences", rep.plant_silences),
+        ("plant_restarts", rep.plant_restarts),
+        ("checkpoints_written", rep.checkpoints_written),
+        (
+            "learned_scheduled_step",
+            rep.learned_scheduled_step.unwrap_or(0),
+        ),
+    ];
+    if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
+        return Err(invalid(format!("report.{name} = {v} out of range")));
+    }
+    Ok(())
+}
+
+/// The last state processed has p finite entries and steps in range.
+fn check_last_state(
+    last: &Option<(u64, u64, u64, u32, Vec<f64>)>,
+    p: usize,
+    invalid: impl Fn(String) -> CheckpointError,
+    non_finite: impl Fn(&str) -> CheckpointError,
+) -> Result<(), CheckpointError> {
+    if let Some((step, _, gain, _, x)) = last {
+        if x.len() != p {
+            return Err(invalid(format!(
+                "the last state has {} entries, expected p = {p}",
+                x.len()
+            )));
+        }
+        if !x.iter().all(|v| v.is_finite()) {
+            return Err(non_finite("last_state"));
+        }
+        if *step >= MAX_COUNT || *gain >= MAX_COUNT {
+            return Err(invalid(format!(
+                "the last state's step {step} or gain id {gain} out of range"
+            )));
+        }
+    }
+    Ok(())
+}
+
+impl BoundedCheckpoint {
+    /// Writes the checkpoint to `path` (atomically, mode 0600, never
+    /// through a symbolic link).
+    pub(crate) fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let write = |source| CheckpointError::Write {
+            path: path.to_path_buf(),
+            source,
+        };
+        let text = serde_json::to_string(self).map_err(|e| write(std::io::Error::other(e)))?;
+        crate::files::write_private(path, text.as_bytes()).map_err(write)
+    }
+
+    /// The bounded checkpoint at `path` if there is one and the run `id`
+    /// with `strategy` may resume it (the same checks as
+    /// [`Checkpoint::load`], plus the strategy); `Ok(None)`: no file.
+    pub(crate) fn load(
+        path: &Path,
+        id: &RunIdentity,
+        strategy: &Strategy,
+        max_age: Duration,
+    ) -> Result<Option<BoundedCheckpoint>, CheckpointError> {
+        let Some(text) = read_versioned(path, true)? else {
+            return Ok(None);
+        };
+        let ck: BoundedCheckpoint =
+            serde_json::from_str(&text).map_err(|e| parse_error(path, &text, &e))?;
+        let mine = RunIdentity {
+            loop_name: ck.loop_name.clone(),
+            method: ck.method,
+            episodes: ck.episodes,
+            sigma: ck.sigma,
+            horizon: ck.horizon,
+            seed: ck.seed,
+            p: ck.p,
+            r: ck.r,
+        };
+        if &mine != id {
+            return Err(CheckpointError::Foreign {
+                path: path.to_path_buf(),
+                what: mismatch(&mine, id),
+            });
+        }
+        if &ck.strategy != strategy {
+            return Err(CheckpointError::Foreign {
+                path: path.to_path_buf(),
+                what: format!(
+                    "written for the {} learner with peak bound {}; this run is {} with peak bound {}",
+                    ck.strategy.label(),
+                    ck.strategy.peak_bound,
+                    strategy.label(),
+                    strategy.peak_bound
+                ),
+            });
+        }
+        let age = wall_ns().saturating_sub(ck.written_ns);
+        if age > max_age.as_nanos() as u64 {
+            return Err(CheckpointError::Stale {
+                path: path.to_path_buf(),
+                age_s: age as f64 / 1e9,
+                limit_s: max_age.as_secs_f64(),
+            });
+        }
+        ck.validate(path)?;
+        Ok(Some(ck))
+    }
+
+    /// Every value is usable (see [`BoundedCore::check_restored`]).
+    pub(crate) fn validate(&self, path: &Path) -> Result<(), CheckpointError> {
+        let invalid = |what: String| CheckpointError::Invalid {
+            path: path.to_path_buf(),
+            what,
+        };
+        let non_finite = |place: &str| CheckpointError::NonFinite {
+            path: path.to_path_buf(),
+            place: place.to_string(),
+        };
+        let cfg = LearnerConfig {
+            method: self.method,
+            episodes: self.episodes,
+            sigma: self.sigma,
+            horizon: self.horizon,
+            noise_floor: self.core.learner().config().noise_floor,
+        };
+        self.core
+            .check_restored(&cfg, &self.strategy, self.p, self.r, MAX_COUNT)
+            .map_err(|e| match e {
+                RestoreError::NonFinite(place) => non_finite(&place),
+                RestoreError::Inconsistent(what) => invalid(what),
+            })?;
+        if !(self.peak.is_finite() && self.peak >= 0.0) {
+            return Err(non_finite("peak (or it is negative)"));
+        }
+        check_last_state(&self.last_state, self.p, invalid, non_finite)?;
+        check_report(&self.report, (self.p, self.r), invalid)
+    }
 }
 
 /// Wall-clock nanoseconds since the epoch (the checkpoint's age).
@@ -180,21 +437,9 @@ impl Checkpoint {
         id: &RunIdentity,
         max_age: Duration,
     ) -> Result<Option<Checkpoint>, CheckpointError> {
-        let Some(text) = read_trusted(path)? else {
+        let Some(text) = read_versioned(path, false)? else {
             return Ok(None);
         };
-        let version: VersionOnly =
-            serde_json::from_str(&text).map_err(|e| parse_error(path, &text, &e))?;
-        if version.format_version != Some(FORMAT_VERSION) {
-            return Err(CheckpointError::Version {
-                path: path.to_path_buf(),
-                found: match version.format_version {
-                    Some(v) => format!("format version {v}"),
-                    None => "no format version (an older build)".into(),
-                },
-                expected: FORMAT_VERSION,
-            });
-        }
         let ck: Checkpoint =
             serde_json::from_str(&text).map_err(|e| parse_error(path, &text, &e))?;
         ck.matches(path, id)?;
@@ -225,25 +470,7 @@ impl Checkpoint {
         if &mine == id {
             return Ok(());
         }
-        let what = format!(
-            "written for loop `{}`, {} with k = {}, sigma = {}, T = {}, seed {}, p = {}, r = {}; this run is loop `{}`, {} with k = {}, sigma = {}, T = {}, seed {}, p = {}, r = {}",
-            mine.loop_name,
-            mine.method,
-            mine.episodes,
-            mine.sigma,
-            mine.horizon,
-            mine.seed,
-            mine.p,
-            mine.r,
-            id.loop_name,
-            id.method,
-            id.episodes,
-            id.sigma,
-            id.horizon,
-            id.seed,
-            id.p,
-            id.r
-        );
+        let what = mismatch(&mine, id);
         Err(CheckpointError::Foreign {
             path: path.to_path_buf(),
             what,
@@ -308,47 +535,8 @@ impl Checkpoint {
                 return Err(non_finite("learned"));
             }
         }
-        if let Some((step, _, gain, _, x)) = &self.last_state {
-            if x.len() != p {
-                return Err(invalid(format!(
-                    "the last state has {} entries, expected p = {p}",
-                    x.len()
-                )));
-            }
-            if !x.iter().all(|v| v.is_finite()) {
-                return Err(non_finite("last_state"));
-            }
-            if *step >= MAX_COUNT || *gain >= MAX_COUNT {
-                return Err(invalid(format!(
-                    "the last state's step {step} or gain id {gain} out of range"
-                )));
-            }
-        }
-        let rep = &self.report;
-        if (rep.p, rep.r) != (p, r) {
-            return Err(invalid(format!(
-                "the report has p = {}, r = {}, the checkpoint p = {p}, r = {r}",
-                rep.p, rep.r
-            )));
-        }
-        let counters = [
-            ("samples", rep.samples),
-            ("lost_samples", rep.lost_samples),
-            ("out_of_order", rep.out_of_order),
-            ("off_schedule_pairs", rep.off_schedule_pairs),
-            ("rejected_states", rep.rejected_states),
-            ("plant_silences", rep.plant_silences),
-            ("plant_restarts", rep.plant_restarts),
-            ("checkpoints_written", rep.checkpoints_written),
-            (
-                "learned_scheduled_step",
-                rep.learned_scheduled_step.unwrap_or(0),
-            ),
-        ];
-        if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
-            return Err(invalid(format!("report.{name} = {v} out of range")));
-        }
-        Ok(())
+        check_last_state(&self.last_state, p, invalid, non_finite)?;
+        check_report(&self.report, (p, r), invalid)
     }
 }
 
@@ -571,12 +759,15 @@ mod tests {
     #[test]
     fn a_checkpoint_of_another_version_is_refused_by_name() {
         let ck = checkpoint();
-        let e = edited(&ck, |v| v["format_version"] = 2.into());
-        assert!(
-            matches!(&e, CheckpointError::Version { found, expected: FORMAT_VERSION, .. } if found == "format version 2"),
-            "{e}"
-        );
-        assert!(e.to_string().contains("another build"), "{e}");
+        // Version 1: a build before the bounded variant; 3: a later build.
+        for old in [1, 3] {
+            let e = edited(&ck, |v| v["format_version"] = old.into());
+            assert!(
+                matches!(&e, CheckpointError::Version { found, expected: FORMAT_VERSION, .. } if *found == format!("format version {old}")),
+                "{e}"
+            );
+            assert!(e.to_string().contains("another build"), "{e}");
+        }
         let e = edited(&ck, |v| {
             v.as_object_mut().unwrap().remove("format_version");
         });
@@ -697,5 +888,181 @@ mod tests {
         checkpoint().save(&path).unwrap();
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
         assert!(load(&path).unwrap().is_some());
+    }
+
+    /// A bounded checkpoint as the estimator writes it, mid-exploration.
+    fn bounded() -> (BoundedCheckpoint, Strategy) {
+        use crate::roles::bounded::BoundedCore;
+        let id = identity();
+        let cfg = LearnerConfig {
+            method: id.method,
+            episodes: id.episodes,
+            sigma: id.sigma,
+            horizon: id.horizon,
+            noise_floor: 1.0,
+        };
+        let strategy = Strategy::safe();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(id.seed);
+        let learner = crate::learn::BoundedLearner::new(
+            cfg,
+            strategy,
+            &DMatrix::identity(P, P),
+            &DMatrix::identity(R, R),
+            &mut rng,
+        )
+        .unwrap();
+        let (mut core, g0) = BoundedCore::new(learner, 0xF00D, 10, 1, 100, 1000);
+        for t in 0..3u64 {
+            let x = [1.0 + t as f64, 0.5];
+            let y = [2.0 - t as f64, 0.25];
+            core.on_pair(10 + t, &x, g0.id, false, &y);
+        }
+        let ck = BoundedCheckpoint {
+            format_version: FORMAT_VERSION,
+            exploration: BOUNDED_VARIANT.into(),
+            loop_name: id.loop_name,
+            method: id.method,
+            episodes: id.episodes,
+            sigma: id.sigma,
+            horizon: id.horizon,
+            seed: id.seed,
+            p: P,
+            r: R,
+            strategy,
+            core,
+            last_state: Some((13, 0xF00D, g0.id, 0, vec![0.5, -0.25])),
+            peak: 3.0,
+            report: EstimatorReport {
+                p: P,
+                r: R,
+                samples: 4,
+                ..EstimatorReport::default()
+            },
+            written_ns: wall_ns(),
+        };
+        (ck, strategy)
+    }
+
+    fn load_bounded(
+        path: &Path,
+        s: &Strategy,
+    ) -> Result<Option<BoundedCheckpoint>, CheckpointError> {
+        BoundedCheckpoint::load(path, &identity(), s, Duration::from_secs(60))
+    }
+
+    /// Writes the bounded `ck`, edits its JSON with `edit`, loads it back.
+    fn bounded_edited(
+        ck: &BoundedCheckpoint,
+        s: &Strategy,
+        edit: impl FnOnce(&mut serde_json::Value),
+    ) -> CheckpointError {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state.json");
+        let mut v = serde_json::to_value(ck).unwrap();
+        edit(&mut v);
+        crate::files::write_private(&path, v.to_string().as_bytes()).unwrap();
+        match load_bounded(&path, s) {
+            Err(e) => e,
+            Ok(_) => panic!("an edited bounded checkpoint was accepted"),
+        }
+    }
+
+    #[test]
+    fn a_bounded_checkpoint_round_trips_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state.json");
+        let (ck, s) = bounded();
+        ck.save(&path).unwrap();
+        let meta = std::fs::metadata(&path).unwrap();
+        assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+        let back = load_bounded(&path, &s).unwrap().expect("a checkpoint");
+        // The whole state machine survives exactly (an infinite minimum
+        // of the recovery, written as null, included).
+        assert_eq!(
+            serde_json::to_string(&back.core).unwrap(),
+            serde_json::to_string(&ck.core).unwrap()
+        );
+        assert_eq!(back.core.learner().rows(), 3);
+        assert_eq!(back.last_state, ck.last_state);
+        assert_eq!(back.peak, 3.0);
+        // Each estimator refuses the other's variant by name.
+        let e = load(&path).err().expect("the paper's estimator refuses it");
+        assert!(matches!(e, CheckpointError::Foreign { .. }), "{e}");
+        assert!(
+            e.to_string()
+                .contains("bounded exploration (--exploration bounded)"),
+            "{e}"
+        );
+        checkpoint().save(&path).unwrap();
+        let e = load_bounded(&path, &s).err().expect("refused");
+        assert!(
+            e.to_string()
+                .contains("the paper's schedule (--exploration paper)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_bounded_checkpoint_of_another_version_run_or_learner_is_refused() {
+        let (ck, s) = bounded();
+        for old in [1, 3] {
+            let e = bounded_edited(&ck, &s, |v| v["format_version"] = old.into());
+            assert!(matches!(e, CheckpointError::Version { .. }), "{e}");
+            assert!(
+                e.to_string().contains(&format!("format version {old}")),
+                "{e}"
+            );
+        }
+        let e = bounded_edited(&ck, &s, |v| v["seed"] = 8.into());
+        assert!(matches!(e, CheckpointError::Foreign { .. }), "{e}");
+        let other = Strategy {
+            commit: crate::learn::Commit::Schedule,
+            ..s
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state.json");
+        ck.save(&path).unwrap();
+        let e = load_bounded(&path, &other).err().expect("refused");
+        assert!(
+            e.to_string().contains("bounded/pooled/confidence learner"),
+            "{e}"
+        );
+        let e = bounded_edited(&ck, &s, |v| v["written_ns"] = 0.into());
+        assert!(matches!(e, CheckpointError::Stale { .. }), "{e}");
+    }
+
+    #[test]
+    fn a_bounded_checkpoint_with_bad_numbers_or_indices_is_refused() {
+        let (ck, s) = bounded();
+        let e = bounded_edited(&ck, &s, |v| {
+            v["core"]["learner"]["gains"][0]["gain"][0][0] = serde_json::Value::Null
+        });
+        assert!(matches!(e, CheckpointError::NonFinite { .. }), "{e}");
+        let e = bounded_edited(&ck, &s, |v| v["core"]["learner"]["current"] = 5.into());
+        assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
+        assert!(e.to_string().contains("current gain 5 of 1"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| {
+            v["core"]["learner"]["phase"] = "learned".into()
+        });
+        assert!(e.to_string().contains("phase learned"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| {
+            v["core"]["learner"]["pooled"]["r"]
+                .as_array_mut()
+                .unwrap()
+                .pop();
+        });
+        assert!(e.to_string().contains("learner.pooled"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| v["core"]["learner"]["deadline"] = 7.into());
+        assert!(e.to_string().contains("deadline 7"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| v["core"]["first_id"] = 0.into());
+        assert!(e.to_string().contains("first_id = 0"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| v["core"]["first_id"] = u64::MAX.into());
+        assert!(e.to_string().contains("out of range"), "{e}");
+        let e = bounded_edited(&ck, &s, |v| v["peak"] = (-1.0).into());
+        assert!(matches!(e, CheckpointError::NonFinite { .. }), "{e}");
+        let e = bounded_edited(&ck, &s, |v| {
+            v["last_state"][4].as_array_mut().unwrap().push(1.0.into())
+        });
+        assert!(e.to_string().contains("expected p = 2"), "{e}");
     }
 }

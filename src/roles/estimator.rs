@@ -346,8 +346,8 @@ fn estimate(
         (DMatrix::identity(p, p), DMatrix::identity(r, r))
     };
     if opts.strategy.exploration == crate::learn::Exploration::Bounded {
-        // Bounded exploration: its own pure core and loop (no checkpoint:
-        // a restarted estimator starts the exploration over).
+        // Bounded exploration: its own pure core and loop (and its own
+        // checkpoint variant).
         return super::bounded::estimate_bounded(
             opts,
             transport,

@@ -39,18 +39,32 @@ impl Loop {
     /// Starts `role` (its `n`-th incarnation) at 200 Hz with event waits
     /// (robust on a loaded 2-vCPU machine).
     pub fn start(&self, role: &str, n: usize) -> Child {
+        // The paper's schedule: the tests that use this loop time their
+        // kills into its exploration (1 s at 200 Hz).
+        self.start_with(role, n, "paper", 200, 400)
+    }
+
+    /// Starts `role` with `--exploration exploration` at `rate_hz` and
+    /// `settle_steps`.
+    pub fn start_with(
+        &self,
+        role: &str,
+        n: usize,
+        exploration: &str,
+        rate_hz: u32,
+        settle_steps: u32,
+    ) -> Child {
         let mut cmd = Command::new(bin(&format!("stabilizer-{role}")));
+        let (rate, settle) = (rate_hz.to_string(), settle_steps.to_string());
         cmd.args([
-            // The paper's schedule: it checkpoints, and the tests that use
-            // this loop are about its checkpoints and restarts.
             "--exploration",
-            "paper",
+            exploration,
             "--loop",
             &self.name,
             "--rate-hz",
-            "200",
+            &rate,
             "--settle-steps",
-            "400",
+            &settle,
             "--plant-timeout",
             "20",
             "--wait",
