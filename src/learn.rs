@@ -367,6 +367,11 @@ pub struct Counts {
     /// Episodes added after a failed fit at the commit.
     pub extensions: usize,
     pub redraws: usize,
+    /// Exploration draws redrawn because the estimate predicted they would
+    /// not grow to the bound within an episode
+    /// ([`BoundedLearner::growth_floor`]).
+    #[serde(default)]
+    pub slow_draws: usize,
     pub dropped_nonfinite: usize,
     /// Pairs whose gain id the learner never issued (not fitted).
     pub unknown_gain: usize,
@@ -420,6 +425,10 @@ mod inf_as_null {
         Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
     }
 }
+
+/// Slow exploration draws (see [`BoundedLearner::growth_floor`]) at most per
+/// episode; then the fastest of them is taken.
+const MAX_SLOW_DRAWS: usize = 50;
 
 /// SplitMix64 finalizer.
 pub(crate) fn splitmix(mut z: u64) -> u64 {
@@ -673,6 +682,7 @@ impl BoundedLearner {
         .iter()
         .any(|v| *v > max_gains)
             || n.redraws > max_gains * MAX_REDRAWS
+            || n.slow_draws > max_gains * MAX_SLOW_DRAWS
         {
             return Err(Inconsistent(format!(
                 "counts out of range for T = {horizon}: {n:?}"
@@ -770,6 +780,14 @@ impl BoundedLearner {
             self.strategy.peak_bound
         };
         (p * self.cfg.noise_floor).log2()
+    }
+
+    /// The per-step growth an exploration gain needs to take the state
+    /// from the recovery level to the peak bound within an episode's row
+    /// cap: `(P noise / recovery level)^(1 / cap)` (>= 1).
+    pub fn growth_floor(&self) -> f64 {
+        let ratio = self.strategy.peak_bound * self.cfg.noise_floor / self.recovery_level();
+        ratio.max(1.0).powf(1.0 / self.episode_cap() as f64)
     }
 
     /// The recovery target, `3 sqrt(p) noise_floor`.
@@ -920,28 +938,56 @@ impl BoundedLearner {
             let z: f64 = StandardNormal.sample(&mut rng);
             sigma * z
         };
-        let gain = match self.cfg.method {
-            Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |_, _| normal()),
-            Method::Sp => {
-                let mut found = None;
-                for _ in 0..MAX_REDRAWS {
-                    let theta = DMatrix::from_fn(p, p + r, |_, _| normal());
-                    match lqr_from_theta(&theta, &self.q_cost, &self.r_cost) {
-                        Ok(sol) => {
-                            found = Some(sol.l);
-                            break;
+        // With an estimate, a draw predicted not to grow fast enough to
+        // reach the bound within the episode would spend its episode at the
+        // noise level, where its rows carry little information: redraw it.
+        let est = (self.counts.episodes >= min_episodes(p, r))
+            .then(|| self.fit().ok().map(|(th, _)| th))
+            .flatten();
+        let grow = self.growth_floor();
+        let mut best: Option<(f64, DMatrix<f64>)> = None;
+        let mut slow = 0;
+        let gain = loop {
+            let gain = match self.cfg.method {
+                Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |_, _| normal()),
+                Method::Sp => {
+                    let mut found = None;
+                    for _ in 0..MAX_REDRAWS {
+                        let theta = DMatrix::from_fn(p, p + r, |_, _| normal());
+                        match lqr_from_theta(&theta, &self.q_cost, &self.r_cost) {
+                            Ok(sol) => {
+                                found = Some(sol.l);
+                                break;
+                            }
+                            Err(_) => self.counts.redraws += 1,
                         }
-                        Err(_) => self.counts.redraws += 1,
                     }
-                }
-                match found {
-                    Some(l) => l,
-                    None => {
-                        return self.fail(format!(
+                    match found {
+                        Some(l) => l,
+                        None => {
+                            return self.fail(format!(
                             "SP: {MAX_REDRAWS} random parameters in a row had no stabilizing Riccati solution for episode {episode}; sigma = {sigma} may be degenerate"
                         ));
+                        }
                     }
                 }
+            };
+            let Some(th) = &est else {
+                break gain;
+            };
+            let rho =
+                spectral_radius(&(th.columns(0, p) + th.columns(p, r) * &gain)).unwrap_or(0.0);
+            if rho >= grow {
+                break gain;
+            }
+            self.counts.slow_draws += 1;
+            slow += 1;
+            if best.as_ref().is_none_or(|(b, _)| rho > *b) {
+                best = Some((rho, gain));
+            }
+            if slow >= MAX_SLOW_DRAWS {
+                // None grows fast enough: the fastest of them.
+                break best.map(|(_, g)| g).unwrap_or_else(|| DMatrix::zeros(r, p));
             }
         };
         self.phase = Phase::Exploring { episode };
@@ -1172,6 +1218,63 @@ mod tests {
             }
         }
         (l, peak, kinds)
+    }
+
+    #[test]
+    fn exploration_gains_drawn_with_an_estimate_are_predicted_to_reach_the_bound() {
+        let sys = System::paper();
+        let s = Strategy {
+            commit: Commit::Schedule,
+            ..Strategy::safe()
+        };
+        let mut checked = 0;
+        let mut redrawn = 0;
+        for seed in 0..20 {
+            let cfg = LearnerConfig {
+                method: Method::Sp,
+                ..cfg(50)
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut l = BoundedLearner::new(cfg, s, &sys.q, &sys.r, &mut rng).unwrap();
+            // Episode cap 12 rows: from 3 sqrt(3) to 1e3 is a factor of 1.55
+            // per step.
+            let floor = l.growth_floor();
+            assert!((floor - (1e3 / (3.0 * 3f64.sqrt())).powf(1.0 / 12.0)).abs() < 1e-12);
+            let mut plant = SimPlant::new(&sys);
+            let mut id = l.current();
+            let mut d = plant.closed_loop(l.gain(id).unwrap());
+            let mut prev = plant.state().clone();
+            for t in 0..150u64 {
+                plant.step_closed_loop(&d, &mut rng);
+                let next = plant.state().clone();
+                let slow_before = l.counts().slow_draws;
+                if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+                    id = new;
+                    d = plant.closed_loop(l.gain(id).unwrap());
+                    let slow = l.counts().slow_draws - slow_before;
+                    redrawn += slow;
+                    if l.gains()[id].kind == GainKind::Exploration
+                        && l.counts().episodes >= min_episodes(3, 3)
+                        && slow < MAX_SLOW_DRAWS
+                    {
+                        // The draw was made from exactly this fit.
+                        let (th, _) = l.fit().unwrap();
+                        let g = l.gain(id).unwrap();
+                        let rho =
+                            spectral_radius(&(th.columns(0, 3) + th.columns(3, 3) * g)).unwrap();
+                        assert!(rho >= floor, "seed {seed}: rho {rho} < {floor}");
+                        checked += 1;
+                    }
+                }
+                prev = next;
+                if l.is_done() {
+                    break;
+                }
+            }
+            assert_eq!(l.phase(), Phase::Learned, "seed {seed}");
+        }
+        assert!(checked >= 20, "{checked} draws checked");
+        assert!(redrawn > 0, "some SP draws were too slow and redrawn");
     }
 
     #[test]
