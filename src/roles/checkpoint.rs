@@ -12,8 +12,7 @@
 //!
 //! * Format: one JSON object whose first field is `format_version`
 //!   ([`FORMAT_VERSION`]); a file of another version (or none: an older
-//!   build) is refused by name. Version 2 added the bounded variant (a
-//!   version-1 build could not have read it).
+//!   build) is refused by name.
 //! * Written with [`crate::files::write_private`]: a fresh 0600 file,
 //!   created exclusively and never through a symbolic link, renamed over
 //!   the old one.
@@ -35,12 +34,16 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::bounded::BoundedCore;
-use super::estimator::{EstimatorReport, Session};
+use super::estimator::EstimatorReport;
+use super::paper::{LastState, PaperState, Phase, Session};
 use crate::algorithm::{Learner, LearnerConfig, Method, RestoreError};
 use crate::learn::Strategy;
 
-/// The checkpoint format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 2;
+/// The checkpoint format this build writes and reads. Version 2: the
+/// core's phase and the report's counters instead of the whole report.
+/// Version 3: the bounded variant ([`BoundedCheckpoint`]; a version-2
+/// build could not have read it).
+pub const FORMAT_VERSION: u32 = 3;
 
 /// The `exploration` field of a bounded checkpoint.
 pub const BOUNDED_VARIANT: &str = "bounded";
@@ -151,17 +154,79 @@ pub(crate) struct Checkpoint {
     pub r: usize,
     pub learner: Learner,
     pub session: Session,
-    pub learned: Option<Vec<f64>>,
+    pub phase: Phase,
+    /// Step the final gain was scheduled for.
+    pub final_scheduled: Option<u64>,
     /// The last state processed: (step, session, applied gain, flags, x).
     pub last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
-    pub report: EstimatorReport,
+    pub counters: Counters,
     pub written_ns: u64,
+}
+
+/// The tallies of the run so far that a resumed estimator continues (the
+/// report's counters and the switch's timing); nothing the estimator
+/// decides on.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Counters {
+    pub samples: u64,
+    pub lost_samples: u64,
+    pub out_of_order: u64,
+    pub off_schedule_pairs: u64,
+    pub rejected_states: u64,
+    pub plant_silences: u64,
+    pub plant_restarts: u64,
+    pub checkpoints_written: u64,
+    pub schedule_start: u64,
+    pub switch_step: Option<u64>,
+    pub last_sample_ns: Option<u64>,
+    pub last_sample_seen_ns: Option<u64>,
+    pub learned_published_ns: Option<u64>,
+    pub fit_ns: Option<u64>,
+}
+
+impl Counters {
+    pub(crate) fn of(r: &EstimatorReport) -> Self {
+        Counters {
+            samples: r.samples,
+            lost_samples: r.lost_samples,
+            out_of_order: r.out_of_order,
+            off_schedule_pairs: r.off_schedule_pairs,
+            rejected_states: r.rejected_states,
+            plant_silences: r.plant_silences,
+            plant_restarts: r.plant_restarts,
+            checkpoints_written: r.checkpoints_written,
+            schedule_start: r.schedule_start,
+            switch_step: r.switch_step,
+            last_sample_ns: r.last_sample_ns,
+            last_sample_seen_ns: r.last_sample_seen_ns,
+            learned_published_ns: r.learned_published_ns,
+            fit_ns: r.fit_ns,
+        }
+    }
+
+    /// Continues these tallies in `r`.
+    pub(crate) fn restore_into(&self, r: &mut EstimatorReport) {
+        r.samples = self.samples;
+        r.lost_samples = self.lost_samples;
+        r.out_of_order = self.out_of_order;
+        r.off_schedule_pairs = self.off_schedule_pairs;
+        r.rejected_states = self.rejected_states;
+        r.plant_silences = self.plant_silences;
+        r.plant_restarts = self.plant_restarts;
+        r.checkpoints_written = self.checkpoints_written;
+        r.schedule_start = self.schedule_start;
+        r.switch_step = self.switch_step;
+        r.last_sample_ns = self.last_sample_ns;
+        r.last_sample_seen_ns = self.last_sample_seen_ns;
+        r.learned_published_ns = self.learned_published_ns;
+        r.fit_ns = self.fit_ns;
+    }
 }
 
 /// A bounded-exploration checkpoint (JSON): the run's identity, the
 /// estimator's pure core ([`BoundedCore`]: the learner's data, phase and
 /// gains, the wire-id base, learner time), the last state processed, the
-/// report so far and the peak seen.
+/// report's tallies so far and the peak seen.
 #[derive(Serialize, Deserialize)]
 pub(crate) struct BoundedCheckpoint {
     pub format_version: u32,
@@ -181,7 +246,7 @@ pub(crate) struct BoundedCheckpoint {
     pub last_state: Option<(u64, u64, u64, u32, Vec<f64>)>,
     /// Largest state norm seen under exploration and recovery gains.
     pub peak: f64,
-    pub report: EstimatorReport,
+    pub counters: Counters,
     pub written_ns: u64,
 }
 
@@ -254,18 +319,11 @@ fn mismatch(mine: &RunIdentity, id: &RunIdentity) -> String {
     )
 }
 
-/// The report's dimensions and counters are in range.
-fn check_report(
-    rep: &EstimatorReport,
-    (p, r): (usize, usize),
+/// The report's tallies are in range.
+fn check_counters(
+    rep: &Counters,
     invalid: impl Fn(String) -> CheckpointError,
 ) -> Result<(), CheckpointError> {
-    if (rep.p, rep.r) != (p, r) {
-        return Err(invalid(format!(
-            "the report has p = {}, r = {}, the checkpoint p = {p}, r = {r}",
-            rep.p, rep.r
-        )));
-    }
     let counters = [
         ("samples", rep.samples),
         ("lost_samples", rep.lost_samples),
@@ -275,13 +333,11 @@ fn check_report(
         ("plant_silences", rep.plant_silences),
         ("plant_restarts", rep.plant_restarts),
         ("checkpoints_written", rep.checkpoints_written),
-        (
-            "learned_scheduled_step",
-            rep.learned_scheduled_step.unwrap_or(0),
-        ),
+        ("schedule_start", rep.schedule_start),
+        ("switch_step", rep.switch_step.unwrap_or(0)),
     ];
     if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
-        return Err(invalid(format!("report.{name} = {v} out of range")));
+        return Err(invalid(format!("counters.{name} = {v} out of range")));
     }
     Ok(())
 }
@@ -405,7 +461,7 @@ impl BoundedCheckpoint {
             return Err(non_finite("peak (or it is negative)"));
         }
         check_last_state(&self.last_state, self.p, invalid, non_finite)?;
-        check_report(&self.report, (self.p, self.r), invalid)
+        check_counters(&self.counters, invalid)
     }
 }
 
@@ -418,6 +474,51 @@ pub(crate) fn wall_ns() -> u64 {
 }
 
 impl Checkpoint {
+    /// The checkpoint of run `id` at this point: the core's state and the
+    /// report's tallies.
+    pub(crate) fn new(id: &RunIdentity, state: PaperState, report: &EstimatorReport) -> Self {
+        Checkpoint {
+            format_version: FORMAT_VERSION,
+            loop_name: id.loop_name.clone(),
+            method: id.method,
+            episodes: id.episodes,
+            sigma: id.sigma,
+            horizon: id.horizon,
+            seed: id.seed,
+            p: id.p,
+            r: id.r,
+            learner: state.learner,
+            session: state.session,
+            phase: state.phase,
+            final_scheduled: state.final_scheduled,
+            last_state: state
+                .last
+                .map(|l| (l.step, l.session, l.applied_gain_id, l.flags, l.x)),
+            counters: Counters::of(report),
+            written_ns: wall_ns(),
+        }
+    }
+
+    /// The core's state saved here.
+    pub(crate) fn state(&self) -> PaperState {
+        PaperState {
+            learner: self.learner.clone(),
+            session: self.session.clone(),
+            phase: self.phase.clone(),
+            last: self
+                .last_state
+                .clone()
+                .map(|(step, session, applied_gain_id, flags, x)| LastState {
+                    step,
+                    session,
+                    applied_gain_id,
+                    flags,
+                    x,
+                }),
+            final_scheduled: self.final_scheduled,
+        }
+    }
+
     /// Writes the checkpoint to `path` (atomically, mode 0600, never
     /// through a symbolic link).
     pub(crate) fn save(&self, path: &Path) -> Result<(), CheckpointError> {
@@ -523,20 +624,65 @@ impl Checkpoint {
                 s.base, s.first_id
             )));
         }
-        if let Some(l) = &self.learned {
-            if !l.is_empty() && l.len() != p * r {
+        if let Phase::Learned(fit) = &self.phase {
+            let l = &fit.gain;
+            if l.len() != p * r {
                 return Err(invalid(format!(
                     "the learned gain has {} entries, expected {} (r x p = {r} x {p})",
                     l.len(),
                     p * r
                 )));
             }
-            if !l.iter().all(|v| v.is_finite()) {
-                return Err(non_finite("learned"));
+            let numbers = l
+                .iter()
+                .chain(fit.theta_hat.iter().flatten())
+                .chain(fit.learned_gain.iter().flatten())
+                .chain(fit.riccati_k.iter().flatten())
+                .chain(std::iter::once(&fit.estimated_rho))
+                .chain(fit.predicted_rms_norm.iter());
+            if !numbers.into_iter().all(|v| v.is_finite()) {
+                return Err(non_finite("phase.Learned"));
+            }
+            if let Some(e) = fit.skipped_episodes.iter().find(|e| **e >= k) {
+                return Err(invalid(format!(
+                    "skipped episode {e} out of range for k = {k}"
+                )));
             }
         }
-        check_last_state(&self.last_state, p, invalid, non_finite)?;
-        check_report(&self.report, (p, r), invalid)
+        if let Some((step, _, gain, _, x)) = &self.last_state {
+            if x.len() != p {
+                return Err(invalid(format!(
+                    "the last state has {} entries, expected p = {p}",
+                    x.len()
+                )));
+            }
+            if !x.iter().all(|v| v.is_finite()) {
+                return Err(non_finite("last_state"));
+            }
+            if *step >= MAX_COUNT || *gain >= MAX_COUNT {
+                return Err(invalid(format!(
+                    "the last state's step {step} or gain id {gain} out of range"
+                )));
+            }
+        }
+        let rep = &self.counters;
+        let counters = [
+            ("samples", rep.samples),
+            ("lost_samples", rep.lost_samples),
+            ("out_of_order", rep.out_of_order),
+            ("off_schedule_pairs", rep.off_schedule_pairs),
+            ("rejected_states", rep.rejected_states),
+            ("plant_silences", rep.plant_silences),
+            ("plant_restarts", rep.plant_restarts),
+            ("checkpoints_written", rep.checkpoints_written),
+            ("schedule_start", rep.schedule_start),
+            ("switch_step", rep.switch_step.unwrap_or(0)),
+            ("final_scheduled", self.final_scheduled.unwrap_or(0)),
+        ];
+        if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
+            return Err(invalid(format!("counters.{name} = {v} out of range")));
+        }
+        Ok(())
     }
 }
 
@@ -701,13 +847,12 @@ mod tests {
                 sent: 2,
                 learned_sent: false,
             },
-            learned: None,
+            phase: Phase::Exploring,
+            final_scheduled: None,
             last_state: Some((50, 0xF00D_0000_0000_0003, 1, 0, vec![0.5, -0.25])),
-            report: EstimatorReport {
-                p: P,
-                r: R,
+            counters: Counters {
                 samples: 11,
-                ..EstimatorReport::default()
+                ..Counters::default()
             },
             written_ns: wall_ns(),
         }
@@ -742,7 +887,8 @@ mod tests {
         assert_eq!(back.format_version, FORMAT_VERSION);
         assert_eq!(back.last_state, ck.last_state);
         assert_eq!(back.session.sent, 2);
-        assert_eq!(back.report.samples, 11);
+        assert_eq!(back.counters.samples, 11);
+        assert_eq!(back.state().last.map(|l| l.step), Some(50));
         // The fitted statistics survive exactly.
         assert_eq!(
             serde_json::to_string(&back.learner).unwrap(),
@@ -759,8 +905,8 @@ mod tests {
     #[test]
     fn a_checkpoint_of_another_version_is_refused_by_name() {
         let ck = checkpoint();
-        // Version 1: a build before the bounded variant; 3: a later build.
-        for old in [1, 3] {
+        // 2: a build before the bounded variant; 4: a later build.
+        for old in [1, 2, 4] {
             let e = edited(&ck, |v| v["format_version"] = old.into());
             assert!(
                 matches!(&e, CheckpointError::Version { found, expected: FORMAT_VERSION, .. } if *found == format!("format version {old}")),
@@ -803,7 +949,12 @@ mod tests {
         });
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(e.to_string().contains("expected p = 2"), "{e}");
-        let e = edited(&ck, |v| v["learned"] = serde_json::json!([1.0, 2.0, 3.0]));
+        let e = edited(&ck, |v| {
+            v["phase"] = serde_json::json!({"Learned": {
+                "gain": [1.0, 2.0, 3.0], "theta_hat": [], "learned_gain": [],
+                "riccati_k": [], "estimated_rho": 0.5, "skipped_episodes": [],
+                "predicted_rms_norm": null}})
+        });
         assert!(e.to_string().contains("learned gain has 3 entries"), "{e}");
         let e = edited(&ck, |v| {
             v["learner"]["episodes"][1]["ls"]["r"]
@@ -825,8 +976,8 @@ mod tests {
             e.to_string().contains("session.sent = 4 exceeds k = 3"),
             "{e}"
         );
-        let e = edited(&ck, |v| v["report"]["lost_samples"] = u64::MAX.into());
-        assert!(e.to_string().contains("report.lost_samples"), "{e}");
+        let e = edited(&ck, |v| v["counters"]["lost_samples"] = u64::MAX.into());
+        assert!(e.to_string().contains("counters.lost_samples"), "{e}");
         let e = edited(&ck, |v| {
             v["learner"]["episodes"][0]["ls"]["rows"] = 1000.into()
         });
@@ -932,11 +1083,9 @@ mod tests {
             core,
             last_state: Some((13, 0xF00D, g0.id, 0, vec![0.5, -0.25])),
             peak: 3.0,
-            report: EstimatorReport {
-                p: P,
-                r: R,
+            counters: Counters {
                 samples: 4,
-                ..EstimatorReport::default()
+                ..Counters::default()
             },
             written_ns: wall_ns(),
         };
@@ -1005,7 +1154,7 @@ mod tests {
     #[test]
     fn a_bounded_checkpoint_of_another_version_run_or_learner_is_refused() {
         let (ck, s) = bounded();
-        for old in [1, 3] {
+        for old in [1, 2, 4] {
             let e = bounded_edited(&ck, &s, |v| v["format_version"] = old.into());
             assert!(matches!(e, CheckpointError::Version { .. }), "{e}");
             assert!(
