@@ -89,7 +89,7 @@ fn a_bounded_estimator_killed_after_the_commit_resends_the_learned_gain() {
     // Committed, and the learned gain applied (the estimator saw a state
     // under it): a stabilized plant that must not be explored again.
     let ck = wait_for_checkpoint(&l, |v| {
-        v["core"]["learner"]["phase"] == "learned" && v["report"]["switch_step"].is_u64()
+        v["core"]["learner"]["phase"] == "learned" && v["counters"]["switch_step"].is_u64()
     });
     kill9(&mut est);
     std::thread::sleep(Duration::from_millis(300));

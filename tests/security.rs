@@ -183,7 +183,10 @@ fn tampered_checkpoints_are_refused_by_name_and_the_run_starts_over() {
     wait_ok(&mut ctl, "controller");
     wait_ok(&mut est, "estimator");
     let ck: Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(ck["format_version"], 1);
+    assert_eq!(
+        ck["format_version"],
+        stabilizer::roles::checkpoint::FORMAT_VERSION
+    );
     let rows: u64 = ck["learner"]["episodes"]
         .as_array()
         .unwrap()
