@@ -55,7 +55,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::algorithm::{AlgorithmError, LearnerConfig, MAX_REDRAWS, Method, min_episodes};
+use crate::algorithm::{
+    AlgorithmError, LearnerConfig, MAX_REDRAWS, Method, RestoreError, min_episodes,
+};
 use crate::math::dare::{DareSolution, lqr_from_theta};
 use crate::math::lstsq::OnlineLs;
 use crate::math::scaled::{ScaledVec, scale_pow2};
@@ -341,7 +343,9 @@ pub struct Commitment {
     pub theta_hat: DMatrix<f64>,
     /// The Riccati solution of theta_hat; `lqr.l` is the learned gain.
     pub lqr: DareSolution,
-    /// rho(A_hat + B_hat L_hat).
+    /// rho(A_hat + B_hat L_hat) (infinite when it could not be computed;
+    /// JSON has no infinity: written as `null`).
+    #[serde(with = "inf_as_null")]
     pub estimated_rho: f64,
     /// The `quantile` of rho(A_s + B_s L_hat) at the commit (pooled only).
     pub confidence_rho: Option<f64>,
@@ -363,6 +367,11 @@ pub struct Counts {
     /// Episodes added after a failed fit at the commit.
     pub extensions: usize,
     pub redraws: usize,
+    /// Exploration draws redrawn because the estimate predicted they would
+    /// not grow to the bound within an episode
+    /// ([`BoundedLearner::growth_floor`]).
+    #[serde(default)]
+    pub slow_draws: usize,
     pub dropped_nonfinite: usize,
     /// Pairs whose gain id the learner never issued (not fitted).
     pub unknown_gain: usize,
@@ -386,7 +395,9 @@ pub struct BoundedLearner {
     current: usize,
     /// Rows under the current gain since it was issued.
     seg_rows: usize,
-    /// Smallest log2 ||x|| under the current recovery gain.
+    /// Smallest log2 ||x|| under the current recovery gain (infinite
+    /// before its first row: `null` in JSON).
+    #[serde(with = "inf_as_null")]
     rec_min_log2: f64,
     /// Learner time by which the learner commits or fails.
     deadline: u64,
@@ -395,6 +406,29 @@ pub struct BoundedLearner {
     commitment: Option<Commitment>,
     failure: Option<String>,
 }
+
+/// An `f64` that may be `+inf` in JSON (which has no infinity): written as
+/// `null`, read back as `+inf`. Any other non-finite value is also written
+/// as `null` (the checkpoint's checks refuse what cannot be meant).
+mod inf_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_some(v)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
+}
+
+/// Slow exploration draws (see [`BoundedLearner::growth_floor`]) at most per
+/// episode; then the fastest of them is taken.
+const MAX_SLOW_DRAWS: usize = 50;
 
 /// SplitMix64 finalizer.
 pub(crate) fn splitmix(mut z: u64) -> u64 {
@@ -483,6 +517,191 @@ impl BoundedLearner {
 
     pub fn config(&self) -> &LearnerConfig {
         &self.cfg
+    }
+
+    /// Checks a learner read back from a checkpoint: it was made for this
+    /// run (configuration, strategy, the plant's dimensions), every stored
+    /// number is finite, and every count and index is in range, so that
+    /// resuming it can neither panic nor compute with garbage.
+    pub fn check_restored(
+        &self,
+        cfg: &LearnerConfig,
+        strategy: &Strategy,
+        p: usize,
+        r: usize,
+    ) -> Result<(), RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let c = &self.cfg;
+        if (c.method, c.episodes, c.sigma, c.horizon)
+            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
+        {
+            return Err(Inconsistent(format!(
+                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
+                c.method,
+                c.episodes,
+                c.sigma,
+                c.horizon,
+                cfg.method,
+                cfg.episodes,
+                cfg.sigma,
+                cfg.horizon
+            )));
+        }
+        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
+            return Err(NonFinite(
+                "learner.cfg.noise_floor (or it is not positive)".into(),
+            ));
+        }
+        if &self.strategy != strategy {
+            return Err(Inconsistent(format!(
+                "the learner runs {} (peak bound {}); this run has {} (peak bound {})",
+                self.strategy.label(),
+                self.strategy.peak_bound,
+                strategy.label(),
+                strategy.peak_bound
+            )));
+        }
+        if (self.p, self.r) != (p, r) || p == 0 || r == 0 {
+            return Err(Inconsistent(format!(
+                "the learner has p = {}, r = {}; the plant has p = {p}, r = {r}",
+                self.p, self.r
+            )));
+        }
+        let shape = |what: &str, m: &DMatrix<f64>, rows: usize, cols: usize| {
+            if m.shape() != (rows, cols) {
+                Err(Inconsistent(format!(
+                    "{what} is {}x{}, expected {rows}x{cols}",
+                    m.nrows(),
+                    m.ncols()
+                )))
+            } else if !m.iter().all(|v| v.is_finite()) {
+                Err(NonFinite(what.to_string()))
+            } else {
+                Ok(())
+            }
+        };
+        let ls = |what: &str, f: &OnlineLs, n: usize| {
+            f.check_shape(n, p)
+                .map_err(|e| Inconsistent(format!("{what}: {e}")))?;
+            if f.is_finite() {
+                Ok(())
+            } else {
+                Err(NonFinite(what.to_string()))
+            }
+        };
+        shape("learner.q_cost", &self.q_cost, p, p)?;
+        shape("learner.r_cost", &self.r_cost, r, r)?;
+        ls("learner.pooled", &self.pooled, p + r)?;
+        // A run of 2 T steps issues at most one gain per step, plus the first.
+        let max_gains = 2 * c.horizon + 2;
+        if self.gains.is_empty() || self.gains.len() > max_gains {
+            return Err(Inconsistent(format!(
+                "{} gains issued, expected 1 to {max_gains} for T = {}",
+                self.gains.len(),
+                c.horizon
+            )));
+        }
+        let mut explorations = 0;
+        for (i, g) in self.gains.iter().enumerate() {
+            shape(&format!("learner.gains[{i}].gain"), &g.gain, r, p)?;
+            ls(&format!("learner.gains[{i}].fit"), &g.fit, p)?;
+            let final_gain = matches!(g.kind, GainKind::Learned | GainKind::Safe);
+            if final_gain != (i + 1 == self.gains.len() && self.is_done()) {
+                return Err(Inconsistent(format!(
+                    "learner.gains[{i}] is a {:?} gain in phase {}",
+                    g.kind,
+                    self.phase.name()
+                )));
+            }
+            match (g.kind, g.episode) {
+                (GainKind::Exploration, Some(e)) if e == explorations => explorations += 1,
+                (GainKind::Exploration, e) => {
+                    return Err(Inconsistent(format!(
+                        "learner.gains[{i}] is exploration episode {e:?}, expected {explorations}"
+                    )));
+                }
+                (_, None) => {}
+                (kind, Some(e)) => {
+                    return Err(Inconsistent(format!(
+                        "learner.gains[{i}] is a {kind:?} gain with an episode number {e}"
+                    )));
+                }
+            }
+        }
+        if self.current + 1 != self.gains.len() {
+            return Err(Inconsistent(format!(
+                "current gain {} of {} issued (the current gain is the last one)",
+                self.current,
+                self.gains.len()
+            )));
+        }
+        let current = self.gains[self.current].kind;
+        let phase_ok = match self.phase {
+            Phase::Exploring { episode } => {
+                current == GainKind::Exploration && episode + 1 == explorations
+            }
+            Phase::Recovering => current == GainKind::Recovery,
+            Phase::Learned => current == GainKind::Learned && self.commitment.is_some(),
+            Phase::FitFailed => current == GainKind::Safe && self.failure.is_some(),
+        };
+        if !phase_ok {
+            return Err(Inconsistent(format!(
+                "phase {} with a current {current:?} gain",
+                self.phase.name()
+            )));
+        }
+        let horizon = c.horizon as u64;
+        if self.deadline != horizon && self.deadline != 2 * horizon {
+            return Err(Inconsistent(format!(
+                "deadline {} for T = {horizon} (T or 2 T)",
+                self.deadline
+            )));
+        }
+        if self.seg_rows > max_gains || self.pooled.rows() > max_gains {
+            return Err(Inconsistent(format!(
+                "{} rows under the current gain and {} in all, more than a run of 2 T = {} steps has",
+                self.seg_rows,
+                self.pooled.rows(),
+                2 * horizon
+            )));
+        }
+        if self.rec_min_log2.is_nan() || self.rec_min_log2 == f64::NEG_INFINITY {
+            return Err(NonFinite("learner.rec_min_log2".into()));
+        }
+        if self.last_confidence.is_some_and(|v| v.is_nan()) {
+            return Err(NonFinite("learner.last_confidence".into()));
+        }
+        let n = &self.counts;
+        if [
+            n.episodes,
+            n.recoveries,
+            n.refits,
+            n.extensions,
+            n.confidence_checks,
+        ]
+        .iter()
+        .any(|v| *v > max_gains)
+            || n.redraws > max_gains * MAX_REDRAWS
+            || n.slow_draws > max_gains * MAX_SLOW_DRAWS
+        {
+            return Err(Inconsistent(format!(
+                "counts out of range for T = {horizon}: {n:?}"
+            )));
+        }
+        if let Some(cm) = &self.commitment {
+            shape("learner.commitment.theta_hat", &cm.theta_hat, p, p + r)?;
+            shape("learner.commitment.lqr.k", &cm.lqr.k, p, p)?;
+            shape("learner.commitment.lqr.l", &cm.lqr.l, r, p)?;
+            if cm.lqr.l != self.gains[self.current].gain {
+                return Err(Inconsistent(
+                    "the committed gain is not the current gain".into(),
+                ));
+            }
+            if cm.estimated_rho.is_nan() || cm.confidence_rho.is_some_and(|v| v.is_nan()) {
+                return Err(NonFinite("learner.commitment".into()));
+            }
+        }
+        Ok(())
     }
 
     pub fn strategy(&self) -> &Strategy {
@@ -578,6 +797,14 @@ impl BoundedLearner {
             self.strategy.peak_bound
         };
         (p * self.cfg.noise_floor).log2()
+    }
+
+    /// The per-step growth an exploration gain needs to take the state
+    /// from the recovery level to the peak bound within an episode's row
+    /// cap: `(P noise / recovery level)^(1 / cap)` (>= 1).
+    pub fn growth_floor(&self) -> f64 {
+        let ratio = self.strategy.peak_bound * self.cfg.noise_floor / self.recovery_level();
+        ratio.max(1.0).powf(1.0 / self.episode_cap() as f64)
     }
 
     /// The recovery target, `3 sqrt(p) noise_floor`.
@@ -728,28 +955,56 @@ impl BoundedLearner {
             let z: f64 = StandardNormal.sample(&mut rng);
             sigma * z
         };
-        let gain = match self.cfg.method {
-            Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |_, _| normal()),
-            Method::Sp => {
-                let mut found = None;
-                for _ in 0..MAX_REDRAWS {
-                    let theta = DMatrix::from_fn(p, p + r, |_, _| normal());
-                    match lqr_from_theta(&theta, &self.q_cost, &self.r_cost) {
-                        Ok(sol) => {
-                            found = Some(sol.l);
-                            break;
+        // With an estimate, a draw predicted not to grow fast enough to
+        // reach the bound within the episode would spend its episode at the
+        // noise level, where its rows carry little information: redraw it.
+        let est = (self.counts.episodes >= min_episodes(p, r))
+            .then(|| self.fit().ok().map(|(th, _)| th))
+            .flatten();
+        let grow = self.growth_floor();
+        let mut best: Option<(f64, DMatrix<f64>)> = None;
+        let mut slow = 0;
+        let gain = loop {
+            let gain = match self.cfg.method {
+                Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |_, _| normal()),
+                Method::Sp => {
+                    let mut found = None;
+                    for _ in 0..MAX_REDRAWS {
+                        let theta = DMatrix::from_fn(p, p + r, |_, _| normal());
+                        match lqr_from_theta(&theta, &self.q_cost, &self.r_cost) {
+                            Ok(sol) => {
+                                found = Some(sol.l);
+                                break;
+                            }
+                            Err(_) => self.counts.redraws += 1,
                         }
-                        Err(_) => self.counts.redraws += 1,
                     }
-                }
-                match found {
-                    Some(l) => l,
-                    None => {
-                        return self.fail(format!(
+                    match found {
+                        Some(l) => l,
+                        None => {
+                            return self.fail(format!(
                             "SP: {MAX_REDRAWS} random parameters in a row had no stabilizing Riccati solution for episode {episode}; sigma = {sigma} may be degenerate"
                         ));
+                        }
                     }
                 }
+            };
+            let Some(th) = &est else {
+                break gain;
+            };
+            let rho =
+                spectral_radius(&(th.columns(0, p) + th.columns(p, r) * &gain)).unwrap_or(0.0);
+            if rho >= grow {
+                break gain;
+            }
+            self.counts.slow_draws += 1;
+            slow += 1;
+            if best.as_ref().is_none_or(|(b, _)| rho > *b) {
+                best = Some((rho, gain));
+            }
+            if slow >= MAX_SLOW_DRAWS {
+                // None grows fast enough: the fastest of them.
+                break best.map(|(_, g)| g).unwrap_or_else(|| DMatrix::zeros(r, p));
             }
         };
         self.phase = Phase::Exploring { episode };
@@ -980,6 +1235,63 @@ mod tests {
             }
         }
         (l, peak, kinds)
+    }
+
+    #[test]
+    fn exploration_gains_drawn_with_an_estimate_are_predicted_to_reach_the_bound() {
+        let sys = System::paper();
+        let s = Strategy {
+            commit: Commit::Schedule,
+            ..Strategy::safe()
+        };
+        let mut checked = 0;
+        let mut redrawn = 0;
+        for seed in 0..20 {
+            let cfg = LearnerConfig {
+                method: Method::Sp,
+                ..cfg(50)
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut l = BoundedLearner::new(cfg, s, &sys.q, &sys.r, &mut rng).unwrap();
+            // Episode cap 12 rows: from 3 sqrt(3) to 1e3 is a factor of 1.55
+            // per step.
+            let floor = l.growth_floor();
+            assert!((floor - (1e3 / (3.0 * 3f64.sqrt())).powf(1.0 / 12.0)).abs() < 1e-12);
+            let mut plant = SimPlant::new(&sys);
+            let mut id = l.current();
+            let mut d = plant.closed_loop(l.gain(id).unwrap());
+            let mut prev = plant.state().clone();
+            for t in 0..150u64 {
+                plant.step_closed_loop(&d, &mut rng);
+                let next = plant.state().clone();
+                let slow_before = l.counts().slow_draws;
+                if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+                    id = new;
+                    d = plant.closed_loop(l.gain(id).unwrap());
+                    let slow = l.counts().slow_draws - slow_before;
+                    redrawn += slow;
+                    if l.gains()[id].kind == GainKind::Exploration
+                        && l.counts().episodes >= min_episodes(3, 3)
+                        && slow < MAX_SLOW_DRAWS
+                    {
+                        // The draw was made from exactly this fit.
+                        let (th, _) = l.fit().unwrap();
+                        let g = l.gain(id).unwrap();
+                        let rho =
+                            spectral_radius(&(th.columns(0, 3) + th.columns(3, 3) * g)).unwrap();
+                        assert!(rho >= floor, "seed {seed}: rho {rho} < {floor}");
+                        checked += 1;
+                    }
+                }
+                prev = next;
+                if l.is_done() {
+                    break;
+                }
+            }
+            assert_eq!(l.phase(), Phase::Learned, "seed {seed}");
+        }
+        assert!(checked >= 20, "{checked} draws checked");
+        assert!(redrawn > 0, "some SP draws were too slow and redrawn");
     }
 
     #[test]
