@@ -176,16 +176,7 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
                 .map(|r| format!("{r:.3}"))
                 .unwrap_or_else(|| "-".into())
         );
-        if report.outcome == "diverged" {
-            return Ok(2);
-        }
-        if report.outcome == "plant_lost" {
-            return Ok(4);
-        }
-        if report.outcome == "fit_failed" {
-            return Ok(3);
-        }
-        Ok(0)
+        Ok(report.outcome.exit_code())
     })() {
         Ok(code) => code,
         Err(e) => {

@@ -312,9 +312,7 @@ impl RunReport {
                 exit_code: codes.controller,
             },
             estimator: ProcessEnd {
-                outcome: estimator
-                    .as_ref()
-                    .and_then(|e| Outcome::from_name(&e.outcome)),
+                outcome: estimator.as_ref().map(|e| e.outcome),
                 exit_code: codes.estimator,
             },
         });

@@ -21,16 +21,16 @@ use super::checkpoint::{
     BOUNDED_VARIANT, BoundedCheckpoint, Counters, FORMAT_VERSION, RunIdentity, wall_ns,
 };
 use super::estimator::{EstimatorOptions, EstimatorReport};
-use super::liveness::{Liveness, Silence};
+use super::intake::{Incoming, Intake, over_safety_bound};
 use super::{RateLimitedLog, RoleError, log};
 use crate::algorithm::{LearnerConfig, RestoreError};
 use crate::clock::now_ns;
 use crate::learn::{BoundedLearner, Decision, GainKind, Phase, Strategy};
 use crate::math::norm2 as norm;
 use crate::math::scaled::ScaledVec;
+use crate::outcome::Outcome;
 use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT,
-    STATE_FLAG_STOP, StateMsg,
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT, StateMsg,
 };
 use crate::report::matrix_rows;
 use crate::transport::{Publisher, Subscriber, Transport};
@@ -439,42 +439,21 @@ pub(crate) fn estimate_bounded(
         report,
         &mut rejects,
     );
-    let mut liveness = Liveness::new(opts.silence, opts.plant_timeout, now_ns());
-    let mut pending_first = Some(first);
+    let mut intake = Intake::new(first, opts);
     let mut session = first.session;
     let mut decay = crate::settle::Decay::default();
-    loop {
+    let outcome = loop {
         let mut stop = false;
-        loop {
-            let msg = match pending_first.take() {
-                Some(m) => m,
-                None => match state_sub.receive()? {
-                    Some(s) => *s,
-                    None => break,
-                },
+        let mut diverged = false;
+        while let Some(incoming) = intake.next(state_sub, telemetry, report, &mut rejects)? {
+            let msg = match incoming {
+                Incoming::Stop => {
+                    stop = true;
+                    continue;
+                }
+                Incoming::State(m) => m,
             };
-            report.samples += 1;
             let mut sent = false;
-            if liveness.heard(now_ns()) {
-                log(
-                    "estimator",
-                    &format!("the plant is back (state {})", msg.header.step),
-                );
-            }
-            if let Err(e) = msg.validate(Some((p, r))) {
-                report.rejected_states += 1;
-                rejects.log(
-                    "estimator",
-                    "invalid_state",
-                    &format!("refused state {}: {e}", msg.header.step),
-                );
-                continue;
-            }
-            telemetry.saw_state(&msg);
-            if msg.header.flags & STATE_FLAG_STOP != 0 {
-                stop = true;
-                continue;
-            }
             let s = msg.header.step;
             if msg.session != session {
                 report.plant_restarts += 1;
@@ -493,16 +472,8 @@ pub(crate) fn estimate_bounded(
                 sent = true;
             }
             let xnorm = norm(&msg.x[..p]);
-            if xnorm > opts.safety_bound {
-                log(
-                    "estimator",
-                    &format!(
-                        "state norm {xnorm:.3e} at step {s} exceeds the safety bound {:.1e}: stopping (diverged)",
-                        opts.safety_bound
-                    ),
-                );
-                report.outcome = "diverged".into();
-                stop = true;
+            if over_safety_bound(opts, xnorm, s) {
+                (stop, diverged) = (true, true);
                 break;
             }
             match arrival(prev.as_ref().map(|m| m.header.step), s) {
@@ -564,43 +535,22 @@ pub(crate) fn estimate_bounded(
         }
         telemetry.poll(Some((p, r)), &mut rejects)?;
         if stop {
-            if report.outcome == "diverged" {
+            break if diverged {
+                Outcome::Diverged
             } else if !core.learner().is_done() {
-                report.outcome = "stopped".into();
                 log("estimator", "the plant stopped before a gain was learned");
+                Outcome::Stopped
             } else if core.learner().phase() == Phase::FitFailed {
-                report.outcome = "fit_failed".into();
+                Outcome::FitFailed
             } else {
-                report.outcome = "finished".into();
-            }
-            break;
+                Outcome::Finished
+            };
         }
         if transport.stop_requested() {
-            report.outcome = "stopped".into();
-            break;
+            break Outcome::Stopped;
         }
-        match liveness.check(now_ns()) {
-            Silence::WentSilent { quiet_ns } => {
-                report.plant_silences += 1;
-                log(
-                    "estimator",
-                    &format!(
-                        "the plant is silent (no state for {:.0} ms): keeping the fitted data, waiting up to {:.0} s for it to return",
-                        quiet_ns as f64 / 1e6,
-                        opts.plant_timeout.as_secs_f64()
-                    ),
-                );
-                transport.cleanup_dead_nodes();
-            }
-            Silence::Lost => {
-                log(
-                    "estimator",
-                    "the plant did not return: stopping (plant_lost)",
-                );
-                report.outcome = "plant_lost".into();
-                break;
-            }
-            Silence::Heard | Silence::NeverHeard { .. } => {}
+        if intake.lost(opts, transport, report) {
+            break Outcome::PlantLost;
         }
         gain_pub.update_connections();
         if now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64 {
@@ -623,17 +573,17 @@ pub(crate) fn estimate_bounded(
             opts.poll.min(Duration::from_micros(200))
         };
         if !transport.sleep(nap) {
-            report.outcome = "stopped".into();
-            break;
+            break Outcome::Stopped;
         }
-    }
+    };
+    report.outcome = outcome;
     fill_report(&core, report, &decay, peak);
     report.rejections = rejects.counts();
     if let Some(path) = &opts.state_file {
         // The run is over: nothing to resume.
         if matches!(
-            report.outcome.as_str(),
-            "finished" | "diverged" | "fit_failed"
+            outcome,
+            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed
         ) {
             let _ = std::fs::remove_file(path);
         }

@@ -76,7 +76,7 @@ pub struct EstimatorOptions {
 pub struct EstimatorReport {
     pub pid: u32,
     /// finished | stopped | fit_failed | plant_lost | diverged | error
-    pub outcome: String,
+    pub outcome: Outcome,
     pub error: Option<String>,
     pub method: String,
     pub episodes: usize,
@@ -210,7 +210,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     let _ = telemetry.poll(None, &mut super::RateLimitedLog::default());
     report.plant_timing = telemetry.timing();
     if let Err(e) = &result {
-        report.outcome = "error".into();
+        report.outcome = Outcome::Error;
         report.error = Some(e.to_string());
     }
     report.wall_time_ns = now_ns() - start;
@@ -266,7 +266,7 @@ fn estimate(
             )));
         }
         if !transport.sleep(Duration::from_millis(2)) {
-            report.outcome = "stopped".into();
+            report.outcome = Outcome::Stopped;
             return Ok(());
         }
     };
@@ -657,7 +657,7 @@ fn finish_report(
     rejects: &RateLimitedLog,
     report: &mut EstimatorReport,
 ) {
-    report.outcome = outcome.name().into();
+    report.outcome = outcome;
     if let Some(path) = &opts.state_file {
         // The run is over: nothing to resume.
         if matches!(

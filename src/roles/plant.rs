@@ -523,23 +523,16 @@ impl Recorder {
     }
 }
 
-/// Decay of the state norm after the learned gain was switched in.
+/// Decay of the state norm after the learned gain was switched in (the
+/// rule of [`crate::settle`], the estimator's too); `norm_at_switch` is the
+/// switch's own record.
 fn settle_metrics(report: &mut PlantReport, norms: &[f64]) {
     let Some(s) = report.switch_step else { return };
-    let s = s as usize;
-    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
-    if s > 0 {
-        report.exploration_rms_norm = Some(rms(&norms[..s.min(norms.len())]));
-    }
-    if norms.len() > s + 2 {
-        let after = &norms[s..];
-        let settled = rms(&after[after.len() - (after.len() / 10).max(2)..]);
-        report.settled_rms_norm = Some(settled);
-        report.steps_to_settle = after
-            .iter()
-            .position(|n| *n <= 3.0 * settled)
-            .map(|i| i as u64);
-    }
+    let s = (s as usize).min(norms.len());
+    let m = crate::settle::settle_metrics(&norms[..s], &norms[s..]);
+    report.exploration_rms_norm = m.exploration_rms_norm;
+    report.settled_rms_norm = m.settled_rms_norm;
+    report.steps_to_settle = m.steps_to_settle;
 }
 
 #[cfg(test)]
