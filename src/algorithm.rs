@@ -100,6 +100,34 @@ pub struct LearnerConfig {
 }
 
 impl LearnerConfig {
+    /// A configuration read back from a checkpoint (`self`) is the run's
+    /// `cfg` (method, k, sigma, T; `noise_floor` aside, but finite and
+    /// positive). Both learners' checks start here.
+    pub fn check_restored(&self, cfg: &LearnerConfig) -> Result<(), RestoreError> {
+        let c = self;
+        if (c.method, c.episodes, c.sigma, c.horizon)
+            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
+        {
+            return Err(RestoreError::Inconsistent(format!(
+                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
+                c.method,
+                c.episodes,
+                c.sigma,
+                c.horizon,
+                cfg.method,
+                cfg.episodes,
+                cfg.sigma,
+                cfg.horizon
+            )));
+        }
+        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
+            return Err(RestoreError::NonFinite(
+                "learner.cfg.noise_floor (or it is not positive)".into(),
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks the settings: `T >= k`, `sigma` and the noise floor finite
     /// and positive, and, when the plant's dimensions are known, the
     /// paper's `k >= 1 + ceil(r/p)`. [`Learner::new`] calls it; the
@@ -420,11 +448,6 @@ impl Learner {
         (i * self.episode_len) as u64
     }
 
-    /// The gain applied at step `t`, `None` past the schedule.
-    pub fn gain_at(&self, t: u64) -> Option<&DMatrix<f64>> {
-        self.episode_of(t).map(|e| &self.gains[e])
-    }
-
     /// Feeds the consecutive pair `(x(t), x(t+1))`, where `u(t)` was the
     /// gain of `t`'s episode applied to `x(t)`.
     pub fn observe(&mut self, t: u64, x: &ScaledVec, x_next: &ScaledVec) -> Observation {
@@ -515,27 +538,8 @@ impl Learner {
         r: usize,
     ) -> Result<(), RestoreError> {
         use RestoreError::{Inconsistent, NonFinite};
+        self.cfg.check_restored(cfg)?;
         let c = &self.cfg;
-        if (c.method, c.episodes, c.sigma, c.horizon)
-            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
-        {
-            return Err(Inconsistent(format!(
-                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
-                c.method,
-                c.episodes,
-                c.sigma,
-                c.horizon,
-                cfg.method,
-                cfg.episodes,
-                cfg.sigma,
-                cfg.horizon
-            )));
-        }
-        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
-            return Err(NonFinite(
-                "learner.cfg.noise_floor (or it is not positive)".into(),
-            ));
-        }
         if (self.p, self.r) != (p, r) || p == 0 || r == 0 {
             return Err(Inconsistent(format!(
                 "the learner has p = {}, r = {}; the plant has p = {p}, r = {r}",

@@ -531,27 +531,8 @@ impl BoundedLearner {
         r: usize,
     ) -> Result<(), RestoreError> {
         use RestoreError::{Inconsistent, NonFinite};
+        self.cfg.check_restored(cfg)?;
         let c = &self.cfg;
-        if (c.method, c.episodes, c.sigma, c.horizon)
-            != (cfg.method, cfg.episodes, cfg.sigma, cfg.horizon)
-        {
-            return Err(Inconsistent(format!(
-                "the learner is configured for {} with k = {}, sigma = {}, T = {}; this run has {} with k = {}, sigma = {}, T = {}",
-                c.method,
-                c.episodes,
-                c.sigma,
-                c.horizon,
-                cfg.method,
-                cfg.episodes,
-                cfg.sigma,
-                cfg.horizon
-            )));
-        }
-        if !(c.noise_floor.is_finite() && c.noise_floor > 0.0) {
-            return Err(NonFinite(
-                "learner.cfg.noise_floor (or it is not positive)".into(),
-            ));
-        }
         if &self.strategy != strategy {
             return Err(Inconsistent(format!(
                 "the learner runs {} (peak bound {}); this run has {} (peak bound {})",

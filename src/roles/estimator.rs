@@ -292,22 +292,14 @@ fn estimate(
         );
         (DMatrix::identity(p, p), DMatrix::identity(r, r))
     };
-    if opts.strategy.exploration == crate::learn::Exploration::Bounded {
-        // Bounded exploration: its own pure core and loop (and its own
-        // checkpoint variant).
-        return super::bounded::estimate_bounded(
-            opts,
-            transport,
-            state_sub,
-            gain_pub,
-            telemetry,
-            report,
-            first,
-            (q_cost, r_cost),
-        );
-    }
-
-    estimate_paper(
+    // Bounded exploration has its own pure core and loop (and its own
+    // checkpoint variant); the paper's schedule is `estimate_paper`.
+    let schedule = if opts.strategy.exploration == crate::learn::Exploration::Bounded {
+        super::bounded::estimate_bounded
+    } else {
+        estimate_paper
+    };
+    schedule(
         opts,
         transport,
         state_sub,
