@@ -766,6 +766,12 @@ impl BoundedLearner {
         self.p + 1
     }
 
+    /// Rows after which a recovery that has not reached the recovery
+    /// level is re-judged: `2 (p + r)`, enough new rows to move the fit.
+    fn recovery_stall(&self) -> usize {
+        2 * (self.p + self.r)
+    }
+
     fn episode_cap(&self) -> usize {
         (self.cfg.horizon / self.cfg.episodes).max(self.min_rows())
     }
@@ -868,6 +874,21 @@ impl BoundedLearner {
                 if self.seg_rows >= 2 && lx > self.rec_min_log2 + 1.0 {
                     // The state doubled under this recovery gain: refit with
                     // the recovery data in and retry with the new gain.
+                    self.counts.refits += 1;
+                    if let Ok((_, sol)) = self.fit() {
+                        return self.issue_recovery(sol.l);
+                    }
+                }
+                if self.seg_rows % self.recovery_stall() == 0 {
+                    // The gain holds the state but has not brought it down
+                    // to the recovery level: its rows are in the fit now.
+                    // The confident commit checks again; otherwise refit
+                    // with them and retry (the same gain would hover on).
+                    if self.strategy.commit == Commit::Confidence
+                        && let Some(d) = self.try_confident(t)
+                    {
+                        return d;
+                    }
                     self.counts.refits += 1;
                     if let Ok((_, sol)) = self.fit() {
                         return self.issue_recovery(sol.l);
@@ -1413,6 +1434,60 @@ mod tests {
         assert_eq!(l.gains()[rec + 1].kind, GainKind::Recovery);
         assert_eq!(l.counts().refits, 1);
         assert_eq!(l.rows(), rows_before + 3);
+        assert_ne!(l.gains()[rec + 1].gain, l.gains()[rec].gain);
+    }
+
+    #[test]
+    fn a_recovery_that_hovers_above_its_level_is_rejudged_after_2_p_plus_r_rows() {
+        // A recovery gain that holds the state (never doubling) but above
+        // the recovery level: after 2 (p + r) of its rows the learner
+        // refits with them and retries, instead of waiting for the budget.
+        let sys = System::paper();
+        let s = Strategy {
+            commit: Commit::Schedule,
+            ..Strategy::safe()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut l = BoundedLearner::new(cfg(400), s, &sys.q, &sys.r, &mut rng).unwrap();
+        let mut plant = SimPlant::new(&sys);
+        let mut id = l.current();
+        let mut d = plant.closed_loop(l.gain(id).unwrap());
+        let mut prev = plant.state().clone();
+        let mut t = 0;
+        while l.phase() != Phase::Recovering {
+            plant.step_closed_loop(&d, &mut rng);
+            let next = plant.state().clone();
+            if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+                id = new;
+                d = plant.closed_loop(l.gain(id).unwrap());
+            }
+            prev = next;
+            t += 1;
+        }
+        let rec = l.current();
+        let level = l.recovery_level();
+        let stall = 2 * (3 + 3);
+        // Norms between 10 and 12 times the level, never doubling.
+        let hover = |i: usize| {
+            let a = 10.0 * level * (1.0 + 0.02 * (i % 10) as f64);
+            ScaledVec::from_plain(&[a * 0.6, -a * 0.8, 0.0])
+        };
+        let mut x = hover(0);
+        assert_eq!(l.observe(t, &prev, rec, &x), Decision::Keep);
+        for i in 1..stall - 1 {
+            let next = hover(i);
+            assert_eq!(
+                l.observe(t + i as u64, &x, rec, &next),
+                Decision::Keep,
+                "row {i}"
+            );
+            x = next;
+        }
+        let refits = l.counts().refits;
+        let d = l.observe(t + stall as u64, &x, rec, &hover(stall));
+        assert_eq!(d, Decision::Apply(rec + 1));
+        assert_eq!(l.gains()[rec + 1].kind, GainKind::Recovery);
+        assert_eq!(l.counts().refits, refits + 1);
         assert_ne!(l.gains()[rec + 1].gain, l.gains()[rec].gain);
     }
 
