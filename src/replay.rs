@@ -1,7 +1,8 @@
 //! `stabilizer replay RUN.csv`: feeds a recorded live run (`run --record`)
-//! through the same bounded learner the live estimator ran
-//! ([`crate::roles::bounded::BoundedCore`]) and reproduces its theta_hat
-//! and learned gain bit for bit: one algorithm offline and live.
+//! through the same core the live estimator ran (the bounded learner's
+//! [`crate::roles::bounded::BoundedCore`], or the paper schedule's
+//! [`crate::roles::paper::PaperCore`]) and reproduces its theta_hat and
+//! learned gain bit for bit: one algorithm offline and live.
 //!
 //! The record holds, per plant step, the state x(t) as published (f64
 //! printed in its shortest round-trip form), the input u(t), the id of the
@@ -16,9 +17,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::algorithm::{AlgorithmError, LearnerConfig};
+use crate::algorithm::{AlgorithmError, Learner, LearnerConfig};
 use crate::learn::{BoundedLearner, Exploration, Strategy};
 use crate::roles::bounded::{Arrival, BoundedCore, PairUse, arrival};
+use crate::roles::paper::{PaperCore, PaperPair, Phase, Timing};
 
 /// Why a record cannot be replayed.
 #[derive(Debug, thiserror::Error)]
@@ -165,20 +167,7 @@ pub struct ReplayResult {
     pub bit_exact: Option<bool>,
 }
 
-/// Replays `rec` through a bounded learner of `cfg` and `strategy` with
-/// cost `(q, r)` and the run's `seed`.
-pub fn replay(
-    rec: &Record,
-    cfg: LearnerConfig,
-    strategy: Strategy,
-    (q, r): (&DMatrix<f64>, &DMatrix<f64>),
-    seed: u64,
-) -> Result<ReplayResult, ReplayError> {
-    if strategy.exploration != Exploration::Bounded {
-        return Err(ReplayError::Unsupported(
-            "replay reproduces the bounded learner (the live default); the paper's schedule depends on the step the estimator first saw, which the record does not hold: give --exploration bounded".into(),
-        ));
-    }
+fn check_dims(rec: &Record, (q, r): (&DMatrix<f64>, &DMatrix<f64>)) -> Result<(), ReplayError> {
     if (q.nrows(), r.nrows()) != (rec.p, rec.r) {
         return Err(ReplayError::Unsupported(format!(
             "the record has p = {}, r = {} but the configured system has Q {}x{} and R {}x{}; give the run's --system (or --config)",
@@ -189,6 +178,25 @@ pub fn replay(
             r.nrows(),
             r.ncols()
         )));
+    }
+    Ok(())
+}
+
+/// Replays `rec` through the learner of `cfg` and `strategy` (bounded:
+/// [`BoundedCore`]; the paper's schedule: [`PaperCore`]) with cost
+/// `(q, r)` and the run's `seed`. `lead` is the paper schedule's lead on a
+/// restarted plant (the run's `lead_steps`, or 20 ms worth of steps).
+pub fn replay(
+    rec: &Record,
+    cfg: LearnerConfig,
+    strategy: Strategy,
+    (q, r): (&DMatrix<f64>, &DMatrix<f64>),
+    seed: u64,
+    lead: u64,
+) -> Result<ReplayResult, ReplayError> {
+    check_dims(rec, (q, r))?;
+    if strategy.exploration == Exploration::Paper {
+        return replay_paper(rec, cfg, (q, r), seed, lead);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let learner = BoundedLearner::new(cfg, strategy, q, r, &mut rng)?;
@@ -254,6 +262,103 @@ pub fn replay(
         learned_gain: c.map(|c| crate::report::matrix_rows(&c.lqr.l)),
         estimated_rho: c.map(|c| c.estimated_rho),
         confidence_rho: c.and_then(|c| c.confidence_rho),
+        decisions_match,
+        bit_exact: None,
+    })
+}
+
+/// The paper's schedule over a record: the schedule starts at the first
+/// step whose input used episode 0's gain (id 1), as the live estimator
+/// scheduled it; every state goes to [`PaperCore::on_state`] as the live
+/// loop passes it (`applied_gain_id` and MISSED_INPUT of x(t+1) are u(t)'s
+/// gain id and miss in the record).
+fn replay_paper(
+    rec: &Record,
+    cfg: LearnerConfig,
+    (q, r): (&DMatrix<f64>, &DMatrix<f64>),
+    seed: u64,
+    lead: u64,
+) -> Result<ReplayResult, ReplayError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let learner = Learner::new(cfg, q, r, &mut rng)?;
+    let start = rec.rows.iter().find(|row| row.gain_id == 1).map(|row| row.step).ok_or_else(|| {
+        ReplayError::Unsupported(
+            "no recorded step applied episode 0's gain (id 1): not a record of a paper-schedule run (give the run's --exploration)".into(),
+        )
+    })?;
+    let timing = Timing {
+        lead,
+        switch_delay: 1,
+        settle_steps: 0,
+    };
+    let (mut core, mut sent) = PaperCore::new(learner, start.saturating_sub(lead), 0, timing);
+    let (p, rr) = (rec.p, rec.r);
+    let (mut fitted, mut missed, mut lost) = (0, 0, 0);
+    let mut session = 0;
+    let mut prev: Option<&RecordRow> = None;
+    for row in &rec.rows {
+        if prev.is_some_and(|pv| row.step <= pv.step && row.step == 0) {
+            session += 1;
+            prev = None;
+        }
+        let (applied, flags) = match prev.filter(|pv| pv.step + 1 == row.step) {
+            Some(pv) => (
+                pv.gain_id,
+                if pv.missed {
+                    crate::protocol::STATE_FLAG_MISSED_INPUT
+                } else {
+                    0
+                },
+            ),
+            None => (0, 0),
+        };
+        let msg = crate::protocol::StateMsg::new(
+            crate::protocol::Header::new(p, rr, row.step, 0, flags),
+            1,
+            applied,
+            session,
+            &row.x,
+        );
+        let d = core.on_state(&msg);
+        sent.extend(d.send);
+        if let Arrival::Gap(n) = d.arrival {
+            lost += n;
+        }
+        match d.pair {
+            Some(PaperPair::Fitted) => fitted += 1,
+            Some(PaperPair::OffSchedule { .. }) => missed += 1,
+            _ => {}
+        }
+        if d.fit_due {
+            sent.push(core.commit(row.step + 1));
+        }
+        prev = Some(row);
+    }
+    // Every gain the plant applied is one the replayed core sent.
+    let decisions_match = rec
+        .rows
+        .iter()
+        .filter(|row| row.gain_id != 0)
+        .all(|row| sent.iter().any(|g| g.id == row.gain_id));
+    let k = core.learner().config().episodes;
+    let fit = match core.phase() {
+        Phase::Learned(fit) => Some(fit),
+        _ => None,
+    };
+    Ok(ReplayResult {
+        strategy: crate::learn::Strategy::paper().label(),
+        steps: rec.rows.len(),
+        fitted_pairs: fitted,
+        missed_pairs: missed,
+        lost_steps: lost,
+        phase: core.phase().name().into(),
+        recoveries: 0,
+        exploration_episodes: k,
+        gains_decided: sent.len(),
+        theta_hat: fit.map(|f| f.theta_hat.clone()),
+        learned_gain: fit.map(|f| f.learned_gain.clone()),
+        estimated_rho: fit.map(|f| f.estimated_rho),
+        confidence_rho: None,
         decisions_match,
         bit_exact: None,
     })
@@ -393,7 +498,7 @@ mod tests {
             let rec = Record::parse(&csv, Path::new("mem.csv")).unwrap();
             let sys = System::paper();
             let cfg = *live.learner().config();
-            let out = replay(&rec, cfg, Strategy::safe(), (&sys.q, &sys.r), seed).unwrap();
+            let out = replay(&rec, cfg, Strategy::safe(), (&sys.q, &sys.r), seed, 10).unwrap();
             let c = live
                 .learner()
                 .commitment()
@@ -414,7 +519,7 @@ mod tests {
     }
 
     #[test]
-    fn the_papers_schedule_is_refused_by_name() {
+    fn a_bounded_record_replayed_as_the_papers_schedule_is_refused_by_name() {
         let (csv, live) = recorded_run(1);
         let rec = Record::parse(&csv, Path::new("mem.csv")).unwrap();
         let sys = System::paper();
@@ -424,10 +529,12 @@ mod tests {
             Strategy::paper(),
             (&sys.q, &sys.r),
             1,
+            10,
         )
         .unwrap_err()
         .to_string();
-        assert!(e.contains("--exploration bounded"), "{e}");
+        assert!(e.contains("not a record of a paper-schedule run"), "{e}");
+        assert!(e.contains("--exploration"), "{e}");
     }
 
     #[test]

@@ -115,3 +115,38 @@ fn replay_of_a_recorded_run_reproduces_theta_hat_and_the_gain_bit_for_bit() {
     assert_eq!(r["theta_hat"], v["estimator"]["theta_hat"]);
     assert_eq!(r["learned_gain"], v["estimator"]["learned_gain"]);
 }
+
+/// The paper's schedule replays too: the record alone gives the schedule
+/// (the first step under episode 0's gain), and `PaperCore` offline
+/// arrives at the live theta_hat and learned gain bit for bit.
+#[test]
+fn replay_of_a_paper_schedule_run_reproduces_it_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let record = dir.path().join("run.csv");
+    let (v, stderr) = run(
+        "replay-paper",
+        &[
+            "--exploration",
+            "paper",
+            "--record",
+            record.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    let report = dir.path().join("run.json");
+    std::fs::write(&report, v.to_string()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args(["replay", record.to_str().unwrap(), "--exploration", "paper"])
+        .args(["--json", "--compare"])
+        .arg(&report)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let r: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("replay prints JSON ({e}): {err}"));
+    assert!(out.status.success(), "{r}\n{err}");
+    assert_eq!(r["bit_exact"], true, "{r}");
+    assert_eq!(r["decisions_match"], true, "{r}");
+    assert_eq!(r["strategy"], "paper/two-stage/schedule", "{r}");
+    assert_eq!(r["theta_hat"], v["estimator"]["theta_hat"]);
+}

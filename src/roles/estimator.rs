@@ -494,11 +494,7 @@ fn estimate_paper(
 /// 20 ms worth of steps, at least 10; 2 ms worth, at least 1).
 fn paper_timing(opts: &EstimatorOptions, period: u64) -> Timing {
     Timing {
-        lead: if opts.lead_steps > 0 {
-            opts.lead_steps
-        } else {
-            (20_000_000 / period).max(10)
-        },
+        lead: super::paper::lead_steps(opts.lead_steps, period),
         switch_delay: if opts.switch_delay_steps > 0 {
             opts.switch_delay_steps
         } else {

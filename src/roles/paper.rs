@@ -120,6 +120,16 @@ pub struct Timing {
     pub settle_steps: u64,
 }
 
+/// The lead in steps: `configured`, or (0) 20 ms worth of steps of a
+/// plant ticking every `period_ns`, at least 10.
+pub fn lead_steps(configured: u64, period_ns: u64) -> u64 {
+    if configured > 0 {
+        configured
+    } else {
+        (20_000_000 / period_ns.max(1)).max(10)
+    }
+}
+
 /// What a pair `(x(s-1), x(s))` inside the exploration meant for the fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PaperPair {
