@@ -18,9 +18,12 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::algorithm::{AlgorithmError, Learner, LearnerConfig};
+use crate::learn::Estimator;
 use crate::learn::{BoundedLearner, Exploration, Strategy};
+use crate::math::lstsq::OnlineLs;
+use crate::math::scaled::ScaledVec;
 use crate::roles::bounded::{Arrival, BoundedCore, PairUse, arrival};
-use crate::roles::paper::{PaperCore, PaperPair, Phase, Timing};
+use crate::roles::paper::{FitSummary, PaperCore, PaperPair, Phase, Timing};
 
 /// Why a record cannot be replayed.
 #[derive(Debug, thiserror::Error)]
@@ -165,6 +168,9 @@ pub struct ReplayResult {
     /// Compared with a live report (`--compare`): theta_hat and the
     /// learned gain are equal bit for bit.
     pub bit_exact: Option<bool>,
+    /// Why no theta_hat came out, if none did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fit_error: Option<String>,
 }
 
 fn check_dims(rec: &Record, (q, r): (&DMatrix<f64>, &DMatrix<f64>)) -> Result<(), ReplayError> {
@@ -196,7 +202,7 @@ pub fn replay(
 ) -> Result<ReplayResult, ReplayError> {
     check_dims(rec, (q, r))?;
     if strategy.exploration == Exploration::Paper {
-        return replay_paper(rec, cfg, (q, r), seed, lead);
+        return replay_paper(rec, cfg, strategy.estimator, (q, r), seed, lead);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let learner = BoundedLearner::new(cfg, strategy, q, r, &mut rng)?;
@@ -264,6 +270,7 @@ pub fn replay(
         confidence_rho: c.and_then(|c| c.confidence_rho),
         decisions_match,
         bit_exact: None,
+        fit_error: l.failure().map(str::to_string),
     })
 }
 
@@ -275,6 +282,7 @@ pub fn replay(
 fn replay_paper(
     rec: &Record,
     cfg: LearnerConfig,
+    estimator: Estimator,
     (q, r): (&DMatrix<f64>, &DMatrix<f64>),
     seed: u64,
     lead: u64,
@@ -292,6 +300,9 @@ fn replay_paper(
         settle_steps: 0,
     };
     let (mut core, mut sent) = PaperCore::new(learner, start.saturating_sub(lead), 0, timing);
+    // The paper's data does not depend on the estimator: `--estimator
+    // pooled` refits the same pairs pooled, for comparison.
+    let mut pooled = (estimator == Estimator::Pooled).then(|| OnlineLs::new(rec.p + rec.r, rec.p));
     let (p, rr) = (rec.p, rec.r);
     let (mut fitted, mut missed, mut lost) = (0, 0, 0);
     let mut session = 0;
@@ -325,7 +336,18 @@ fn replay_paper(
             lost += n;
         }
         match d.pair {
-            Some(PaperPair::Fitted) => fitted += 1,
+            Some(PaperPair::Fitted { episode }) => {
+                fitted += 1;
+                if let (Some(ls), Some(pv)) = (pooled.as_mut(), prev) {
+                    let gain = &core.learner().gains()[episode as usize];
+                    crate::sim::add_pooled_row(
+                        ls,
+                        &ScaledVec::from_plain(&pv.x),
+                        gain,
+                        &ScaledVec::from_plain(&row.x),
+                    );
+                }
+            }
             Some(PaperPair::OffSchedule { .. }) => missed += 1,
             _ => {}
         }
@@ -341,12 +363,47 @@ fn replay_paper(
         .filter(|row| row.gain_id != 0)
         .all(|row| sent.iter().any(|g| g.id == row.gain_id));
     let k = core.learner().config().episodes;
-    let fit = match core.phase() {
-        Phase::Learned(fit) => Some(fit),
+    let mut fit_error = match core.phase() {
+        Phase::FitFailed { error } => Some(error.clone()),
         _ => None,
     };
+    let mut fit = match core.phase() {
+        Phase::Learned(fit) => Some(fit.clone()),
+        _ => None,
+    };
+    if let Some(ls) = &pooled {
+        // The pooled estimate and its LQR gain replace the two-stage ones.
+        fit = match ls.solve() {
+            Err(e) => {
+                fit_error = Some(format!(
+                    "the pooled fit of the {} pairs failed: {e} (the paper's schedule drives the state over many orders of magnitude; the pooled fit needs the bounded state, see README \"Numerics\")",
+                    ls.rows()
+                ));
+                None
+            }
+            Ok(theta) => Some(theta),
+        }
+        .and_then(|theta| {
+            let sol = crate::math::dare::lqr_from_theta(&theta, q, r).ok()?;
+            let a_cl = theta.columns(0, rec.p) + theta.columns(rec.p, rec.r) * &sol.l;
+            Some(FitSummary {
+                gain: Vec::new(),
+                theta_hat: crate::report::matrix_rows(&theta),
+                learned_gain: crate::report::matrix_rows(&sol.l),
+                riccati_k: crate::report::matrix_rows(&sol.k),
+                estimated_rho: crate::math::spectral_radius(&a_cl).unwrap_or(f64::INFINITY),
+                skipped_episodes: Vec::new(),
+                predicted_rms_norm: None,
+            })
+        });
+    }
+    let fit = fit.as_ref();
     Ok(ReplayResult {
-        strategy: crate::learn::Strategy::paper().label(),
+        strategy: Strategy {
+            estimator,
+            ..Strategy::paper()
+        }
+        .label(),
         steps: rec.rows.len(),
         fitted_pairs: fitted,
         missed_pairs: missed,
@@ -361,6 +418,7 @@ fn replay_paper(
         confidence_rho: None,
         decisions_match,
         bit_exact: None,
+        fit_error,
     })
 }
 
@@ -403,7 +461,7 @@ impl ReplayResult {
         format!(
             "replay: {} learner over {} recorded steps: {} pairs fitted, {} missed their deadline, {} steps lost\n\
              phase {}: {} exploration episodes, {} recoveries, {} gains decided; decisions match the run: {}\n\
-             estimated rho {}   confidence rho_q {}\n  theta_hat:\n    {}\n  learned gain:\n    {}\n{}",
+             estimated rho {}   confidence rho_q {}\n{}  theta_hat:\n    {}\n  learned gain:\n    {}\n{}",
             self.strategy,
             self.steps,
             self.fitted_pairs,
@@ -417,6 +475,9 @@ impl ReplayResult {
             self.estimated_rho.map_or("-".into(), |v| format!("{v:.4}")),
             self.confidence_rho
                 .map_or("-".into(), |v| format!("{v:.4}")),
+            self.fit_error
+                .as_ref()
+                .map_or(String::new(), |e| format!("  no estimate: {e}\n")),
             m(&self.theta_hat),
             m(&self.learned_gain),
             match self.bit_exact {

@@ -214,7 +214,12 @@ pub fn run_learning<R: Rng + ?Sized>(
 }
 
 /// Adds the row `[x; G x] -> x_next` (x's power-of-two scale) to a pooled fit.
-fn add_pooled_row(ls: &mut OnlineLs, x: &ScaledVec, gain: &DMatrix<f64>, x_next: &ScaledVec) {
+pub(crate) fn add_pooled_row(
+    ls: &mut OnlineLs,
+    x: &ScaledVec,
+    gain: &DMatrix<f64>,
+    x_next: &ScaledVec,
+) {
     let xm = x.mantissa();
     let (r, p) = gain.shape();
     let mut z = Vec::with_capacity(p + r);

@@ -149,4 +149,23 @@ fn replay_of_a_paper_schedule_run_reproduces_it_bit_for_bit() {
     assert_eq!(r["decisions_match"], true, "{r}");
     assert_eq!(r["strategy"], "paper/two-stage/schedule", "{r}");
     assert_eq!(r["theta_hat"], v["estimator"]["theta_hat"]);
+    // The same pairs refitted pooled, for comparison: an estimate, or (the
+    // paper's states span ~70 orders of magnitude at T = 200) the reason
+    // there is none.
+    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args(["replay", record.to_str().unwrap(), "--exploration", "paper"])
+        .args(["--estimator", "pooled", "--json"])
+        .output()
+        .unwrap();
+    let pooled: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(pooled["strategy"], "paper/pooled/schedule", "{pooled}");
+    assert_eq!(pooled["fitted_pairs"], r["fitted_pairs"], "the same pairs");
+    let r = pooled;
+    assert!(
+        r["theta_hat"].is_array()
+            || r["fit_error"]
+                .as_str()
+                .is_some_and(|e| e.contains("pooled fit")),
+        "{r}"
+    );
 }

@@ -622,7 +622,7 @@ fn account(
             "non_finite",
             &format!("step {}: non-finite pair dropped", s - 1),
         ),
-        Some(PaperPair::Fitted) | None => {}
+        Some(PaperPair::Fitted { .. }) | None => {}
     }
     match d.regime {
         Regime::AfterSwitch => {

@@ -133,7 +133,8 @@ pub fn lead_steps(configured: u64, period_ns: u64) -> u64 {
 /// What a pair `(x(s-1), x(s))` inside the exploration meant for the fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PaperPair {
-    Fitted,
+    /// Fed to episode `episode`'s fit.
+    Fitted { episode: u64 },
     /// A pair with a non-finite number: dropped.
     NonFinite,
     /// Its input was not the scheduled gain (deadline miss, late gain,
@@ -475,7 +476,7 @@ impl PaperCore {
                             let xb = ScaledVec::from_plain(&msg.x[..p]);
                             match self.learner.observe(t, &xa, &xb) {
                                 Observation::DroppedNonFinite => PaperPair::NonFinite,
-                                _ => PaperPair::Fitted,
+                                _ => PaperPair::Fitted { episode },
                             }
                         },
                     );
@@ -743,7 +744,7 @@ mod tests {
             })
         );
         let d = core.on_state(&state(12, 1, g0, &x));
-        assert_eq!(d.pair, Some(PaperPair::Fitted));
+        assert_eq!(d.pair, Some(PaperPair::Fitted { episode: 0 }));
         assert_eq!(d.regime, Regime::Exploration);
         // A gap: no pair across it; a repeat: ignored.
         let d = core.on_state(&state(15, 1, g0, &x));
