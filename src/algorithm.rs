@@ -312,6 +312,27 @@ pub struct Learner {
     growth_log2: f64,
 }
 
+/// A matrix read back from a checkpoint is `rows x cols` and finite
+/// (`what` names it in the error). Both learners' checks use it.
+pub fn check_restored_matrix(
+    what: &str,
+    m: &DMatrix<f64>,
+    rows: usize,
+    cols: usize,
+) -> Result<(), RestoreError> {
+    if m.shape() != (rows, cols) {
+        Err(RestoreError::Inconsistent(format!(
+            "{what} is {}x{}, expected {rows}x{cols}",
+            m.nrows(),
+            m.ncols()
+        )))
+    } else if !m.iter().all(|v| v.is_finite()) {
+        Err(RestoreError::NonFinite(what.to_string()))
+    } else {
+        Ok(())
+    }
+}
+
 /// Smallest k the paper allows: `1 + ceil(r / p)`.
 pub fn min_episodes(p: usize, r: usize) -> usize {
     1 + r.div_ceil(p.max(1))
@@ -553,19 +574,7 @@ impl Learner {
                 self.episode_len, c.horizon
             )));
         }
-        let shape = |what: &str, m: &DMatrix<f64>, rows: usize, cols: usize| {
-            if m.shape() != (rows, cols) {
-                Err(Inconsistent(format!(
-                    "{what} is {}x{}, expected {rows}x{cols}",
-                    m.nrows(),
-                    m.ncols()
-                )))
-            } else if !m.iter().all(|v| v.is_finite()) {
-                Err(NonFinite(what.to_string()))
-            } else {
-                Ok(())
-            }
-        };
+        let shape = crate::algorithm::check_restored_matrix;
         shape("learner.q_cost", &self.q_cost, p, p)?;
         shape("learner.r_cost", &self.r_cost, r, r)?;
         if self.gains.len() != k {

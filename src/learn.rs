@@ -548,19 +548,7 @@ impl BoundedLearner {
                 self.p, self.r
             )));
         }
-        let shape = |what: &str, m: &DMatrix<f64>, rows: usize, cols: usize| {
-            if m.shape() != (rows, cols) {
-                Err(Inconsistent(format!(
-                    "{what} is {}x{}, expected {rows}x{cols}",
-                    m.nrows(),
-                    m.ncols()
-                )))
-            } else if !m.iter().all(|v| v.is_finite()) {
-                Err(NonFinite(what.to_string()))
-            } else {
-                Ok(())
-            }
-        };
+        let shape = crate::algorithm::check_restored_matrix;
         let ls = |what: &str, f: &OnlineLs, n: usize| {
             f.check_shape(n, p)
                 .map_err(|e| Inconsistent(format!("{what}: {e}")))?;

@@ -649,40 +649,11 @@ impl Checkpoint {
                 )));
             }
         }
-        if let Some((step, _, gain, _, x)) = &self.last_state {
-            if x.len() != p {
-                return Err(invalid(format!(
-                    "the last state has {} entries, expected p = {p}",
-                    x.len()
-                )));
-            }
-            if !x.iter().all(|v| v.is_finite()) {
-                return Err(non_finite("last_state"));
-            }
-            if *step >= MAX_COUNT || *gain >= MAX_COUNT {
-                return Err(invalid(format!(
-                    "the last state's step {step} or gain id {gain} out of range"
-                )));
-            }
+        check_last_state(&self.last_state, p, invalid, non_finite)?;
+        if let Some(v) = self.final_scheduled.filter(|v| *v >= MAX_COUNT) {
+            return Err(invalid(format!("final_scheduled = {v} out of range")));
         }
-        let rep = &self.counters;
-        let counters = [
-            ("samples", rep.samples),
-            ("lost_samples", rep.lost_samples),
-            ("out_of_order", rep.out_of_order),
-            ("off_schedule_pairs", rep.off_schedule_pairs),
-            ("rejected_states", rep.rejected_states),
-            ("plant_silences", rep.plant_silences),
-            ("plant_restarts", rep.plant_restarts),
-            ("checkpoints_written", rep.checkpoints_written),
-            ("schedule_start", rep.schedule_start),
-            ("switch_step", rep.switch_step.unwrap_or(0)),
-            ("final_scheduled", self.final_scheduled.unwrap_or(0)),
-        ];
-        if let Some((name, v)) = counters.iter().find(|(_, v)| *v >= MAX_COUNT) {
-            return Err(invalid(format!("counters.{name} = {v} out of range")));
-        }
-        Ok(())
+        check_counters(&self.counters, invalid)
     }
 }
 
