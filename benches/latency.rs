@@ -116,6 +116,10 @@ fn main() {
         eprintln!("latency bench: cannot create {}: {e}", opts.out.display());
         std::process::exit(1);
     }
+    // Every row runs with idle CPUs polling, as the loop's processes do by
+    // default (`cpu_idle = "poll"`): the bare rows are paced the same way.
+    let idle = stabilizer::clock::cpu_idle_setup(stabilizer::config::CpuIdle::Poll);
+    println!("cpu idle for every row: {}", idle.render());
     let ok = run(&opts);
     let _ = std::fs::remove_dir_all(scratch_dir());
     if !ok {

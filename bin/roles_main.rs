@@ -23,8 +23,15 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
         let system = cfg.system().context("loading the plant's system")?;
+        let idle = stabilizer::clock::cpu_idle_setup(cfg.cpu_idle);
+        eprintln!("[plant] cpu idle: {}", idle.render());
         // Real-time setup before the loop; the plant ticks at priority 80.
-        let rt = cfg.rt.then(|| stabilizer::clock::realtime_setup(80, false));
+        let rt = cfg.rt.then(|| {
+            stabilizer::clock::realtime_setup(
+                80,
+                cfg.wait == stabilizer::config::WaitStrategy::Spin,
+            )
+        });
         if let Some(rt) = &rt {
             eprintln!(
                 "[plant] --rt: applied {:?}, refused {:?}",
@@ -77,6 +84,8 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
         if let Some(cpu) = args.cpu {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
+        let idle = stabilizer::clock::cpu_idle_setup(cfg.cpu_idle);
+        eprintln!("[controller] cpu idle: {}", idle.render());
         // The controller answers at priority 79, below the plant's clock.
         let rt = cfg.rt.then(|| {
             stabilizer::clock::realtime_setup(

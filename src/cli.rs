@@ -4,7 +4,14 @@
 use std::path::PathBuf;
 
 use crate::algorithm::Method;
-use crate::config::{ConfigError, LoopConfig, MissPolicy, Overrun, WaitStrategy};
+use crate::config::{ConfigError, CpuIdle, LoopConfig, MissPolicy, Overrun, WaitStrategy};
+
+/// A setting that is on or off (`--rt on|off`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Switch {
+    On,
+    Off,
+}
 
 /// Options every loop process and the launcher understand.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -35,11 +42,18 @@ pub struct LoopArgs {
     /// the grid, count them) or catch up (publish the owed ticks back to back).
     #[arg(long, value_enum)]
     pub overrun: Option<Overrun>,
-    /// Real-time setup for the plant and the controller: lock memory
-    /// (mlockall) and run at SCHED_FIFO; what the system refuses is
-    /// reported, not fatal.
-    #[arg(long)]
-    pub rt: bool,
+    /// Real-time setup for the plant and the controller (on by default):
+    /// lock memory (mlockall) and SCHED_FIFO for a process that does not
+    /// busy-poll; what the system refuses is
+    /// reported, not fatal. `--rt` alone means on; `--rt off` runs them as
+    /// ordinary processes.
+    #[arg(long, value_enum, value_name = "on|off", num_args = 0..=1, default_missing_value = "on")]
+    pub rt: Option<Switch>,
+    /// What idle CPUs do while the loop runs: poll (a PM QoS request of
+    /// 0 us wake-up latency, so sleeping processes wake on time; costs
+    /// power) or sleep (the kernel's idle states).
+    #[arg(long, value_enum)]
+    pub cpu_idle: Option<CpuIdle>,
     /// Steps to keep running after the learned gain is applied.
     #[arg(long)]
     pub settle_steps: Option<u64>,
@@ -120,8 +134,11 @@ impl LoopArgs {
         if let Some(v) = self.overrun {
             c.overrun = v;
         }
-        if self.rt {
-            c.rt = true;
+        if let Some(v) = self.rt {
+            c.rt = v == Switch::On;
+        }
+        if let Some(v) = self.cpu_idle {
+            c.cpu_idle = v;
         }
         if let Some(v) = self.settle_steps {
             c.settle_steps = v;
@@ -249,4 +266,32 @@ pub struct EstimatorArgs {
     /// Milliseconds between polls of the state buffer.
     #[arg(long, default_value_t = 1.0)]
     pub poll_ms: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        common: LoopArgs,
+    }
+
+    fn resolve(args: &[&str]) -> LoopConfig {
+        let cli = Cli::try_parse_from(std::iter::once("t").chain(args.iter().copied())).unwrap();
+        cli.common.resolve().unwrap()
+    }
+
+    #[test]
+    fn rt_is_on_unless_turned_off_and_a_bare_flag_means_on() {
+        assert!(resolve(&[]).rt);
+        assert!(resolve(&["--rt"]).rt);
+        assert!(resolve(&["--rt", "on"]).rt);
+        assert!(!resolve(&["--rt", "off"]).rt);
+        assert!(!resolve(&["--rt=off", "--cpu-idle", "sleep"]).rt);
+        assert_eq!(resolve(&["--cpu-idle", "sleep"]).cpu_idle, CpuIdle::Sleep);
+        assert!(Cli::try_parse_from(["t", "--rt", "maybe"]).is_err());
+    }
 }

@@ -105,6 +105,75 @@ mod tests {
     }
 }
 
+/// The kernel's CPU latency request device (PM QoS).
+pub const PM_QOS_DEVICE: &str = "/dev/cpu_dma_latency";
+
+/// The open PM QoS request: the kernel keeps it while the file is open.
+static PM_QOS: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
+
+/// Asks the kernel for a CPU wake-up latency of 0 us for as long as this
+/// process lives (the standard real-time setting; cyclictest does the
+/// same): idle CPUs then poll instead of entering a halt or sleep state,
+/// which on a VM is what makes a timer or an event wake-up late by
+/// hundreds of microseconds. The cost is power: idle CPUs stay busy.
+fn hold_pm_qos_zero() -> std::io::Result<()> {
+    use std::io::Write as _;
+    if PM_QOS.get().is_some() {
+        return Ok(());
+    }
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(PM_QOS_DEVICE)?;
+    f.write_all(&0_i32.to_ne_bytes())?;
+    let _ = PM_QOS.set(f);
+    Ok(())
+}
+
+/// What `cpu_idle` set up for this process.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct IdleSetup {
+    /// `poll` or `sleep`, as configured.
+    pub requested: String,
+    /// Whether idle CPUs poll for the run (the PM QoS request is held).
+    pub polling: bool,
+    /// For people: what was done, or why it was refused.
+    pub detail: String,
+}
+
+impl IdleSetup {
+    /// One line for logs and the human report.
+    pub fn render(&self) -> String {
+        format!("{}: {}", self.requested, self.detail)
+    }
+}
+
+/// Carries out `cpu_idle` for the life of this process: `poll` holds the
+/// PM QoS request ([`PM_QOS_DEVICE`], 0 us); a refusal is reported in the
+/// result, never fatal.
+pub fn cpu_idle_setup(choice: crate::config::CpuIdle) -> IdleSetup {
+    use crate::config::CpuIdle;
+    let requested = choice.name().to_string();
+    match choice {
+        CpuIdle::Sleep => IdleSetup {
+            requested,
+            polling: false,
+            detail: "idle CPUs use the kernel's idle states (a sleeping process may wake late; `--cpu-idle poll` for on-time wake-ups)".into(),
+        },
+        CpuIdle::Poll => match hold_pm_qos_zero() {
+            Ok(()) => IdleSetup {
+                requested,
+                polling: true,
+                detail: format!("idle CPUs poll while the run lasts (PM QoS request of 0 us held on {PM_QOS_DEVICE}; costs power, not process CPU; `--cpu-idle sleep` to let them halt)"),
+            },
+            Err(e) => IdleSetup {
+                requested,
+                polling: false,
+                detail: format!("refused: cannot write {PM_QOS_DEVICE}: {e} (needs root or a udev rule granting write access); idle CPUs use the kernel's idle states, so wake-ups may be late"),
+            },
+        },
+    }
+}
+
 /// What `--rt` set up for this process, and what the system refused.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct RtSetup {

@@ -7,7 +7,8 @@
 //! wait = "adaptive"      # spin | event | adaptive
 //! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
 //! overrun = "catch-up"   # catch-up | skip: after a stall past whole ticks
-//! rt = false             # plant and controller: mlockall + SCHED_FIFO
+//! rt = true              # plant and controller: mlockall + SCHED_FIFO (not for a busy-polling process)
+//! cpu_idle = "poll"      # poll | sleep: idle CPUs poll while the loop runs (PM QoS 0 us)
 //! settle_steps = 1000    # steps to keep running after the learned gain is applied
 //! seed = 1
 //! safety_bound = 1e100   # the plant stops ("diverged") when ||x|| exceeds it
@@ -57,6 +58,29 @@ impl WaitStrategy {
             WaitStrategy::Spin => "spin",
             WaitStrategy::Event => "event",
             WaitStrategy::Adaptive => "adaptive",
+        }
+    }
+}
+
+/// What idle CPUs do while the loop runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CpuIdle {
+    /// Hold a PM QoS request of 0 us CPU wake-up latency: idle CPUs poll
+    /// instead of halting, so the sleeping controller and plant wake on
+    /// time (on a VM a halted CPU wakes hundreds of microseconds late in
+    /// 1-3 % of wake-ups). Costs power, not process CPU time. Needs write
+    /// access to /dev/cpu_dma_latency; refused is reported, not fatal.
+    Poll,
+    /// Leave the CPUs' idle states to the kernel.
+    Sleep,
+}
+
+impl CpuIdle {
+    pub fn name(self) -> &'static str {
+        match self {
+            CpuIdle::Poll => "poll",
+            CpuIdle::Sleep => "sleep",
         }
     }
 }
@@ -173,9 +197,11 @@ pub struct LoopConfig {
     pub miss_policy: MissPolicy,
     /// After a stall past whole ticks: skip them or catch up.
     pub overrun: Overrun,
-    /// Real-time setup of the plant and the controller: mlockall and
-    /// SCHED_FIFO (what the system refuses is reported, not fatal).
+    /// Real-time setup of the plant and the controller (default on):
+    /// mlockall and SCHED_FIFO for a process that does not busy-poll (what the system refuses is reported, not fatal).
     pub rt: bool,
+    /// What idle CPUs do while the loop runs.
+    pub cpu_idle: CpuIdle,
     pub settle_steps: u64,
     pub seed: u64,
     pub safety_bound: f64,
@@ -203,7 +229,8 @@ impl Default for LoopConfig {
             wait: WaitStrategy::Adaptive,
             miss_policy: MissPolicy::Hold,
             overrun: Overrun::CatchUp,
-            rt: false,
+            rt: true,
+            cpu_idle: CpuIdle::Poll,
             settle_steps: 1000,
             seed: 1,
             safety_bound: 1e100,
@@ -397,5 +424,18 @@ mod tests {
             ..LoopConfig::default()
         };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn the_default_is_the_real_time_fast_path_and_each_part_can_be_turned_off() {
+        let d = LoopConfig::default();
+        assert!(d.rt, "mlockall + SCHED_FIFO by default");
+        assert_eq!(d.cpu_idle, CpuIdle::Poll);
+        assert_eq!(d.wait, WaitStrategy::Adaptive);
+        let off: LoopConfig = toml::from_str("rt = false\ncpu_idle = \"sleep\"").unwrap();
+        assert!(!off.rt);
+        assert_eq!(off.cpu_idle, CpuIdle::Sleep);
+        let err = toml::from_str::<LoopConfig>("cpu_idle = \"nap\"").unwrap_err();
+        assert!(err.to_string().contains("poll"), "{err}");
     }
 }

@@ -34,7 +34,7 @@
 
 use std::time::{Duration, Instant};
 
-use crate::clock::{now_ns, set_timer_slack_ns, sleep_then_spin_until_ns};
+use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns, spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
 use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
@@ -657,7 +657,11 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
             missed = true;
             tick = t0 + tick_index * period;
         }
-        sleep_then_spin_until_ns(tick, cfg.wake_margin_ns);
+        sleep_until_ns(tick.saturating_sub(cfg.wake_margin_ns));
+        if cfg.wait.notifies_before_tick() {
+            ports.notifier.notify()?;
+        }
+        spin_until_ns(tick);
         acct.jitter.record(now_ns().saturating_sub(tick));
         tick_index += 1;
         match plant.before_tick(step) {

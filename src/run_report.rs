@@ -52,6 +52,10 @@ pub struct RunReport {
     pub wait: String,
     /// Where the processes ran (`--cpus`).
     pub placement: crate::placement::Placement,
+    /// What idle CPUs did during the run (`--cpu-idle`; `None` in reports
+    /// of older builds).
+    #[serde(default)]
+    pub cpu_idle: Option<crate::clock::IdleSetup>,
     /// How the run ended ([`run_outcome`] merges the processes' outcomes).
     pub outcome: Outcome,
     /// The learned gain stabilizes the plant: rho(A0 + B0 L_hat) < 1 when
@@ -139,6 +143,8 @@ pub struct ExitCodes {
 pub struct RunParts<'a> {
     pub config: &'a LoopConfig,
     pub placement: Placement,
+    /// What the launcher's `cpu_idle` setup did.
+    pub cpu_idle: Option<crate::clock::IdleSetup>,
     /// The plant's truth (the built-in plant's system), `None` for an
     /// external plant: then `true_rho` and `theta_error` stay unknown.
     pub truth: Option<&'a System>,
@@ -208,6 +214,7 @@ impl RunReport {
             rate_hz: cfg.rate_hz,
             wait: cfg.wait.name().into(),
             placement: parts.placement.clone(),
+            cpu_idle: parts.cpu_idle.clone(),
             pids: parts.pids.clone(),
             exit_codes: parts.exit_codes.clone(),
             record: parts.record.clone(),
@@ -348,6 +355,9 @@ impl RunReport {
             self.wait
         ));
         s.push_str(&format!("placement: {}\n", self.placement.description));
+        if let Some(idle) = &self.cpu_idle {
+            s.push_str(&format!("cpu idle: {}\n", idle.render()));
+        }
         if let Some(e) = self.estimator.as_ref().filter(|e| e.phase.is_some()) {
             s.push_str(&format!(
                 "learner: {} exploration episodes, {} recoveries, {} refits, {} extensions; peak ||x|| {} while learning; confidence rho_q {}{}\n",

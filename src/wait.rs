@@ -16,7 +16,7 @@
 
 use std::time::Duration;
 
-use crate::clock::{now_ns, sleep_until_ns};
+use crate::clock::now_ns;
 use crate::config::WaitStrategy;
 use crate::transport::{Listener, TransportError};
 
@@ -106,7 +106,11 @@ impl StateWaiter {
     pub fn wait(&self, listener: &Listener) -> Result<(), TransportError> {
         match self.action(now_ns()) {
             StateWait::Spin => std::hint::spin_loop(),
-            StateWait::SleepUntil(t) => sleep_until_ns(t),
+            // A sleep the plant's tick notification can end early
+            // ([`InputWaiter::notifies_before_tick`]).
+            StateWait::SleepUntil(t) => {
+                listener.wait_until(t)?;
+            }
             StateWait::Block(d) => {
                 listener.wait(d)?;
             }
@@ -174,6 +178,13 @@ impl InputWaiter {
     /// it only if the input is late, [`InputAction::WakeController`]).
     pub fn notifies_each_state(&self) -> bool {
         self.strategy == WaitStrategy::Event
+    }
+
+    /// Whether the plant notifies `state.event` when it wakes for a tick,
+    /// before it spins to the tick and publishes: with `adaptive`, so a
+    /// controller whose own timer wake-up is late is woken by the plant's.
+    pub fn notifies_before_tick(&self) -> bool {
+        self.strategy == WaitStrategy::Adaptive
     }
 
     /// Starts the wait of one step: `x(t)` published at `pub_ts`.
@@ -292,6 +303,26 @@ mod tests {
         assert!(!InputWaiter::builtin(WaitStrategy::Spin, 0).notifies_each_state());
         assert!(!InputWaiter::builtin(WaitStrategy::Adaptive, 0).notifies_each_state());
         assert!(InputWaiter::external().notifies_each_state());
+    }
+
+    #[test]
+    fn only_the_adaptive_builtin_plant_wakes_the_controller_before_its_tick() {
+        assert!(InputWaiter::builtin(WaitStrategy::Adaptive, 0).notifies_before_tick());
+        assert!(!InputWaiter::builtin(WaitStrategy::Spin, 0).notifies_before_tick());
+        assert!(!InputWaiter::builtin(WaitStrategy::Event, 0).notifies_before_tick());
+        assert!(!InputWaiter::external().notifies_before_tick());
+    }
+
+    #[test]
+    fn a_wake_up_before_the_margin_sleeps_again_one_inside_it_spins() {
+        // The plant's tick notification comes at (due - margin) or later:
+        // the controller spins; an older notification (one left from a
+        // late step) ends the sleep early, and it sleeps again.
+        let mut w = StateWaiter::new(WaitStrategy::Adaptive, 150 * US, 300 * US);
+        w.on_state(1, 1_000 * US, 1_000 * US);
+        assert_eq!(w.action(1_200 * US), StateWait::SleepUntil(1_850 * US));
+        assert_eq!(w.action(1_850 * US), StateWait::Spin);
+        assert_eq!(w.action(1_990 * US), StateWait::Spin);
     }
 
     #[test]

@@ -117,6 +117,9 @@ pub fn run_prepared(opts: &RunOptions, prepared: Prepared) -> Result<RunReport, 
     let Prepared { system, placement } = prepared;
     eprintln!("[run] placement: {}", placement.description);
     let cfg = &opts.config;
+    // Held by this process for the whole run (the children hold it too).
+    let cpu_idle = crate::clock::cpu_idle_setup(cfg.cpu_idle);
+    eprintln!("[run] cpu idle: {}", cpu_idle.render());
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| LaunchError::Io { path, source }
@@ -159,6 +162,7 @@ pub fn run_prepared(opts: &RunOptions, prepared: Prepared) -> Result<RunReport, 
     let rep = RunReport::merge(RunParts {
         config: cfg,
         placement,
+        cpu_idle: Some(cpu_idle),
         truth: (!opts.external_plant).then_some(&system),
         launcher_outcome: ended.launcher_outcome,
         plant,
