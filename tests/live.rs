@@ -484,6 +484,56 @@ fn the_safety_supervisor_stops_exploration_at_the_input_bound() {
     assert!(leftover.is_empty(), "left behind: {leftover:?}");
 }
 
+/// The real-time setup (on by default) and the idle CPUs' polling are
+/// applied where the system allows it and reported either way; `--rt off
+/// --cpu-idle sleep` runs ordinary processes and says so.
+#[test]
+fn the_default_run_reports_its_real_time_setup_and_rt_off_turns_it_off() {
+    // Whether this machine lets us hold the PM QoS request (opening the
+    // device without writing a value requests nothing).
+    let qos_allowed = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .is_ok();
+    let (v, stderr) = run_json(&["--loop", &unique("rt"), "--settle-steps", "300"]);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["cpu_idle"]["requested"], "poll");
+    assert_eq!(v["cpu_idle"]["polling"], qos_allowed, "{}", v["cpu_idle"]);
+    assert!(stderr.contains("[run] cpu idle: poll: "), "{stderr}");
+    for role in ["plant", "controller"] {
+        let rt = &v[role]["rt"];
+        let all: Vec<String> = ["applied", "refused"]
+            .iter()
+            .flat_map(|k| rt[k].as_array().unwrap().iter())
+            .map(|e| e.as_str().unwrap().to_string())
+            .collect();
+        for part in ["mlockall", "SCHED_FIFO"] {
+            assert_eq!(
+                all.iter().filter(|e| e.starts_with(part)).count(),
+                1,
+                "{role}: {part} is applied or refused, with the reason: {rt}"
+            );
+        }
+    }
+
+    let (v, stderr) = run_json(&[
+        "--loop",
+        &unique("nort"),
+        "--settle-steps",
+        "300",
+        "--rt",
+        "off",
+        "--cpu-idle",
+        "sleep",
+    ]);
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    assert_eq!(v["cpu_idle"]["requested"], "sleep");
+    assert_eq!(v["cpu_idle"]["polling"], false);
+    for role in ["plant", "controller"] {
+        assert!(v[role]["rt"].is_null(), "{role}: {}", v[role]["rt"]);
+    }
+}
+
 #[test]
 fn adaptive_and_spin_runs_learn_a_stabilizing_gain_too() {
     for wait in ["adaptive", "spin"] {
