@@ -11,6 +11,28 @@ use stabilizer::roles::controller::{ControllerOptions, run_controller};
 use stabilizer::roles::estimator::{EstimatorOptions, run_estimator};
 use stabilizer::roles::plant::{PlantOptions, run_plant};
 
+/// A loop process's setup before its loop: what idle CPUs do
+/// (`cpu_idle`) and, with `rt`, mlockall and SCHED_FIFO at `priority`
+/// (none for a process that busy-polls). Both are logged; the real-time
+/// setup goes into the report.
+fn realtime(
+    role: &str,
+    cfg: &stabilizer::config::LoopConfig,
+    priority: i32,
+) -> Option<stabilizer::clock::RtSetup> {
+    let idle = stabilizer::clock::cpu_idle_setup(cfg.cpu_idle);
+    eprintln!("[{role}] cpu idle: {}", idle.render());
+    let busy_polls = cfg.wait == stabilizer::config::WaitStrategy::Spin;
+    let rt = cfg
+        .rt
+        .then(|| stabilizer::clock::realtime_setup(priority, busy_polls))?;
+    eprintln!(
+        "[{role}] --rt: applied {:?}, refused {:?}",
+        rt.applied, rt.refused
+    );
+    Some(rt)
+}
+
 /// Runs the plant process with these arguments (exit code: 0 ok, 1 error, 2 diverged, 3 fit failed, 4 plant lost).
 pub fn plant_main(args: PlantArgs) -> i32 {
     match (|| -> anyhow::Result<i32> {
@@ -23,21 +45,8 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
         let system = cfg.system().context("loading the plant's system")?;
-        let idle = stabilizer::clock::cpu_idle_setup(cfg.cpu_idle);
-        eprintln!("[plant] cpu idle: {}", idle.render());
         // Real-time setup before the loop; the plant ticks at priority 80.
-        let rt = cfg.rt.then(|| {
-            stabilizer::clock::realtime_setup(
-                80,
-                cfg.wait == stabilizer::config::WaitStrategy::Spin,
-            )
-        });
-        if let Some(rt) = &rt {
-            eprintln!(
-                "[plant] --rt: applied {:?}, refused {:?}",
-                rt.applied, rt.refused
-            );
-        }
+        let rt = realtime("plant", &cfg, 80);
         let opts = PlantOptions {
             loop_name: cfg.loop_name.clone(),
             period_ns: cfg.period_ns(),
@@ -84,21 +93,8 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
         if let Some(cpu) = args.cpu {
             stabilizer::clock::pin_to_cpu(cpu).map_err(anyhow::Error::msg)?;
         }
-        let idle = stabilizer::clock::cpu_idle_setup(cfg.cpu_idle);
-        eprintln!("[controller] cpu idle: {}", idle.render());
         // The controller answers at priority 79, below the plant's clock.
-        let rt = cfg.rt.then(|| {
-            stabilizer::clock::realtime_setup(
-                79,
-                cfg.wait == stabilizer::config::WaitStrategy::Spin,
-            )
-        });
-        if let Some(rt) = &rt {
-            eprintln!(
-                "[controller] --rt: applied {:?}, refused {:?}",
-                rt.applied, rt.refused
-            );
-        }
+        let rt = realtime("controller", &cfg, 79);
         let opts = ControllerOptions {
             loop_name: cfg.loop_name.clone(),
             wait: cfg.wait,
