@@ -274,6 +274,26 @@ pub fn replay(
     })
 }
 
+/// Where the live estimator started the paper's schedule (episode 0's
+/// first step), from the record: the first step whose input used episode
+/// 0's gain (id 1), unless the steps just before it missed their inputs
+/// (then the schedule may have started at any of them, but no earlier than
+/// `lead` steps after the record's first step, where the live estimator
+/// starts it when it sees the plant from its first state).
+pub fn paper_schedule_start(rec: &Record, lead: u64) -> Option<u64> {
+    let i = rec.rows.iter().position(|row| row.gain_id == 1)?;
+    let first_applied = rec.rows[i].step;
+    let earliest = rec.rows.first().map_or(0, |r| r.step) + lead;
+    let mut start = first_applied;
+    for row in rec.rows[..i].iter().rev() {
+        if !(row.missed && row.step + 1 == start && row.step >= earliest) {
+            break;
+        }
+        start = row.step;
+    }
+    Some(start)
+}
+
 /// The paper's schedule over a record: the schedule starts at the first
 /// step whose input used episode 0's gain (id 1), as the live estimator
 /// scheduled it; every state goes to [`PaperCore::on_state`] as the live
@@ -289,7 +309,7 @@ fn replay_paper(
 ) -> Result<ReplayResult, ReplayError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let learner = Learner::new(cfg, q, r, &mut rng)?;
-    let start = rec.rows.iter().find(|row| row.gain_id == 1).map(|row| row.step).ok_or_else(|| {
+    let start = paper_schedule_start(rec, lead).ok_or_else(|| {
         ReplayError::Unsupported(
             "no recorded step applied episode 0's gain (id 1): not a record of a paper-schedule run (give the run's --exploration)".into(),
         )
@@ -577,6 +597,37 @@ mod tests {
                 bits(&crate::report::matrix_rows(&c.lqr.l))
             );
         }
+    }
+
+    #[test]
+    fn the_paper_schedule_starts_before_missed_first_steps_but_not_before_the_lead() {
+        let row = |step, gain_id, missed| RecordRow {
+            step,
+            x: vec![0.0],
+            u: vec![0.0],
+            gain_id,
+            missed,
+        };
+        let rec = |rows| Record { p: 1, r: 1, rows };
+        // Steps 14-21 missed (a slow start), episode 0 scheduled at 20 =
+        // step 0 + lead: its gain is first seen applied at step 22.
+        let mut rows: Vec<_> = (0..14).map(|s| row(s, 0, false)).collect();
+        rows.extend((14..22).map(|s| row(s, 0, true)));
+        rows.extend((22..30).map(|s| row(s, 1, false)));
+        assert_eq!(paper_schedule_start(&rec(rows.clone()), 20), Some(20));
+        // No misses before it: the first step under gain 1.
+        let clean: Vec<_> = (0..30)
+            .map(|s| row(s, if s < 20 { 0 } else { 1 }, false))
+            .collect();
+        assert_eq!(paper_schedule_start(&rec(clean), 20), Some(20));
+        // An estimator that joined late (gain 1 first at 500, nothing missed).
+        let late: Vec<_> = (0..510)
+            .map(|s| row(s, if s < 500 { 0 } else { 1 }, false))
+            .collect();
+        assert_eq!(paper_schedule_start(&rec(late), 20), Some(500));
+        // Never applied: not a paper-schedule record.
+        rows.retain(|r| r.gain_id != 1);
+        assert_eq!(paper_schedule_start(&rec(rows), 20), None);
     }
 
     #[test]
