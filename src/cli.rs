@@ -44,9 +44,8 @@ pub struct LoopArgs {
     pub overrun: Option<Overrun>,
     /// Real-time setup for the plant and the controller (on by default):
     /// lock memory (mlockall) and SCHED_FIFO for a process that does not
-    /// busy-poll; what the system refuses is
-    /// reported, not fatal. `--rt` alone means on; `--rt off` runs them as
-    /// ordinary processes.
+    /// busy-poll; what the system refuses is reported, not fatal. `--rt`
+    /// alone means on; `--rt off` runs them as ordinary processes.
     #[arg(long, value_enum, value_name = "on|off", num_args = 0..=1, default_missing_value = "on")]
     pub rt: Option<Switch>,
     /// What idle CPUs do while the loop runs: poll (a PM QoS request of

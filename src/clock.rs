@@ -132,8 +132,8 @@ fn hold_pm_qos_zero() -> std::io::Result<()> {
 /// What `cpu_idle` set up for this process.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct IdleSetup {
-    /// `poll` or `sleep`, as configured.
-    pub requested: String,
+    /// As configured (`"poll"` or `"sleep"` in JSON).
+    pub requested: crate::config::CpuIdle,
     /// Whether idle CPUs poll for the run (the PM QoS request is held).
     pub polling: bool,
     /// For people: what was done, or why it was refused.
@@ -143,7 +143,7 @@ pub struct IdleSetup {
 impl IdleSetup {
     /// One line for logs and the human report.
     pub fn render(&self) -> String {
-        format!("{}: {}", self.requested, self.detail)
+        format!("{}: {}", self.requested.name(), self.detail)
     }
 }
 
@@ -152,7 +152,7 @@ impl IdleSetup {
 /// result, never fatal.
 pub fn cpu_idle_setup(choice: crate::config::CpuIdle) -> IdleSetup {
     use crate::config::CpuIdle;
-    let requested = choice.name().to_string();
+    let requested = choice;
     match choice {
         CpuIdle::Sleep => IdleSetup {
             requested,

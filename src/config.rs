@@ -198,7 +198,8 @@ pub struct LoopConfig {
     /// After a stall past whole ticks: skip them or catch up.
     pub overrun: Overrun,
     /// Real-time setup of the plant and the controller (default on):
-    /// mlockall and SCHED_FIFO for a process that does not busy-poll (what the system refuses is reported, not fatal).
+    /// mlockall and SCHED_FIFO for a process that does not busy-poll (what
+    /// the system refuses is reported, not fatal).
     pub rt: bool,
     /// What idle CPUs do while the loop runs.
     pub cpu_idle: CpuIdle,

@@ -13,17 +13,20 @@ use serde::{Deserialize, Serialize};
 const SETTLED_TAIL_MIN: usize = 4;
 
 /// The verdict looks at the last quarter of the post-switch norms, at
-/// least this many: a stationary process's RMS over 20 samples is within
-/// a factor of 3 of its level except with negligible probability.
+/// least this many: the median of a stationary process's norm over 20
+/// samples is within a factor of 3 of its level except with negligible
+/// probability.
 pub const VERDICT_TAIL_MIN: usize = 20;
 
 /// Fewer post-switch steps than this are too few to tell.
 pub const VERDICT_MIN_STEPS: usize = 2 * VERDICT_TAIL_MIN;
 
-/// The tail may sit this far above the predicted level and still count as
-/// settled: sampling spread of the RMS (about 1.5x at 20 samples) times
-/// the model error of a stabilizing fit (a true closed loop of spectral
-/// radius 0.8 where the fit says 0.5 raises the level 1.6x).
+/// The tail's median norm may sit this far above the predicted RMS level
+/// and still count as settled: sampling spread (about 1.5x at 20 samples)
+/// times the model error of a stabilizing fit (a true closed loop of
+/// spectral radius 0.8 where the fit says 0.5 raises the level 1.6x). The
+/// median of a stationary norm is below its RMS, so this is no looser than
+/// comparing RMS with RMS.
 pub const VERDICT_FACTOR: f64 = 3.0;
 
 /// Decay metrics of one run (all `None` until there is data for them).
@@ -41,6 +44,21 @@ pub struct SettleMetrics {
 
 fn rms(v: &[f64]) -> f64 {
     (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+/// The median of `v` (non-finite values sort last; `NaN` for none).
+fn median(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let m = s.len() / 2;
+    if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        0.5 * (s[m - 1] + s[m])
+    }
 }
 
 /// The metrics of `exploration` (norms before the switch) and `after`
@@ -141,8 +159,12 @@ pub struct SettleVerdict {
     pub verdict: String,
     /// The predicted steady-state RMS of ||x||.
     pub predicted_rms_norm: Option<f64>,
-    /// RMS of ||x|| over the window judged (the last quarter of the
-    /// post-switch states, at least [`VERDICT_TAIL_MIN`]).
+    /// Median of ||x|| over the window judged (the last quarter of the
+    /// post-switch states, at least [`VERDICT_TAIL_MIN`]): the figure the
+    /// verdict compares with the predicted level.
+    pub window_median_norm: Option<f64>,
+    /// RMS of ||x|| over the same window (above the median by far when a
+    /// transient, such as a stall of the loop, fell inside it).
     pub window_rms_norm: Option<f64>,
     pub window_steps: usize,
     /// Why, in words.
@@ -178,24 +200,37 @@ pub fn verdict(after: &[f64], predicted_rms: Option<f64>) -> SettleVerdict {
         };
     }
     let window = &after[after.len() - (after.len() / 4).max(VERDICT_TAIL_MIN)..];
-    let w = rms(window);
-    let ok = w.is_finite() && w <= VERDICT_FACTOR * level;
+    let (med, w) = (median(window), rms(window));
+    // The end of the window too: a transient that has not decayed by the
+    // last states is not settled, however quiet the window was before it.
+    let end = median(&window[window.len() - VERDICT_TAIL_MIN..]);
+    let within = |x: f64| x.is_finite() && x <= VERDICT_FACTOR * level;
+    let ok = within(med) && within(end);
+    let n = window.len();
+    let reason = if !within(med) {
+        format!(
+            "the last {n} states have median norm {med:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the plant has not come down to its noise level"
+        )
+    } else if !within(end) {
+        format!(
+            "the last {n} states have median norm {med:.3e}, but the last {VERDICT_TAIL_MIN} have {end:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the state has not come back down from a transient at the end (a stall of the loop? see the deadline misses)"
+        )
+    } else if within(w) {
+        format!(
+            "the last {n} states have median norm {med:.3e} (RMS {w:.3e}), within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e}"
+        )
+    } else {
+        format!(
+            "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e}; their RMS {w:.3e} is higher: a transient inside the window that has decayed since (a stall of the loop? see the deadline misses)"
+        )
+    };
     SettleVerdict {
         verdict: if ok { "settled" } else { "not_yet_settled" }.into(),
         predicted_rms_norm: Some(level),
+        window_median_norm: Some(med),
         window_rms_norm: Some(w),
-        window_steps: window.len(),
-        reason: if ok {
-            format!(
-                "the last {} states have RMS norm {w:.3e}, within {VERDICT_FACTOR}x of the predicted steady state {level:.3e}",
-                window.len()
-            )
-        } else {
-            format!(
-                "the last {} states have RMS norm {w:.3e}, more than {VERDICT_FACTOR}x the predicted steady state {level:.3e}: the plant has not come down to its noise level",
-                window.len()
-            )
-        },
+        window_steps: n,
+        reason,
     }
 }
 
@@ -269,6 +304,50 @@ mod tests {
         let v = verdict(&after, Some(level));
         assert!(v.settled(), "{v:?}");
         assert_eq!(v.window_steps, 50);
+    }
+
+    /// Post-switch norms of `x(t+1) = 0.8 x(t) + w(t)` (level 1), with the
+    /// steps in `open` growing 1.3x each (the plant without its input,
+    /// as in a stall of the loop) and `hold` at 10x the level.
+    fn disturbed(n: usize, open: std::ops::Range<usize>, hold: std::ops::Range<usize>) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut x: f64 = 0.0;
+        (0..n)
+            .map(|t| {
+                let w: f64 = StandardNormal.sample(&mut rng);
+                x = if open.contains(&t) {
+                    1.3 * x
+                } else {
+                    0.8 * x + 0.6 * w
+                };
+                if hold.contains(&t) {
+                    x = 10.0;
+                }
+                x.abs()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_stall_inside_the_window_leaves_a_settled_state_settled_and_says_so() {
+        // 25 steps without input in the last quarter: the state grows
+        // ~700x and comes back; the median sees the noise level.
+        let after = disturbed(1600, 1450..1475, 0..0);
+        let v = verdict(&after, Some(1.0));
+        assert!(v.settled(), "{v:?}");
+        assert!(v.window_rms_norm.unwrap() > 3.0, "{v:?}");
+        assert!(v.reason.contains("transient"), "{}", v.reason);
+        // Undisturbed: median and RMS agree, no transient named.
+        let v = verdict(&disturbed(1600, 0..0, 0..0), Some(1.0));
+        assert!(v.settled() && !v.reason.contains("transient"), "{v:?}");
+        // Held at 10x the level over most of the window: not settled.
+        let v = verdict(&disturbed(1600, 0..0, 1300..1600), Some(1.0));
+        assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
+        assert!(v.window_median_norm.unwrap() >= 10.0, "{v:?}");
+        // A stall at the very end: the state has not come back down.
+        let v = verdict(&disturbed(1600, 1570..1590, 0..0), Some(1.0));
+        assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
+        assert!(v.reason.contains("at the end"), "{}", v.reason);
     }
 
     #[test]

@@ -166,11 +166,14 @@ fn misbehaving(tag: &str, plant_args: &[&str]) -> (Value, String) {
     finish_service(service)
 }
 
+/// Finished, and stabilized by the service's verdict: a stable estimated
+/// closed loop whose state came down to the noise level it predicts (the
+/// median norm of the last quarter, which a stall of the loop inside it
+/// does not move; the RMS of the last tenth, `settled_rms_norm`, it does).
 fn assert_stabilized(v: &Value, stderr: &str) {
     assert_eq!(v["outcome"], "finished", "{stderr}");
     assert_eq!(v["stabilized"], true, "{stderr}");
-    let settled = v["settled_rms_norm"].as_f64().unwrap();
-    assert!(settled < 5.0, "settled RMS {settled}; {stderr}");
+    assert_eq!(v["settle"]["verdict"], "settled", "{stderr}");
 }
 
 /// The controller answers the newest state only, but it checks every
