@@ -46,19 +46,11 @@ fn rms(v: &[f64]) -> f64 {
     (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
 }
 
-/// The median of `v` (non-finite values sort last; `NaN` for none).
+/// The median of `v` (`NaN` for none).
 fn median(v: &[f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
     let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let m = s.len() / 2;
-    if s.len() % 2 == 1 {
-        s[m]
-    } else {
-        0.5 * (s[m - 1] + s[m])
-    }
+    s.sort_by(f64::total_cmp);
+    crate::math::quantile(&s, 0.5)
 }
 
 /// The metrics of `exploration` (norms before the switch) and `after`

@@ -222,7 +222,7 @@ pub fn replication_seed(seed: u64, combo: &Combo, rep: usize) -> u64 {
         .fold(0x9e37_79b9_7f4a_7c15_u64, |h, &w| splitmix(h ^ splitmix(w)))
 }
 
-use crate::math::splitmix64 as splitmix;
+use crate::math::{quantile, splitmix64 as splitmix};
 
 /// Runs the sweep in parallel on rayon's pool; `progress` is called once
 /// per finished replication (from any thread).
@@ -299,21 +299,6 @@ fn summarize(combo: Combo, records: &[Record]) -> Summary {
         peak_log2_max: peaks.last().copied().unwrap_or(f64::NAN),
         steps_median: quantile(&steps, 0.5),
     }
-}
-
-/// Linear-interpolated quantile of sorted data (infinite values allowed).
-pub fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    if lo == hi || sorted[lo] == sorted[hi] {
-        return sorted[lo];
-    }
-    let w = pos - lo as f64;
-    sorted[lo] * (1.0 - w) + sorted[hi] * w
 }
 
 impl SweepResult {

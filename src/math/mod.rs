@@ -77,6 +77,21 @@ pub fn singular_values(m: &DMatrix<f64>) -> Option<Vec<f64>> {
     Some(s)
 }
 
+/// Linear-interpolated quantile of sorted data (infinite values allowed).
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    if lo == hi || sorted[lo] == sorted[hi] {
+        return sorted[lo];
+    }
+    let w = pos - lo as f64;
+    sorted[lo] * (1.0 - w) + sorted[hi] * w
+}
+
 /// SplitMix64's finalizer of `z + golden ratio`: a fast, well-mixed 64-bit
 /// hash (per-replication seeds of the sweep, plant session ids).
 pub fn splitmix64(mut z: u64) -> u64 {
