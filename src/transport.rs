@@ -9,6 +9,7 @@
 
 use std::time::Duration;
 
+use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
@@ -326,14 +327,26 @@ impl Transport {
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
-    /// Sleeps up to `d`; `false` once SIGINT or SIGTERM asked this process to stop.
+    /// Sleeps up to `d`; `false` once SIGINT or SIGTERM asked this process
+    /// to stop. Any other signal only cuts the sleep short: SIGCONT after a
+    /// SIGSTOP (Ctrl-Z and `fg`, a debugger, a cgroup freezer) wakes the
+    /// sleep with EINTR, and that is no request to stop.
     pub fn sleep(&self, d: Duration) -> bool {
-        self.node.wait(d).is_ok()
+        match self.node.wait(d) {
+            Ok(()) => true,
+            Err(NodeWaitFailure::TerminationRequest) => false,
+            Err(NodeWaitFailure::Interrupt) => !self.stop_requested(),
+        }
     }
 
-    /// `true` once SIGINT or SIGTERM asked this process to stop (no syscall).
+    /// `true` once SIGINT or SIGTERM asked this process to stop (no
+    /// syscall). It reports each request once: iceoryx2 consumes the
+    /// signal it reports.
     pub fn stop_requested(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_err()
+        matches!(
+            self.node.wait(Duration::ZERO),
+            Err(NodeWaitFailure::TerminationRequest)
+        )
     }
 
     fn publisher<T: ZeroCopySend + std::fmt::Debug + 'static>(

@@ -295,3 +295,51 @@ fn the_launcher_restarts_a_killed_child_and_reports_it() {
     assert_eq!(v["estimator"]["resumed_from_checkpoint"], true, "{stderr}");
     assert_eq!(v["pids"]["estimator"], restarts[0]["new_pid"]);
 }
+
+/// Ctrl-Z and `fg`, a debugger or a cgroup freezer stop a process and let
+/// it go on: SIGSTOP, then SIGCONT, which wakes a sleep with EINTR. That is
+/// no request to stop: each of the three children is suspended for 30 ms
+/// in turn, and every role still runs to the plant's end of the run.
+#[test]
+fn suspending_and_resuming_each_process_is_no_request_to_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let name = format!("f{}-cont", std::process::id());
+    let child = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args(["run", "--json", "--loop", &name])
+        .args(["--rate-hz", "200", "--settle-steps", "400"])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // 0.6 s in: the learner has committed (bounded, ~20 steps of
+    // exploration), the run goes on for 400 steps (2 s).
+    std::thread::sleep(Duration::from_millis(600));
+    for role in [
+        "stabilizer-estimator",
+        "stabilizer-controller",
+        "stabilizer-plant",
+    ] {
+        let pids = pids_with(run_dir.to_str().unwrap(), role);
+        assert_eq!(pids.len(), 1, "one {role} child: {pids:?}");
+        // SAFETY: stop and continue a child of our launcher.
+        unsafe { libc::kill(pids[0], libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(30));
+        unsafe { libc::kill(pids[0], libc::SIGCONT) };
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+    assert_eq!(v["outcome"], "finished", "{stderr}");
+    for role in ["plant", "controller", "estimator"] {
+        assert_eq!(v[role]["outcome"], "finished", "{role}: {stderr}");
+    }
+    assert!(
+        v["restarts"].as_array().is_none_or(|r| r.is_empty()),
+        "{stderr}"
+    );
+    assert_eq!(v["stabilized"], true, "{stderr}");
+}
