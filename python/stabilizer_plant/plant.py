@@ -216,6 +216,8 @@ class _Loop:
         self._keep = (state_evt, input_evt)
 
     def stop_requested(self) -> bool:
+        """``True`` once SIGINT/SIGTERM asked to stop (reported once: iceoryx2
+        consumes the signal it reports)."""
         try:
             self.node.wait(iox2.Duration.from_secs(0))
             return False
@@ -223,12 +225,16 @@ class _Loop:
             return True
 
     def sleep_ns(self, ns: int) -> bool:
-        """Sleeps ``ns``; ``False`` once SIGINT/SIGTERM asked to stop."""
+        """Sleeps ``ns``; ``False`` once SIGINT/SIGTERM asked to stop.
+
+        Any signal cuts the sleep short with ``Interrupt``, SIGCONT after a
+        SIGSTOP (Ctrl-Z and ``fg``, a debugger) too; only a termination
+        request, checked again at once, means stop."""
         try:
             self.node.wait(iox2.Duration.from_micros(max(0, ns // 1000)))
             return True
         except iox2.NodeWaitFailure:
-            return False
+            return not self.stop_requested()
 
     def input_publishers(self) -> int:
         return int(self.input_svc.dynamic_config.number_of_publishers)

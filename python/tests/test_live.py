@@ -93,6 +93,28 @@ def test_an_interrupted_plant_started_again_continues_the_run_as_a_new_session(s
     assert s2["final_norm"] < 0.5
 
 
+def test_a_plant_suspended_and_resumed_goes_on_to_the_end_of_the_run(service, tmp_path) -> None:
+    # Ctrl-Z and `fg` (or a debugger): SIGSTOP, then SIGCONT, which cuts the
+    # plant's tick sleep short. That is no request to stop.
+    svc = service()
+    script = REPO / "examples" / "external_plant.py"
+    report = tmp_path / "plant.json"
+    plant = subprocess.Popen(python_plant(str(script), "--loop", svc.loop, "--report", str(report)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    for _ in range(3):
+        plant.send_signal(signal.SIGSTOP)
+        time.sleep(0.03)
+        plant.send_signal(signal.SIGCONT)
+        time.sleep(0.3)
+    _, err_p = plant.communicate(timeout=90)
+    assert plant.returncode == 0, err_p
+    s = json.loads(report.read_text())
+    v, err = svc.finish()
+    assert s["outcome"] == "finished" and s["finished"], s
+    assert v["outcome"] == "finished" and v["stabilized"] is True, err
+    assert v["estimator"]["plant_restarts"] == 0, v["estimator"]
+
+
 def test_no_service_is_a_clear_error_within_the_timeout() -> None:
     t = time.monotonic()
     with pytest.raises(PlantError, match="no controller and estimator on loop `py-nobody`.*stabilizer run --plant external"):
