@@ -234,6 +234,36 @@ fn service_err(service: &str) -> impl Fn(Source) -> TransportError + '_ {
     }
 }
 
+/// How often opening a service is tried again after a signal cut it short.
+const OPEN_RETRIES: usize = 20;
+
+/// Runs `open` again while it fails only because a signal interrupted one
+/// of its waits (`interrupted`): SIGCONT after a SIGSTOP during startup
+/// (Ctrl-Z and `fg`, a debugger) is no reason to fail. A SIGINT or SIGTERM
+/// ends the retries with the error.
+fn retry_interrupted<T, E>(
+    node: &Node<Svc>,
+    mut open: impl FnMut() -> Result<T, E>,
+    interrupted: impl Fn(&E) -> bool,
+) -> Result<T, E> {
+    let mut tries = 0;
+    loop {
+        match open() {
+            Err(e)
+                if interrupted(&e)
+                    && tries < OPEN_RETRIES
+                    && !matches!(
+                        node.wait(Duration::ZERO),
+                        Err(NodeWaitFailure::TerminationRequest)
+                    ) =>
+            {
+                tries += 1;
+            }
+            r => return r,
+        }
+    }
+}
+
 impl Transport {
     /// Creates this process's node and opens (or creates) every service of
     /// loop `loop_name`, after removing stale resources of dead nodes.
@@ -294,27 +324,47 @@ impl Transport {
     ) -> Result<PubSub<T>, TransportError> {
         let err = service_err(name);
         let sname = ServiceName::new(name).map_err(|e| err(boxed(e)))?;
-        node.service_builder(&sname)
-            .publish_subscribe::<T>()
-            .max_publishers(1)
-            .max_subscribers(8)
-            .max_nodes(16)
-            .subscriber_max_buffer_size(buffer)
-            .history_size(history)
-            .open_or_create()
-            .map_err(|e| TransportError::ServiceSettings {
-                service: name.to_string(),
-                source: boxed(e),
-            })
+        let open = || {
+            node.service_builder(&sname)
+                .publish_subscribe::<T>()
+                .max_publishers(1)
+                .max_subscribers(8)
+                .max_nodes(16)
+                .subscriber_max_buffer_size(buffer)
+                .history_size(history)
+                .open_or_create()
+        };
+        retry_interrupted(node, open, |e| {
+            use iceoryx2::service::builder::publish_subscribe::{
+                PublishSubscribeCreateError as C, PublishSubscribeOpenError as O,
+                PublishSubscribeOpenOrCreateError as E,
+            };
+            matches!(
+                e,
+                E::PublishSubscribeOpenError(O::Interrupt)
+                    | E::PublishSubscribeCreateError(C::Interrupt)
+            )
+        })
+        .map_err(|e| TransportError::ServiceSettings {
+            service: name.to_string(),
+            source: boxed(e),
+        })
     }
 
     fn event(node: &Node<Svc>, name: &str) -> Result<EventService, TransportError> {
         let err = service_err(name);
         let sname = ServiceName::new(name).map_err(|e| err(boxed(e)))?;
-        node.service_builder(&sname)
-            .event()
-            .open_or_create()
-            .map_err(|e| err(boxed(e)))
+        let open = || node.service_builder(&sname).event().open_or_create();
+        retry_interrupted(node, open, |e| {
+            use iceoryx2::service::builder::event::{
+                EventCreateError as C, EventOpenError as O, EventOpenOrCreateError as E,
+            };
+            matches!(
+                e,
+                E::EventOpenError(O::Interrupt) | E::EventCreateError(C::Interrupt)
+            )
+        })
+        .map_err(|e| err(boxed(e)))
     }
 
     /// Dead nodes whose resources were removed when this transport opened.
@@ -667,6 +717,49 @@ pub fn live_nodes(loop_name: &str) -> Vec<String> {
 mod tests {
     use super::*;
     use crate::protocol::{Header, StateMsg};
+
+    /// An open cut short by a signal is tried again; any other failure is
+    /// returned at once, and the retries are bounded.
+    #[test]
+    fn an_interrupted_open_is_tried_again_and_other_errors_are_not() {
+        let name = format!("unit-retry-{}", std::process::id());
+        let t = Transport::open(&name, Role::Plant).unwrap();
+        let interrupted = |e: &&str| *e == "interrupt";
+        let mut calls = 0;
+        let r = retry_interrupted(
+            &t.node,
+            || {
+                calls += 1;
+                if calls < 3 {
+                    Err("interrupt")
+                } else {
+                    Ok(calls)
+                }
+            },
+            interrupted,
+        );
+        assert_eq!(r, Ok(3));
+        let mut calls = 0;
+        let r: Result<(), _> = retry_interrupted(
+            &t.node,
+            || {
+                calls += 1;
+                Err("denied")
+            },
+            interrupted,
+        );
+        assert_eq!((r, calls), (Err("denied"), 1));
+        let mut calls = 0;
+        let r: Result<(), _> = retry_interrupted(
+            &t.node,
+            || {
+                calls += 1;
+                Err("interrupt")
+            },
+            interrupted,
+        );
+        assert_eq!((r, calls), (Err("interrupt"), OPEN_RETRIES + 1));
+    }
 
     /// The publisher loans its next sample ahead of time: every message
     /// still arrives once, in order, with its own contents.

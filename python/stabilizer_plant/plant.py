@@ -165,17 +165,39 @@ def _state_vector(x: ArrayLike, p: int, step: int) -> np.ndarray:
     return v
 
 
+_OPEN_RETRIES = 20
+
+
+def _retry_interrupted(node: Any, open_: Any) -> Any:
+    """Runs ``open_()`` again while it fails only because a signal cut one of
+    its waits short (SIGCONT after a SIGSTOP during startup: Ctrl-Z and
+    ``fg``, a debugger); a SIGINT or SIGTERM ends the retries with the error.
+    The same rule as the Rust transport's."""
+    for attempt in range(_OPEN_RETRIES + 1):
+        try:
+            return open_()
+        except Exception as e:  # iceoryx2 raises its own exception types
+            if "Interrupt" not in repr(e) or attempt == _OPEN_RETRIES:
+                raise
+            try:
+                node.wait(iox2.Duration.from_secs(0))
+            except iox2.NodeWaitFailure:
+                raise e from None  # SIGINT/SIGTERM: stop retrying
+    raise AssertionError("unreachable")
+
+
 def _open_pubsub(node: Any, name: str, payload: type, settings: wire.ServiceSettings) -> Any:
     try:
-        return (
-            node.service_builder(iox2.ServiceName.new(name))
+        return _retry_interrupted(
+            node,
+            lambda: node.service_builder(iox2.ServiceName.new(name))
             .publish_subscribe(payload)
             .max_publishers(settings.max_publishers)
             .max_subscribers(settings.max_subscribers)
             .max_nodes(settings.max_nodes)
             .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
             .history_size(settings.history_size)
-            .open_or_create()
+            .open_or_create(),
         )
     except Exception as e:  # iceoryx2 raises its own exception types
         raise PlantError(
@@ -209,8 +231,8 @@ class _Loop:
             ) from e
         self.input_sub = self.input_svc.subscriber_builder().create()
         self.telemetry_pub = self.telemetry_svc.publisher_builder().create() if protocol_version >= 2 else None
-        state_evt = self.node.service_builder(iox2.ServiceName.new(names.state_event)).event().open_or_create()
-        input_evt = self.node.service_builder(iox2.ServiceName.new(names.input_event)).event().open_or_create()
+        state_evt = _retry_interrupted(self.node, lambda: self.node.service_builder(iox2.ServiceName.new(names.state_event)).event().open_or_create())
+        input_evt = _retry_interrupted(self.node, lambda: self.node.service_builder(iox2.ServiceName.new(names.input_event)).event().open_or_create())
         self.notifier = state_evt.notifier_builder().create()
         self.listener = input_evt.listener_builder().create()
         self._keep = (state_evt, input_evt)

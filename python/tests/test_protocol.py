@@ -90,3 +90,38 @@ def test_every_step_gets_one_latency() -> None:
         (3, 1000, wire.TELEMETRY_CENSORED),
     ]
     assert (s.on_time_steps, s.late_steps, s.censored_steps, s.pending) == (1, 1, 2, 0)
+
+
+def test_an_open_cut_short_by_a_signal_is_tried_again_and_other_errors_are_not() -> None:
+    import iceoryx2 as iox2
+
+    from stabilizer_plant import plant as pl
+
+    node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+    calls: List[int] = []
+
+    def flaky() -> int:
+        calls.append(1)
+        if len(calls) < 3:
+            raise RuntimeError("EventCreateError(Interrupt)")
+        return len(calls)
+
+    assert pl._retry_interrupted(node, flaky) == 3
+
+    def denied() -> None:
+        calls.append(1)
+        raise RuntimeError("EventCreateError(InsufficientPermissions)")
+
+    calls.clear()
+    with pytest.raises(RuntimeError, match="InsufficientPermissions"):
+        pl._retry_interrupted(node, denied)
+    assert len(calls) == 1
+
+    def always() -> None:
+        calls.append(1)
+        raise RuntimeError("EventCreateError(Interrupt)")
+
+    calls.clear()
+    with pytest.raises(RuntimeError, match="Interrupt"):
+        pl._retry_interrupted(node, always)
+    assert len(calls) == pl._OPEN_RETRIES + 1
