@@ -250,12 +250,15 @@ class _Loop:
         """Sleeps ``ns``; ``False`` once SIGINT/SIGTERM asked to stop.
 
         Any signal cuts the sleep short with ``Interrupt``, SIGCONT after a
-        SIGSTOP (Ctrl-Z and ``fg``, a debugger) too; only a termination
-        request, checked again at once, means stop."""
+        SIGSTOP (Ctrl-Z and ``fg``, a debugger) too: then only a termination
+        request, checked again at once, means stop. ``TerminationRequest``
+        means stop as it is (iceoryx2 consumed the signal to report it)."""
         try:
             self.node.wait(iox2.Duration.from_micros(max(0, ns // 1000)))
             return True
-        except iox2.NodeWaitFailure:
+        except iox2.NodeWaitFailure as e:
+            if e.args[:1] != ("Interrupt",):
+                return False
             return not self.stop_requested()
 
     def input_publishers(self) -> int:

@@ -125,3 +125,39 @@ def test_an_open_cut_short_by_a_signal_is_tried_again_and_other_errors_are_not()
     with pytest.raises(RuntimeError, match="Interrupt"):
         pl._retry_interrupted(node, always)
     assert len(calls) == pl._OPEN_RETRIES + 1
+
+
+_SLEEP_PROBE = r"""
+import os, signal, threading, time, types
+import iceoryx2 as iox2
+from stabilizer_plant import plant as pl
+
+node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+ports = types.SimpleNamespace(node=node)
+ports.stop_requested = lambda: pl._Loop.stop_requested(ports)
+sleep = lambda ns: pl._Loop.sleep_ns(ports, ns)
+sleep(1)  # iceoryx2 installs its signal handler on the first wait
+
+def during(sig):
+    threading.Timer(0.05, os.kill, (os.getpid(), sig)).start()
+    t = time.monotonic()
+    go_on = sleep(1_000_000_000)
+    return go_on, time.monotonic() - t < 0.9
+
+print("cont", *during(signal.SIGCONT))
+print("int", *during(signal.SIGINT))
+os.kill(os.getpid(), signal.SIGTERM)  # pending before the sleep starts
+print("term-before", sleep(10_000_000))
+"""
+
+
+def test_a_plant_sleep_ends_the_run_on_sigint_or_sigterm_only() -> None:
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _SLEEP_PROBE], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if ln.split()[0] in ("cont", "int", "term-before")]
+    # SIGCONT cuts the sleep short and the plant goes on; SIGINT during the
+    # sleep and SIGTERM pending before it both mean stop.
+    assert lines == ["cont True True", "int False True", "term-before False"], out.stdout
