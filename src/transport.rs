@@ -234,6 +234,15 @@ fn service_err(service: &str) -> impl Fn(Source) -> TransportError + '_ {
     }
 }
 
+/// `true` once SIGINT or SIGTERM asked this process to stop (no syscall).
+/// It reports each request once: iceoryx2 consumes the signal it reports.
+fn termination_requested(node: &Node<Svc>) -> bool {
+    matches!(
+        node.wait(Duration::ZERO),
+        Err(NodeWaitFailure::TerminationRequest)
+    )
+}
+
 /// How often opening a service is tried again after a signal cut it short.
 const OPEN_RETRIES: usize = 20;
 
@@ -249,14 +258,7 @@ fn retry_interrupted<T, E>(
     let mut tries = 0;
     loop {
         match open() {
-            Err(e)
-                if interrupted(&e)
-                    && tries < OPEN_RETRIES
-                    && !matches!(
-                        node.wait(Duration::ZERO),
-                        Err(NodeWaitFailure::TerminationRequest)
-                    ) =>
-            {
+            Err(e) if interrupted(&e) && tries < OPEN_RETRIES && !termination_requested(node) => {
                 tries += 1;
             }
             r => return r,
@@ -393,10 +395,7 @@ impl Transport {
     /// syscall). It reports each request once: iceoryx2 consumes the
     /// signal it reports.
     pub fn stop_requested(&self) -> bool {
-        matches!(
-            self.node.wait(Duration::ZERO),
-            Err(NodeWaitFailure::TerminationRequest)
-        )
+        termination_requested(&self.node)
     }
 
     fn publisher<T: ZeroCopySend + std::fmt::Debug + 'static>(

@@ -253,39 +253,49 @@ fn pids_with(needle: &str, exe: &str) -> Vec<i32> {
     out
 }
 
+/// `stabilizer run --json` at 200 Hz with 400 settle steps, its children
+/// in `run_dir`, plus `args`.
+fn launch(run_dir: &std::path::Path, args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args(["run", "--json", "--rate-hz", "200", "--settle-steps", "400"])
+        .args(args)
+        .arg("--run-dir")
+        .arg(run_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The launcher's JSON report and its stderr, once it has ended.
+fn finish(child: std::process::Child) -> (Value, String) {
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+    (v, stderr)
+}
+
 #[test]
 fn the_launcher_restarts_a_killed_child_and_reports_it() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let name = format!("f{}-sup", std::process::id());
-    let child = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args([
-            "run",
-            "--json",
+    let child = launch(
+        &run_dir,
+        &[
             "--exploration",
             "paper",
             "--restart-on-crash",
             "--loop",
             &name,
-            "--rate-hz",
-            "200",
-            "--settle-steps",
-            "400",
-        ])
-        .arg("--run-dir")
-        .arg(&run_dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    );
     std::thread::sleep(Duration::from_millis(900));
     let victims = pids_with(run_dir.to_str().unwrap(), "stabilizer-estimator");
     assert_eq!(victims.len(), 1, "one estimator child: {victims:?}");
     // SAFETY: SIGKILL to the estimator child of our launcher.
     unsafe { libc::kill(victims[0], libc::SIGKILL) };
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+    let (v, stderr) = finish(child);
     assert_eq!(v["outcome"], "finished", "{stderr}");
     assert_eq!(v["stabilized"], true, "{stderr}");
     let restarts = v["restarts"].as_array().unwrap();
@@ -305,15 +315,7 @@ fn suspending_and_resuming_each_process_is_no_request_to_stop() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let name = format!("f{}-cont", std::process::id());
-    let child = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args(["run", "--json", "--loop", &name])
-        .args(["--rate-hz", "200", "--settle-steps", "400"])
-        .arg("--run-dir")
-        .arg(&run_dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = launch(&run_dir, &["--loop", &name]);
     // 0.6 s in: the learner has committed (bounded, ~20 steps of
     // exploration), the run goes on for 400 steps (2 s).
     std::thread::sleep(Duration::from_millis(600));
@@ -330,9 +332,7 @@ fn suspending_and_resuming_each_process_is_no_request_to_stop() {
         unsafe { libc::kill(pids[0], libc::SIGCONT) };
         std::thread::sleep(Duration::from_millis(100));
     }
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {stderr}"));
+    let (v, stderr) = finish(child);
     assert_eq!(v["outcome"], "finished", "{stderr}");
     for role in ["plant", "controller", "estimator"] {
         assert_eq!(v[role]["outcome"], "finished", "{role}: {stderr}");

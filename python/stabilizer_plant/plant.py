@@ -173,17 +173,24 @@ def _retry_interrupted(node: Any, open_: Any) -> Any:
     its waits short (SIGCONT after a SIGSTOP during startup: Ctrl-Z and
     ``fg``, a debugger); a SIGINT or SIGTERM ends the retries with the error.
     The same rule as the Rust transport's."""
-    for attempt in range(_OPEN_RETRIES + 1):
+    attempt = 0
+    while True:
         try:
             return open_()
         except Exception as e:  # iceoryx2 raises its own exception types
-            if "Interrupt" not in repr(e) or attempt == _OPEN_RETRIES:
+            if "Interrupt" not in repr(e) or attempt == _OPEN_RETRIES or _termination_requested(node):
                 raise
-            try:
-                node.wait(iox2.Duration.from_secs(0))
-            except iox2.NodeWaitFailure:
-                raise e from None  # SIGINT/SIGTERM: stop retrying
-    raise AssertionError("unreachable")
+            attempt += 1
+
+
+def _termination_requested(node: Any) -> bool:
+    """``True`` once SIGINT/SIGTERM asked to stop (reported once: iceoryx2
+    consumes the signal it reports)."""
+    try:
+        node.wait(iox2.Duration.from_secs(0))
+        return False
+    except iox2.NodeWaitFailure:
+        return True
 
 
 def _open_pubsub(node: Any, name: str, payload: type, settings: wire.ServiceSettings) -> Any:
@@ -238,13 +245,7 @@ class _Loop:
         self._keep = (state_evt, input_evt)
 
     def stop_requested(self) -> bool:
-        """``True`` once SIGINT/SIGTERM asked to stop (reported once: iceoryx2
-        consumes the signal it reports)."""
-        try:
-            self.node.wait(iox2.Duration.from_secs(0))
-            return False
-        except iox2.NodeWaitFailure:
-            return True
+        return _termination_requested(self.node)
 
     def sleep_ns(self, ns: int) -> bool:
         """Sleeps ``ns``; ``False`` once SIGINT/SIGTERM asked to stop.
