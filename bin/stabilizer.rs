@@ -29,6 +29,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Print where this user's loops keep their iceoryx2 files (root path
+    /// and file prefix of a domain), or with --toml the iceoryx2 config
+    /// file a plant in another language loads to join them.
+    IpcConfig {
+        /// The domain (as --domain of the loop); the default one when omitted.
+        #[arg(long)]
+        domain: Option<String>,
+        /// Print the whole iceoryx2 config file (TOML).
+        #[arg(long)]
+        toml: bool,
+    },
     /// Solve the Riccati equation of the system and print K, L and rho(A + B L).
     Lqr {
         /// System file (TOML); the paper's system when omitted.
@@ -236,6 +247,19 @@ fn main() {
 fn real_main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::IpcConfig { domain, toml } => {
+            if toml {
+                print!(
+                    "{}",
+                    stabilizer::transport::user_config_toml(domain.as_deref())?
+                );
+            } else {
+                let c = stabilizer::transport::user_config(domain.as_deref())?;
+                println!("root path: {}", c.global.root_path());
+                println!("prefix:    {}", c.global.prefix);
+            }
+            Ok(())
+        }
         Command::Lqr { system, json } => lqr(system, json),
         Command::Sweep {
             system,

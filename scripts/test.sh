@@ -23,11 +23,49 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$hash" ] || ! .venv/bin/python -c "import
 fi
 export STABILIZER_PYTHON="$PWD/.venv/bin/python"
 
+# As root (CI is), a part of the live suite also runs as two normal users
+# (tests/unprivileged.rs): accounts without privileges, made here once, and
+# a venv of the second account's own with the plant package
+# (root's venv lives where they may not enter).
+if [ "$(id -u)" = 0 ]; then
+  users="stabilizer-ci1 stabilizer-ci2"
+  for u in $users; do
+    id -u "$u" >/dev/null 2>&1 || useradd --create-home --shell /bin/sh "$u"
+  done
+  export STABILIZER_TEST_USERS="${users// /,}"
+  export STABILIZER_REQUIRE_UNPRIVILEGED=1
+  pyuser=stabilizer-ci2
+  pyhome="$(getent passwd "$pyuser" | cut -d: -f6)"
+  syspython=/usr/bin/python3
+  [ -x "$syspython" ] || syspython="$(command -v python3)"
+  pkgcopy="$(mktemp -d /tmp/stabilizer-pkg-XXXXXX)"
+  cp -r python "$pkgcopy/" && rm -rf "$pkgcopy"/python/*.egg-info "$pkgcopy"/python/build
+  chown -R "$pyuser" "$pkgcopy"
+  as_pyuser() { setpriv --reuid "$pyuser" --regid "$pyuser" --init-groups --reset-env -- "$@"; }
+  if [ "$(as_pyuser cat "$pyhome/venv/.stabilizer-plant.stamp" 2>/dev/null)" != "$hash" ]; then
+    echo "== a venv of $pyuser with iceoryx2, numpy and ./python (the unprivileged tests)"
+    as_pyuser "$syspython" -m venv --clear "$pyhome/venv"
+    (cd /tmp && as_pyuser "$pyhome/venv/bin/python" -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy "$pkgcopy/python")
+    echo "$hash" | as_pyuser tee "$pyhome/venv/.stabilizer-plant.stamp" >/dev/null
+  fi
+  rm -rf "$pkgcopy"
+  export STABILIZER_TEST_USER_PYTHON="$pyhome/venv/bin/python"
+fi
+
+echo "== no merge-conflict markers in the tree"
+if git grep -nE '^(<<<<<<<|>>>>>>>)( |$)|^=======$' -- . ':!*.lock' ; then
+  echo "merge-conflict markers are committed (above): resolve them" >&2
+  exit 1
+fi
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 
 echo "== cargo clippy --all-targets --features zenoh -- -D warnings"
 cargo clippy --release --all-targets --features zenoh -- -D warnings
+
+echo "== cargo doc (broken intra-doc links fail)"
+RUSTDOCFLAGS="-D rustdoc::broken_intra_doc_links" cargo doc --no-deps --features zenoh --quiet
 
 echo "== cargo test --release --features zenoh (the bridge tests need the zenoh feature)"
 cargo test --release --features zenoh -- --test-threads=1

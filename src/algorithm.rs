@@ -50,7 +50,7 @@ pub enum Method {
     /// Certainty equivalence, an offline baseline of the sweep: white-noise
     /// open-loop input `u ~ N(0, sigma^2 I)` for T steps, least squares of
     /// `x(t+1)` on `[x(t); u(t)]`, then the LQR gain of the estimate
-    /// ([`crate::learn::run_ce_replication`]). Not a [`Learner`].
+    /// ([`crate::sim::run_ce_replication`]). Not a [`Learner`].
     Ce,
 }
 

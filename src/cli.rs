@@ -26,7 +26,7 @@ pub struct LoopArgs {
     /// Loop configuration file (TOML); flags override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// System file for the simulated plant (instead of [system] in the config).
+    /// System file for the simulated plant (instead of `[system]` in the config).
     #[arg(long)]
     pub system: Option<PathBuf>,
     /// Plant tick rate in Hz.

@@ -90,21 +90,6 @@ pub fn cpu_time_ns() -> u64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn clock_is_monotonic_and_sleep_reaches_its_deadline() {
-        let a = now_ns();
-        let target = a + 2_000_000;
-        sleep_then_spin_until_ns(target, 200_000);
-        let b = now_ns();
-        assert!(b >= target);
-        assert!(cpu_time_ns() > 0);
-    }
-}
-
 /// The kernel's CPU latency request device (PM QoS).
 pub const PM_QOS_DEVICE: &str = "/dev/cpu_dma_latency";
 
@@ -179,25 +164,22 @@ pub fn cpu_idle_setup(choice: crate::config::CpuIdle) -> IdleSetup {
 pub struct RtSetup {
     pub applied: Vec<String>,
     pub refused: Vec<String>,
+    /// The memory lock waits for the loop's segments to be mapped
+    /// ([`finish_memory_lock`]): a finite memlock limit applies.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lock_pending: bool,
 }
 
-/// Real-time setup of the calling process (`--rt`): locks every page now
-/// and in the future in RAM (`mlockall`, no page faults on the tick path)
-/// and moves the calling thread to `SCHED_FIFO` at `priority` (1..=99).
-/// Each step that the system refuses (no permission, a memory-lock limit)
-/// is reported with the reason instead of failing the run. A process that
-/// busy-polls (`busy_polls`) gets no SCHED_FIFO.
+/// Real-time setup of the calling process (`--rt`) before its loop opens
+/// the transport: locks its memory in RAM where no limit applies
+/// ([`start_memory_lock`]; else later, by [`finish_memory_lock`], once the
+/// loop's segments are mapped) and moves the calling thread to
+/// `SCHED_FIFO` at `priority` (1..=99). Each step the system refuses (no
+/// permission, a limit) is reported with the reason instead of failing the
+/// run. A process that busy-polls (`busy_polls`) gets no SCHED_FIFO.
 pub fn realtime_setup(priority: i32, busy_polls: bool) -> RtSetup {
     let mut rt = RtSetup::default();
-    // SAFETY: mlockall takes flags only.
-    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
-        rt.applied.push("mlockall(MCL_CURRENT | MCL_FUTURE)".into());
-    } else {
-        rt.refused.push(format!(
-            "mlockall: {} (raise `ulimit -l` or run with CAP_IPC_LOCK)",
-            std::io::Error::last_os_error()
-        ));
-    }
+    start_memory_lock(&mut rt);
     if busy_polls {
         // Measured: a spinning controller at SCHED_FIFO starved its CPU and
         // the plant missed a third of its deadlines until the run diverged.
@@ -221,4 +203,254 @@ pub fn realtime_setup(priority: i32, busy_polls: bool) -> RtSetup {
         ));
     }
     rt
+}
+
+/// This process's memory as the memory-lock rules see it
+/// (`/proc/self/status` and `RLIMIT_MEMLOCK`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MemoryStatus {
+    /// Every mapped byte (`VmSize`): what `mlockall(MCL_CURRENT)` must lock.
+    pub mapped_bytes: u64,
+    /// Locked bytes (`VmLck`).
+    pub locked_bytes: u64,
+    /// The soft memlock limit (`None`: unlimited).
+    pub limit_bytes: Option<u64>,
+    /// The hard memlock limit (`None`: unlimited).
+    pub hard_limit_bytes: Option<u64>,
+    /// CAP_IPC_LOCK in the effective set: no limit applies.
+    pub cap_ipc_lock: bool,
+}
+
+/// Bit of CAP_IPC_LOCK in `/proc/self/status`'s `CapEff`.
+const CAP_IPC_LOCK_BIT: u32 = 14;
+
+impl MemoryStatus {
+    /// Reads it now (zeros where the kernel does not say).
+    pub fn read() -> Self {
+        let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        let field = |name: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(name))
+                .map(str::trim)
+                .unwrap_or("")
+                .to_string()
+        };
+        let kib = |name: &str| {
+            field(name)
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<u64>().ok())
+                .unwrap_or(0)
+                * 1024
+        };
+        let cap_eff = u64::from_str_radix(&field("CapEff:"), 16).unwrap_or(0);
+        let (soft, hard) = memlock_limits();
+        MemoryStatus {
+            mapped_bytes: kib("VmSize:"),
+            locked_bytes: kib("VmLck:"),
+            limit_bytes: soft,
+            hard_limit_bytes: hard,
+            cap_ipc_lock: cap_eff & (1 << CAP_IPC_LOCK_BIT) != 0,
+        }
+    }
+
+    /// No limit can refuse a lock: CAP_IPC_LOCK or an unlimited soft limit.
+    pub fn lock_unlimited(&self) -> bool {
+        self.cap_ipc_lock || self.limit_bytes.is_none()
+    }
+}
+
+/// `RLIMIT_MEMLOCK` (soft, hard); `None` is unlimited.
+fn memlock_limits() -> (Option<u64>, Option<u64>) {
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: a valid out-parameter.
+    if unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } != 0 {
+        return (Some(0), Some(0));
+    }
+    let f = |v: libc::rlim_t| (v != libc::RLIM_INFINITY).then_some(v);
+    (f(lim.rlim_cur), f(lim.rlim_max))
+}
+
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
+}
+
+/// How [`start_memory_lock`] and [`finish_memory_lock`] lock, given the process's memory status.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LockPlan {
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`: no limit applies, so no later
+    /// mapping can be refused for being locked.
+    CurrentAndFuture,
+    /// `mlockall(MCL_CURRENT)`: what is mapped now fits in the limit; later
+    /// mappings stay unlocked (so they can never fail for it).
+    Current,
+    /// Nothing: what is mapped does not fit; the reason.
+    Skip(String),
+}
+
+/// The decision of [`finish_memory_lock`] (pure, for the tests).
+pub fn lock_plan(m: &MemoryStatus) -> LockPlan {
+    if m.lock_unlimited() {
+        return LockPlan::CurrentAndFuture;
+    }
+    let limit = m.limit_bytes.unwrap_or(0);
+    if m.mapped_bytes <= limit {
+        LockPlan::Current
+    } else {
+        LockPlan::Skip(format!(
+            "this process maps {} and may lock only {} (`ulimit -l`, hard limit {}); locking part of it could not keep the tick path free of page faults. Raise the limit (limits.conf `memlock`), or grant CAP_IPC_LOCK, to lock it",
+            mib(m.mapped_bytes),
+            mib(limit),
+            m.hard_limit_bytes.map_or("unlimited".to_string(), mib)
+        ))
+    }
+}
+
+/// Raises the soft memlock limit to the hard one (allowed to any user).
+fn raise_memlock_limit() {
+    let (soft, hard) = memlock_limits();
+    if soft.is_some() && soft != hard {
+        let to = hard.map_or(libc::RLIM_INFINITY, |h| h);
+        let lim = libc::rlimit {
+            rlim_cur: to,
+            rlim_max: to,
+        };
+        // SAFETY: a valid rlimit; raising the soft limit to the hard one.
+        unsafe { libc::setrlimit(libc::RLIMIT_MEMLOCK, &lim) };
+    }
+}
+
+/// The first half of `--rt`'s memory lock, before the transport opens:
+/// where no limit applies (CAP_IPC_LOCK, or an unlimited limit after the
+/// soft limit is raised to the hard one), `mlockall(MCL_CURRENT |
+/// MCL_FUTURE)` now, so every later page is locked too and none can be
+/// refused for it. Under a finite limit `MCL_FUTURE` could make a later
+/// mapping (iceoryx2's data segment) fail, so the lock waits
+/// (`rt.lock_pending`) for [`finish_memory_lock`].
+pub fn start_memory_lock(rt: &mut RtSetup) {
+    raise_memlock_limit();
+    let m = MemoryStatus::read();
+    if lock_plan(&m) == LockPlan::CurrentAndFuture {
+        apply_lock(
+            rt,
+            &m,
+            libc::MCL_CURRENT | libc::MCL_FUTURE,
+            "mlockall(MCL_CURRENT | MCL_FUTURE)",
+        );
+    } else {
+        rt.lock_pending = true;
+    }
+}
+
+/// The second half, once this process's segments of the loop are mapped:
+/// `mlockall(MCL_CURRENT)` if all that is mapped fits in the memlock limit
+/// (later mappings stay unlocked and so can never fail for it), else
+/// nothing, with the reason in numbers. Does nothing unless
+/// [`start_memory_lock`] left the lock pending.
+pub fn finish_memory_lock(rt: &mut RtSetup) {
+    if !std::mem::take(&mut rt.lock_pending) {
+        return;
+    }
+    let m = MemoryStatus::read();
+    match lock_plan(&m) {
+        LockPlan::CurrentAndFuture => apply_lock(
+            rt,
+            &m,
+            libc::MCL_CURRENT | libc::MCL_FUTURE,
+            "mlockall(MCL_CURRENT | MCL_FUTURE)",
+        ),
+        LockPlan::Current => apply_lock(
+            rt,
+            &m,
+            libc::MCL_CURRENT,
+            "mlockall(MCL_CURRENT) after the loop's segments were mapped (later mappings unlocked)",
+        ),
+        LockPlan::Skip(why) => rt.refused.push(format!("memory lock skipped: {why}")),
+    }
+}
+
+fn apply_lock(rt: &mut RtSetup, before: &MemoryStatus, flags: libc::c_int, what: &str) {
+    let limit = if before.cap_ipc_lock {
+        "CAP_IPC_LOCK: no limit".to_string()
+    } else {
+        format!(
+            "memlock limit {}",
+            before.limit_bytes.map_or("unlimited".to_string(), mib)
+        )
+    };
+    // SAFETY: mlockall takes flags only.
+    if unsafe { libc::mlockall(flags) } == 0 {
+        let after = MemoryStatus::read();
+        rt.applied.push(format!(
+            "{what}: {} locked ({limit})",
+            mib(after.locked_bytes)
+        ));
+    } else {
+        rt.refused.push(format!(
+            "{what}: {} (maps {}, {limit}; raise `ulimit -l` or grant CAP_IPC_LOCK)",
+            std::io::Error::last_os_error(),
+            mib(before.mapped_bytes),
+        ));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn clock_is_monotonic_and_sleep_reaches_its_deadline() {
+        let a = now_ns();
+        let target = a + 2_000_000;
+        sleep_then_spin_until_ns(target, 200_000);
+        let b = now_ns();
+        assert!(b >= target);
+        assert!(cpu_time_ns() > 0);
+    }
+
+    fn status(mapped_mib: u64, limit_mib: Option<u64>, cap: bool) -> MemoryStatus {
+        MemoryStatus {
+            mapped_bytes: mapped_mib << 20,
+            locked_bytes: 0,
+            limit_bytes: limit_mib.map(|l| l << 20),
+            hard_limit_bytes: limit_mib.map(|l| l << 20),
+            cap_ipc_lock: cap,
+        }
+    }
+
+    /// The lock never covers future mappings under a finite limit (a later
+    /// segment could then not be created), and never locks part of what
+    /// is mapped: all of it, or nothing with the reason in numbers.
+    #[test]
+    fn memory_is_locked_only_in_ways_that_cannot_fail_a_later_mapping() {
+        assert_eq!(
+            lock_plan(&status(60, Some(8), true)),
+            LockPlan::CurrentAndFuture
+        );
+        assert_eq!(
+            lock_plan(&status(60, None, false)),
+            LockPlan::CurrentAndFuture
+        );
+        assert_eq!(lock_plan(&status(60, Some(64), false)), LockPlan::Current);
+        match lock_plan(&status(60, Some(8), false)) {
+            LockPlan::Skip(why) => {
+                assert!(why.contains("60.0 MiB") && why.contains("8.0 MiB"), "{why}");
+                assert!(
+                    why.contains("ulimit -l") && why.contains("CAP_IPC_LOCK"),
+                    "{why}"
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn this_process_memory_status_is_read() {
+        let m = MemoryStatus::read();
+        assert!(m.mapped_bytes > 0, "{m:?}");
+    }
 }

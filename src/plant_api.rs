@@ -177,6 +177,10 @@ pub struct PlantConfig {
     pub safety_bound: f64,
     /// What SIGINT/SIGTERM does.
     pub on_signal: OnSignal,
+    /// `--rt`'s setup so far ([`crate::clock::realtime_setup`]): a memory
+    /// lock it left pending is finished once the plant's ports are open
+    /// and its peers connected; the result is in [`PlantRun::rt`].
+    pub rt: Option<crate::clock::RtSetup>,
 }
 
 impl PlantConfig {
@@ -198,6 +202,7 @@ impl PlantConfig {
             min_subscribers: 2,
             safety_bound: f64::INFINITY,
             on_signal: OnSignal::GoSilent,
+            rt: None,
         }
     }
 }
@@ -245,6 +250,8 @@ pub struct PlantRun {
     pub cleaned_dead_nodes: u64,
     /// The last state (zeros if it was not finite).
     pub final_state: Vec<f64>,
+    /// [`PlantConfig::rt`] with its memory lock finished.
+    pub rt: Option<crate::clock::RtSetup>,
 }
 
 /// Why the plant could not run; every message says what to do.
@@ -605,11 +612,17 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
             start_ns: 0,
             cleaned_dead_nodes: ports.transport.cleaned_dead_nodes(),
             final_state: Vec::new(),
+            rt: cfg.rt.clone(),
         },
     };
     if !ports.wait_for_peers(cfg)? {
         acct.run.final_state = plant.initial_state();
         return Ok(acct.run);
+    }
+    // The plant's own segments are mapped; its peers' map as they connect
+    // (a pending lock, under a finite memlock limit, leaves those unlocked).
+    if let Some(rt) = acct.run.rt.as_mut() {
+        crate::clock::finish_memory_lock(rt);
     }
 
     let session = new_session_id();

@@ -113,6 +113,13 @@ pub struct RunReport {
     pub cpu_fraction: CpuFractions,
     pub pids: Pids,
     pub exit_codes: ExitCodes,
+    /// The signal that ended each child, if one did (SIGTERM: the
+    /// launcher stopped it).
+    #[serde(default)]
+    pub exit_signals: ExitCodes,
+    /// Each child's first error line: why it failed.
+    #[serde(default)]
+    pub errors: ProcessErrors,
     pub plant: Option<PlantReport>,
     pub controller: Option<ControllerReport>,
     pub estimator: Option<EstimatorReport>,
@@ -138,6 +145,35 @@ pub struct ExitCodes {
     pub estimator: Option<i32>,
 }
 
+/// Each child's first error line on its stderr (what it said was wrong).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ProcessErrors {
+    pub plant: Option<String>,
+    pub controller: Option<String>,
+    pub estimator: Option<String>,
+}
+
+impl ProcessErrors {
+    pub fn set(&mut self, role: Role, line: Option<String>) {
+        match role {
+            Role::Plant => self.plant = line,
+            Role::Controller => self.controller = line,
+            Role::Estimator => self.estimator = line,
+        }
+    }
+
+    /// (role, line) of every child that printed one.
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, &str)> {
+        [
+            ("plant", &self.plant),
+            ("controller", &self.controller),
+            ("estimator", &self.estimator),
+        ]
+        .into_iter()
+        .filter_map(|(r, l)| l.as_deref().map(|l| (r, l)))
+    }
+}
+
 /// Everything the launcher knows at the end of a run.
 #[derive(Debug, Clone)]
 pub struct RunParts<'a> {
@@ -155,6 +191,8 @@ pub struct RunParts<'a> {
     pub estimator: Option<EstimatorReport>,
     pub pids: Pids,
     pub exit_codes: ExitCodes,
+    pub exit_signals: ExitCodes,
+    pub errors: ProcessErrors,
     pub restarts: Vec<RestartRecord>,
     pub record: Option<PathBuf>,
     /// The plant is the user's own process (no plant child, no truth).
@@ -217,6 +255,8 @@ impl RunReport {
             cpu_idle: parts.cpu_idle.clone(),
             pids: parts.pids.clone(),
             exit_codes: parts.exit_codes.clone(),
+            exit_signals: parts.exit_signals.clone(),
+            errors: parts.errors.clone(),
             record: parts.record.clone(),
             restarts: parts.restarts.clone(),
             latency_source: "none".into(),
@@ -405,6 +445,9 @@ impl RunReport {
             self.outcome,
             if self.stabilized { "YES" } else { "NO" }
         ));
+        for (role, line) in self.errors.iter() {
+            s.push_str(&format!("  the {role} failed: {line}\n"));
+        }
         s.push_str(&format!(
             "  rho(A0 + B0 L_hat) = {}   estimated rho(A_hat + B_hat L_hat) = {}   ||theta_hat - theta0|| = {}\n",
             f(self.true_rho, 3),
@@ -441,9 +484,15 @@ impl RunReport {
                     .estimator
                     .as_ref()
                     .map_or(0, |e| e.plant_timing.protocol_version);
-                s.push_str(&format!(
-                    "step latency: not reported (the plant speaks protocol version {version}, which has no telemetry; version 2 plants report it); deadline misses from the plant's MISSED_INPUT flags\n"
-                ));
+                if version == 0 {
+                    s.push_str(
+                        "step latency: not reported (no state of the plant reached the estimator)\n",
+                    );
+                } else {
+                    s.push_str(&format!(
+                        "step latency: not reported (the plant speaks protocol version {version}, which has no telemetry; version 2 plants report it); deadline misses from the plant's MISSED_INPUT flags\n"
+                    ));
+                }
             }
             source => {
                 s.push_str(&format!(
@@ -494,8 +543,15 @@ impl RunReport {
             100.0 * self.cpu_fraction.controller,
             100.0 * self.cpu_fraction.estimator
         ));
+        let end = |code: Option<i32>, signal: Option<i32>| match (code, signal) {
+            (Some(c), _) => c.to_string(),
+            (None, Some(libc::SIGTERM)) => "SIGTERM (stopped by the launcher)".into(),
+            (None, Some(libc::SIGKILL)) => "SIGKILL".into(),
+            (None, Some(sig)) => format!("signal {sig}"),
+            (None, None) => "-".into(),
+        };
         s.push_str(&format!(
-            "pids: plant {}  controller {}  estimator {}   exit codes: {:?} {:?} {:?}\n",
+            "pids: plant {}  controller {}  estimator {}   exit: plant {}, controller {}, estimator {}\n",
             if self.pids.plant == 0 {
                 "external".to_string()
             } else {
@@ -503,9 +559,13 @@ impl RunReport {
             },
             self.pids.controller,
             self.pids.estimator,
-            self.exit_codes.plant,
-            self.exit_codes.controller,
-            self.exit_codes.estimator
+            if self.pids.plant == 0 {
+                "external".to_string()
+            } else {
+                end(self.exit_codes.plant, self.exit_signals.plant)
+            },
+            end(self.exit_codes.controller, self.exit_signals.controller),
+            end(self.exit_codes.estimator, self.exit_signals.estimator)
         ));
         for r in &self.restarts {
             s.push_str(&format!(

@@ -37,15 +37,22 @@ pub enum TransportError {
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
     #[error(
-        "cannot create the iceoryx2 node `{name}`: {source}; is /dev/shm writable and not full?"
+        "cannot create the iceoryx2 node `{name}` (iceoryx2 directory {root}, file prefix `{prefix}`): {source}; {hint}"
     )]
     Node {
         name: String,
+        root: String,
+        prefix: String,
+        /// What [`diagnose`] found in the way.
+        hint: String,
         #[source]
         source: Source,
     },
     #[error("iceoryx2 domain: {0}")]
     Domain(String),
+    /// A file of this user's iceoryx2 space that belongs to someone else.
+    #[error("{0}")]
+    Foreign(String),
     #[error("cannot open service `{service}`: {source}")]
     Service {
         service: String,
@@ -68,10 +75,12 @@ pub enum TransportError {
         loop_name: String,
         service: String,
     },
-    #[error("cannot create a {what} on `{service}`: {source}")]
+    #[error("cannot create a {what} on `{service}`: {source}; {hint}")]
     Port {
         what: &'static str,
         service: String,
+        /// What [`diagnose_port`] found in the way.
+        hint: String,
         #[source]
         source: Source,
     },
@@ -134,9 +143,9 @@ pub fn init_logging() {
 /// The iceoryx2 configuration of this process's domain (below), set once.
 static DOMAIN: std::sync::OnceLock<(Option<String>, Config)> = std::sync::OnceLock::new();
 
-/// Checks a domain name: 1 to 32 characters from `A-Z a-z 0-9 -` (no `_`,
-/// so that no domain's file prefix `NAME_` is a prefix of another's), and
-/// not `iox2` (whose prefix `iox2_` is iceoryx2's default domain).
+/// Checks a domain name: 1 to 32 characters from `A-Z a-z 0-9 -` (no `_`
+/// and no `.`, so that no domain's file prefix is a prefix of another's),
+/// and not `iox2` (the name of the default domain's prefix).
 pub fn validate_domain(name: &str) -> Result<(), TransportError> {
     let ok_chars = name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-');
     if name.is_empty() || name.len() > 32 || !ok_chars {
@@ -146,43 +155,99 @@ pub fn validate_domain(name: &str) -> Result<(), TransportError> {
     }
     if name == "iox2" {
         return Err(TransportError::Domain(
-            "`iox2` is iceoryx2's default domain (prefix `iox2_`); omit --domain to use it".into(),
+            "`iox2` names the default domain (prefix `iox2.uUID_`); omit --domain to use it".into(),
         ));
     }
     Ok(())
 }
 
-/// iceoryx2's `global.prefix` of domain `name`: `NAME_` (the default
-/// domain, no `--domain`, keeps iceoryx2's `iox2_`).
-pub fn domain_prefix(name: Option<&str>) -> String {
-    match name {
-        Some(n) => format!("{n}_"),
-        None => "iox2_".to_string(),
-    }
+/// iceoryx2's `global.prefix` of domain `name` for user `uid`:
+/// `NAME.uUID_` (the default domain, no `--domain`: `iox2.uUID_`).
+///
+/// The user id is part of every name because `/dev/shm`, where iceoryx2
+/// keeps the loop's shared memory, is one flat directory for all users:
+/// two users' loops of the same name would otherwise want the same files.
+/// A domain name holds neither `.` nor `_`, so the prefixes of two
+/// (domain, user) pairs are never equal and never one a prefix of the other.
+pub fn domain_prefix(name: Option<&str>, uid: u32) -> String {
+    format!("{}.u{uid}_", name.unwrap_or("iox2"))
 }
 
-/// Puts this process in iceoryx2 domain `name` (`None`: the default one):
-/// every node, service and clean-up of this process then uses iceoryx2's
-/// global config with `global.prefix` = [`domain_prefix`], so processes of
-/// different domains share no resources and never see each other. Call it
-/// once, before the first [`Transport::open`]; calling it again with
-/// another domain is an error.
-pub fn set_domain(name: Option<&str>) -> Result<(), TransportError> {
+/// The directory of this user's iceoryx2 files (node and service
+/// descriptions, event sockets): `iceoryx2/` in the user's private
+/// directory ([`crate::files::private_dir`]: `$XDG_RUNTIME_DIR/stabilizer`,
+/// else `$TMPDIR/stabilizer-UID`), created with mode 0700. Another user can
+/// neither read nor block it, as they could iceoryx2's shared default
+/// `/tmp/iceoryx2`.
+pub fn iceoryx2_root() -> Result<std::path::PathBuf, TransportError> {
+    let private = crate::files::private_dir().map_err(|e| {
+        TransportError::Domain(format!(
+            "cannot prepare this user's iceoryx2 directory: {e}"
+        ))
+    })?;
+    let root = private.join("iceoryx2");
+    crate::files::ensure_private_dir(&root).map_err(|e| {
+        TransportError::Domain(format!(
+            "cannot prepare this user's iceoryx2 directory: {e}"
+        ))
+    })?;
+    Ok(root)
+}
+
+/// The iceoryx2 configuration of domain `name` for this user: iceoryx2's
+/// defaults (or its config file, if one is found), with the root path
+/// [`iceoryx2_root`] and the prefix [`domain_prefix`]. Every process of a
+/// loop must use the same two values; `stabilizer ipc-config` prints them
+/// as an iceoryx2 config file for plants in other languages.
+pub fn user_config(name: Option<&str>) -> Result<Config, TransportError> {
     init_logging();
     if let Some(n) = name {
         validate_domain(n)?;
     }
+    let root = iceoryx2_root()?;
+    let mut root_str = root.display().to_string();
+    root_str.push('/');
+    let mut config = Config::global_config().clone();
+    let path = Path::new(root_str.as_bytes()).map_err(|e| {
+        TransportError::Domain(format!(
+            "this user's iceoryx2 directory {root_str} is not a path iceoryx2 accepts ({e:?}; at most 255 bytes): set XDG_RUNTIME_DIR or TMPDIR to a shorter directory"
+        ))
+    })?;
+    config.global.set_root_path(&path);
+    let prefix = domain_prefix(name, crate::files::current_uid());
+    // Validated above: only characters a file name allows.
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| TransportError::Domain(format!("prefix `{prefix}`: {e:?}")))?;
+    Ok(config)
+}
+
+/// [`user_config`] as an iceoryx2 config file (TOML), for a plant in
+/// another language: `Config::from_file` (C, C++, Rust) or
+/// `iceoryx2.config.from_file` (Python) puts it in the same place.
+pub fn user_config_toml(name: Option<&str>) -> Result<String, TransportError> {
+    let config = user_config(name)?;
+    toml::to_string(&config).map_err(|e| {
+        TransportError::Domain(format!("cannot write the iceoryx2 config as TOML: {e}"))
+    })
+}
+
+/// Puts this process in iceoryx2 domain `name` (`None`: the default one)
+/// of this user: every node, service and clean-up of this process then
+/// uses [`user_config`], so processes of different domains, or of
+/// different users, share no resources and never see each other. Call it
+/// once, before the first [`Transport::open`] (which otherwise joins the
+/// default domain); calling it again with another domain is an error.
+pub fn set_domain(name: Option<&str>) -> Result<(), TransportError> {
+    init_logging();
     let want = name.map(str::to_string);
-    let (have, _) = DOMAIN.get_or_init(|| {
-        let mut config = Config::global_config().clone();
-        if let Some(n) = &want {
-            // Validated above: only characters a file name allows.
-            if let Ok(prefix) = FileName::new(domain_prefix(Some(n)).as_bytes()) {
-                config.global.prefix = prefix;
-            }
-        }
-        (want.clone(), config)
-    });
+    if DOMAIN.get().is_none() {
+        let config = user_config(name)?;
+        // A racing first call of another thread wins; checked below.
+        let _ = DOMAIN.set((want.clone(), config));
+    }
+    let (have, _) = DOMAIN
+        .get()
+        .ok_or_else(|| TransportError::Domain("the domain was not set".into()))?;
     if *have != want {
         return Err(TransportError::Domain(format!(
             "this process is already in domain {:?}, cannot switch to {:?}",
@@ -197,19 +262,125 @@ pub fn domain() -> Option<&'static str> {
     DOMAIN.get().and_then(|(n, _)| n.as_deref())
 }
 
-/// The iceoryx2 configuration of this process's domain.
-pub fn domain_config() -> &'static Config {
-    match DOMAIN.get() {
-        Some((_, c)) => c,
-        None => Config::global_config(),
+/// The iceoryx2 configuration of this process's domain; the default
+/// domain's ([`set_domain`] with `None`) if none was set.
+pub fn domain_config() -> Result<&'static Config, TransportError> {
+    if DOMAIN.get().is_none() {
+        set_domain(None)?;
     }
+    DOMAIN
+        .get()
+        .map(|(_, c)| c)
+        .ok_or_else(|| TransportError::Domain("the domain was not set".into()))
+}
+
+/// `/dev/shm`, where iceoryx2 keeps the shared memory of every user.
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// iceoryx2's management segment of this process's domain (a node
+/// counter) is created readable and writable by everyone (mode 0666), so
+/// that users could share a domain. Domains here are per user, so no one
+/// else has a reason to open it: one that another user owns is refused
+/// (whoever owns it can change it), and this user's own is made 0600.
+fn guard_management_segments(config: &Config, fix: bool) -> Result<(), TransportError> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = config.global.prefix.to_string();
+    let suffix = config.global.node.global_mgmt_suffix.to_string();
+    let Ok(dir) = std::fs::read_dir(SHM_DIR) else {
+        return Ok(());
+    };
+    let me = crate::files::current_uid();
+    for entry in dir.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if !(name.starts_with(&prefix) && name.ends_with(&suffix)) {
+            continue;
+        }
+        let Ok(meta) = std::fs::symlink_metadata(entry.path()) else {
+            continue;
+        };
+        if meta.uid() != me {
+            return Err(TransportError::Foreign(format!(
+                "{}/{name}, iceoryx2's management segment of this user's domain, belongs to uid {} (mode {:04o}), not to this user (uid {me}): that user can change it; ask them (or root) to remove it, or use another --domain",
+                SHM_DIR,
+                meta.uid(),
+                meta.mode() & 0o7777
+            )));
+        }
+        if fix && meta.mode() & 0o077 != 0 {
+            let _ = std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
+    Ok(())
+}
+
+/// What is in the way when iceoryx2 cannot create a node or a port: the
+/// user's iceoryx2 directory, the free space of `/dev/shm`. One sentence
+/// for an error message.
+pub fn diagnose(config: &Config) -> String {
+    let root = config.global.root_path().to_string();
+    let root_path = std::path::Path::new(&root);
+    let mut out = Vec::new();
+    if let Err(e) = crate::files::verify_private_dir(root_path) {
+        out.push(format!("the iceoryx2 directory is not usable: {e}"));
+    }
+    match shm_free_bytes() {
+        Some(free) if free < 64 << 20 => out.push(format!(
+            "{SHM_DIR} has only {:.1} MiB free (the loop needs about 20 MiB per process): remove stale files there or enlarge it (`mount -o remount,size=... {SHM_DIR}`)",
+            free as f64 / (1 << 20) as f64
+        )),
+        Some(_) => {}
+        None => out.push(format!("{SHM_DIR} cannot be inspected: is it mounted?")),
+    }
+    if out.is_empty() {
+        format!(
+            "the iceoryx2 directory {root} is this user's and {SHM_DIR} has room; run with IOX2_LOG_LEVEL=Debug to see iceoryx2's own account"
+        )
+    } else {
+        out.join("; ")
+    }
+}
+
+/// What may keep iceoryx2 from creating a port's data segment: locked
+/// memory under a limit, the free space of `/dev/shm`.
+pub fn diagnose_port() -> String {
+    let mut out = Vec::new();
+    let mem = crate::clock::MemoryStatus::read();
+    if mem.locked_bytes > 0 && !mem.lock_unlimited() {
+        out.push(format!(
+            "this process holds {:.1} MiB of locked memory under a memlock limit of {:.1} MiB (`ulimit -l`): if it locks future mappings too, every new segment must fit in that limit; raise it, run with CAP_IPC_LOCK, or lock after the ports are created (as `--rt on` does)",
+            mem.locked_bytes as f64 / (1 << 20) as f64,
+            mem.limit_bytes.unwrap_or(0) as f64 / (1 << 20) as f64
+        ));
+    }
+    if let Some(free) = shm_free_bytes() {
+        out.push(format!(
+            "{SHM_DIR} has {:.1} MiB free (a state publisher's segment is about 16 MiB)",
+            free as f64 / (1 << 20) as f64
+        ));
+    }
+    out.join("; ")
+}
+
+/// Free bytes of `/dev/shm` for this user (`None` if it cannot be read).
+pub fn shm_free_bytes() -> Option<u64> {
+    let path = std::ffi::CString::new(SHM_DIR).ok()?;
+    // SAFETY: a zeroed statvfs is a valid out-parameter; the path is a
+    // NUL-terminated string.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
+        return None;
+    }
+    Some(st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// Removes the resources of every dead iceoryx2 node on this machine
 /// (processes killed with SIGKILL leave them behind); returns how many.
 pub fn cleanup_dead_nodes() -> u64 {
+    let Ok(config) = domain_config() else {
+        return 0;
+    };
     let mut cleaned = 0;
-    let _ = Node::<Svc>::list(domain_config(), |state| {
+    let _ = Node::<Svc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
             if view.try_remove_stale_resources().is_ok() {
                 cleaned += 1;
@@ -278,6 +449,8 @@ impl Transport {
     pub fn open_as(loop_name: &str, role: &'static str) -> Result<Self, TransportError> {
         init_logging();
         let names = ServiceNames::new(loop_name)?;
+        let config = domain_config()?;
+        guard_management_segments(config, false)?;
         let cleaned = cleanup_dead_nodes();
         let node_name = format!("stabilizer-{loop_name}-{role}");
         let node = NodeName::new(&node_name)
@@ -285,14 +458,19 @@ impl Transport {
             .and_then(|n| {
                 NodeBuilder::new()
                     .name(&n)
-                    .config(domain_config())
+                    .config(config)
                     .create::<Svc>()
                     .map_err(boxed)
             })
             .map_err(|source| TransportError::Node {
                 name: node_name.clone(),
+                root: config.global.root_path().to_string(),
+                prefix: config.global.prefix.to_string(),
+                hint: diagnose(config),
                 source,
             })?;
+        // Made by the node just now, mode 0666: this user's own from here on.
+        guard_management_segments(config, true)?;
         // Install the signal handler now (iceoryx2 does it on the first wait):
         // a SIGTERM from here on is a clean termination request.
         let _ = node.wait(Duration::ZERO);
@@ -417,6 +595,7 @@ impl Transport {
                 })
             }
             Err(e) => Err(TransportError::Port {
+                hint: diagnose_port(),
                 what: "publisher",
                 service: service.to_string(),
                 source: boxed(e),
@@ -438,6 +617,7 @@ impl Transport {
                 service: service.to_string(),
             })
             .map_err(|e| TransportError::Port {
+                hint: diagnose_port(),
                 what: "subscriber",
                 service: service.to_string(),
                 source: boxed(e),
@@ -588,6 +768,7 @@ impl Notifier {
                 service: service.to_string(),
             })
             .map_err(|e| TransportError::Port {
+                hint: diagnose_port(),
                 what: "notifier",
                 service: service.to_string(),
                 source: boxed(e),
@@ -662,6 +843,7 @@ impl Listener {
                 service: service.to_string(),
             })
             .map_err(|e| TransportError::Port {
+                hint: diagnose_port(),
                 what: "listener",
                 service: service.to_string(),
                 source: boxed(e),
@@ -698,7 +880,10 @@ pub fn live_nodes(loop_name: &str) -> Vec<String> {
     use iceoryx2::node::NodeView;
     let prefix = format!("stabilizer-{loop_name}-");
     let mut out = Vec::new();
-    let _ = Node::<Svc>::list(domain_config(), |state| {
+    let Ok(config) = domain_config() else {
+        return Vec::new();
+    };
+    let _ = Node::<Svc>::list(config, |state| {
         if let NodeState::Alive(view) = state {
             if let Some(d) = view.details() {
                 let name = d.name().to_string();

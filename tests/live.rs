@@ -9,16 +9,18 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-/// Files iceoryx2 keeps on purpose (a global counter) are ignored.
+/// Files iceoryx2 keeps on purpose (a global counter) are ignored. The
+/// loop's iceoryx2 directory is this user's own (`ipc-config`).
 fn ipc_files() -> BTreeSet<String> {
+    let root = stabilizer::transport::iceoryx2_root().expect("this user's iceoryx2 directory");
     let mut out = BTreeSet::new();
     for dir in [
-        "/dev/shm",
-        "/tmp/iceoryx2",
-        "/tmp/iceoryx2/nodes",
-        "/tmp/iceoryx2/services",
+        "/dev/shm".to_string(),
+        root.display().to_string(),
+        root.join("nodes").display().to_string(),
+        root.join("services").display().to_string(),
     ] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
+        if let Ok(rd) = std::fs::read_dir(&dir) {
             for e in rd.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();
                 let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);

@@ -7,11 +7,13 @@ See :func:`run_plant`, :func:`run` (for a :class:`Plant` object) and
 :mod:`stabilizer_plant.protocol` (the wire types, defined once).
 """
 
+from . import ipc
 from .latency import StepLatencies
 from .plant import LinearPlant, Plant, PlantError, RunSummary, run, run_plant
 from .protocol import PROTOCOL_VERSION, ProtocolError, ServiceNames
 
 __all__ = [
+    "ipc",
     "LinearPlant",
     "PROTOCOL_VERSION",
     "Plant",

@@ -35,6 +35,7 @@ import numpy.typing as npt
 
 import iceoryx2 as iox2
 
+from . import ipc
 from . import protocol as wire
 from .latency import Resolved, StepLatencies
 
@@ -183,6 +184,14 @@ def _retry_interrupted(node: Any, open_: Any) -> Any:
             attempt += 1
 
 
+def _shm_free_mib() -> float:
+    try:
+        st = os.statvfs(ipc.SHM_DIR)
+        return st.f_bavail * st.f_frsize / (1 << 20)
+    except OSError:
+        return float("nan")
+
+
 def _termination_requested(node: Any) -> bool:
     """``True`` once SIGINT/SIGTERM asked to stop (reported once: iceoryx2
     consumes the signal it reports)."""
@@ -215,13 +224,26 @@ def _open_pubsub(node: Any, name: str, payload: type, settings: wire.ServiceSett
 class _Loop:
     """The ports of one loop (kept together so they are released together)."""
 
-    def __init__(self, loop: str, protocol_version: int) -> None:
+    def __init__(self, loop: str, protocol_version: int, domain: Optional[str] = None) -> None:
         names = wire.ServiceNames.of(loop)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        # The loop's iceoryx2 place: this user's root path and prefix, as the
+        # Rust processes use them (stabilizer_plant.ipc).
         try:
-            self.node = iox2.NodeBuilder.new().name(iox2.NodeName.new(f"stabilizer-{loop}-pyplant")).create(iox2.ServiceType.Ipc)
+            cfg = ipc.config(domain)
+            ipc.guard_management_segments(domain)
+        except ipc.IpcError as e:
+            raise PlantError(str(e)) from e
+        root = ipc.root_path()
+        try:
+            self.node = iox2.NodeBuilder.new().name(iox2.NodeName.new(f"stabilizer-{loop}-pyplant")).config(cfg).create(iox2.ServiceType.Ipc)
         except Exception as e:
-            raise PlantError(f"cannot create the iceoryx2 node for loop `{loop}`: {e!r}; is /dev/shm writable and not full?") from e
+            free = _shm_free_mib()
+            raise PlantError(
+                f"cannot create the iceoryx2 node for loop `{loop}` (iceoryx2 directory {root}, prefix `{ipc.prefix(domain)}`): {e!r}; "
+                f"{ipc.SHM_DIR} has {free:.1f} MiB free; run with IOX2_LOG_LEVEL=Debug for iceoryx2's own account"
+            ) from e
+        ipc.guard_management_segments(domain, fix=True)
         try:
             self.node.try_cleanup_dead_nodes()
         except Exception:
@@ -281,10 +303,14 @@ def run(
     controller_timeout: float = 2.0,
     linger_s: float = 1.0,
     verbose: bool = True,
+    domain: Optional[str] = None,
 ) -> RunSummary:
     """Runs ``plant`` (``p``, ``r``, ``reset()``, ``step(u)``: see :class:`Plant`)
     on loop ``loop`` at ``rate_hz`` until the service ends the run.
 
+    ``domain``: the iceoryx2 domain of the service's ``--domain`` (``None``:
+    the default one); the loop's iceoryx2 files are this user's own
+    (:mod:`stabilizer_plant.ipc`).
     ``miss_policy``: the input applied after a deadline miss, ``hold`` (the
     last input) or ``zero``. ``max_steps``: stop (with a STOP state) after
     this many steps regardless. ``protocol_version`` 1 sends no telemetry
@@ -301,7 +327,7 @@ def run(
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise PlantError(f"rate_hz {rate_hz} must be a positive number of ticks per second")
     log = _log if verbose else (lambda _m: None)
-    ports = _Loop(loop, protocol_version)
+    ports = _Loop(loop, protocol_version, domain)
 
     log(f"loop `{loop}` (p = {p}, r = {r}): waiting for a controller and an estimator (start `stabilizer run --plant external --loop {loop}`)")
     give_up = time.monotonic() + connect_timeout

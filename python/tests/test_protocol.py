@@ -95,9 +95,10 @@ def test_every_step_gets_one_latency() -> None:
 def test_an_open_cut_short_by_a_signal_is_tried_again_and_other_errors_are_not() -> None:
     import iceoryx2 as iox2
 
+    from stabilizer_plant import ipc
     from stabilizer_plant import plant as pl
 
-    node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+    node = iox2.NodeBuilder.new().config(ipc.config()).create(iox2.ServiceType.Ipc)
     calls: List[int] = []
 
     def flaky() -> int:
@@ -130,9 +131,10 @@ def test_an_open_cut_short_by_a_signal_is_tried_again_and_other_errors_are_not()
 _SLEEP_PROBE = r"""
 import os, signal, threading, time, types
 import iceoryx2 as iox2
+from stabilizer_plant import ipc
 from stabilizer_plant import plant as pl
 
-node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+node = iox2.NodeBuilder.new().config(ipc.config()).create(iox2.ServiceType.Ipc)
 ports = types.SimpleNamespace(node=node)
 ports.stop_requested = lambda: pl._Loop.stop_requested(ports)
 sleep = lambda ns: pl._Loop.sleep_ns(ports, ns)

@@ -1,8 +1,10 @@
 //! Starting the children: which program runs each role, and with which
 //! arguments (one config file for all, a report file each, CPUs, record).
 
+use std::io::{BufRead as _, Write as _};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 
 use super::LaunchError;
 use crate::placement::Placement;
@@ -17,18 +19,77 @@ pub struct ChildSpec {
 }
 
 impl ChildSpec {
-    /// Starts it (stdin and stdout closed; its log goes to our stderr).
-    pub fn spawn(&self) -> Result<Child, LaunchError> {
-        Command::new(&self.program)
+    /// Starts it (stdin and stdout closed); its log goes to our stderr line
+    /// by line through an [`ErrorTap`], which keeps its first error line.
+    pub fn spawn(&self) -> Result<(Child, ErrorTap), LaunchError> {
+        let mut child = Command::new(&self.program)
             .args(&self.args)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .map_err(|source| LaunchError::Spawn {
                 name: self.program.display().to_string(),
                 source,
-            })
+            })?;
+        let tap = match child.stderr.take() {
+            Some(pipe) => ErrorTap::forward(pipe),
+            None => ErrorTap::default(),
+        };
+        Ok((child, tap))
     }
+}
+
+/// A child's stderr, forwarded to ours whole line by line (the three
+/// children's lines never interleave mid-line) by a thread that keeps the
+/// first line that reports an error ([`is_error_line`]) for the run's
+/// summary.
+#[derive(Debug, Default)]
+pub struct ErrorTap {
+    first: Arc<Mutex<Option<String>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ErrorTap {
+    fn forward(pipe: std::process::ChildStderr) -> ErrorTap {
+        let first = Arc::new(Mutex::new(None));
+        let keep = Arc::clone(&first);
+        let thread = std::thread::Builder::new()
+            .name("stderr-tap".into())
+            .spawn(move || {
+                let mut reader = std::io::BufReader::new(pipe);
+                let mut line = Vec::new();
+                while reader.read_until(b'\n', &mut line).is_ok_and(|n| n > 0) {
+                    if !line.ends_with(b"\n") {
+                        line.push(b'\n');
+                    }
+                    let _ = std::io::stderr().lock().write_all(&line);
+                    let text = String::from_utf8_lossy(&line).trim_end().to_string();
+                    if is_error_line(&text) {
+                        let mut slot = keep.lock().unwrap_or_else(|e| e.into_inner());
+                        slot.get_or_insert(text);
+                    }
+                    line.clear();
+                }
+            })
+            .ok();
+        ErrorTap { first, thread }
+    }
+
+    /// Waits for the child's stderr to close (it has exited) and returns
+    /// its first error line, if it printed one.
+    pub fn finish(mut self) -> Option<String> {
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.first.lock().unwrap_or_else(|e| e.into_inner()).take()
+    }
+}
+
+/// A line that says why a process failed: the roles' `[ROLE] error: ...`,
+/// a panic's `panicked at`, or a bare `error: ...` (clap's usage errors).
+pub fn is_error_line(line: &str) -> bool {
+    line.contains("] error: ") || line.starts_with("error: ") || line.contains("panicked at")
 }
 
 /// The program and leading arguments that start `role`: the dedicated
@@ -158,6 +219,26 @@ mod tests {
         assert!(!estimator.contains("--cpu"), "{estimator}");
         let external = child_specs(dir.path(), &files, &placement, true).unwrap();
         assert_eq!(external.len(), 2, "no plant child for an external plant");
+    }
+
+    #[test]
+    fn a_childs_first_error_line_is_kept_and_every_line_forwarded() {
+        let spec = ChildSpec {
+            role: Role::Plant,
+            program: "/bin/sh".into(),
+            args: vec![
+                "-c".into(),
+                "echo '[plant] waiting' >&2; echo '[plant] error: no room in /dev/shm' >&2; echo 'error: later' >&2; exit 1".into(),
+            ],
+        };
+        let (mut child, tap) = spec.spawn().unwrap();
+        assert_eq!(child.wait().unwrap().code(), Some(1));
+        assert_eq!(
+            tap.finish().as_deref(),
+            Some("[plant] error: no room in /dev/shm")
+        );
+        assert!(is_error_line("thread 'main' panicked at src/x.rs:1:1:"));
+        assert!(!is_error_line("[estimator] refused 3 errors of fit"));
     }
 
     #[test]

@@ -7,10 +7,10 @@ use std::process::{Child, ExitStatus};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use super::spawn::ChildSpec;
+use super::spawn::{ChildSpec, ErrorTap};
 use super::{LaunchError, MAX_RESTARTS};
 use crate::outcome::Outcome;
-use crate::run_report::{ExitCodes, Pids, RestartRecord};
+use crate::run_report::{ExitCodes, Pids, ProcessErrors, RestartRecord};
 use crate::transport::Role;
 
 /// After the plant is done, the others have this long to follow its final
@@ -26,6 +26,10 @@ pub struct Supervised {
     pub launcher_outcome: Option<Outcome>,
     pub pids: Pids,
     pub exit_codes: ExitCodes,
+    /// The signal that ended each child, if one did.
+    pub exit_signals: ExitCodes,
+    /// Each child's first error line on its stderr.
+    pub errors: ProcessErrors,
     pub restarts: Vec<RestartRecord>,
 }
 
@@ -34,6 +38,8 @@ struct Running {
     child: Child,
     status: Option<ExitStatus>,
     restarts: usize,
+    /// One per start of this child (restarts included).
+    taps: Vec<ErrorTap>,
 }
 
 /// Starts every child in order and supervises them to the end. A child
@@ -47,11 +53,12 @@ pub fn supervise(
     let mut running: Vec<Running> = Vec::with_capacity(specs.len());
     for spec in specs {
         match spec.spawn() {
-            Ok(child) => running.push(Running {
+            Ok((child, tap)) => running.push(Running {
                 spec,
                 child,
                 status: None,
                 restarts: 0,
+                taps: vec![tap],
             }),
             Err(e) => {
                 kill_all(&mut running);
@@ -71,7 +78,8 @@ pub fn supervise(
             let crashed = status.signal().is_some() || status.code() == Some(1);
             if restart_on_crash && crashed && term_sent_at.is_none() && r.restarts < MAX_RESTARTS {
                 match r.spec.spawn() {
-                    Ok(new) => {
+                    Ok((new, tap)) => {
+                        r.taps.push(tap);
                         r.restarts += 1;
                         eprintln!(
                             "[run] the {} died ({}); restarted it as pid {} (restart {} of at most {MAX_RESTARTS})",
@@ -132,10 +140,14 @@ pub fn supervise(
     if INTERRUPTED.load(Ordering::SeqCst) {
         out.launcher_outcome = Some(Outcome::Interrupted);
     }
-    for r in &running {
+    for r in running {
         out.pids.set(r.spec.role, r.child.id());
         out.exit_codes
             .set(r.spec.role, r.status.and_then(|s| s.code()));
+        out.exit_signals
+            .set(r.spec.role, r.status.and_then(|s| s.signal()));
+        let first = r.taps.into_iter().filter_map(ErrorTap::finish).next();
+        out.errors.set(r.spec.role, first);
     }
     Ok(out)
 }

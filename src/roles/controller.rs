@@ -515,11 +515,17 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let input_pub = transport.input_publisher()?;
     let input_notifier = transport.input_notifier()?;
     let state_listener = transport.state_listener()?;
+    let mut rt = opts.rt.clone();
+    if let Some(rt) = rt.as_mut() {
+        // Its own segments are mapped; a pending lock (a finite memlock
+        // limit) covers them, never a later mapping.
+        crate::clock::finish_memory_lock(rt);
+    }
     let mut report = ControllerReport {
         pid: std::process::id(),
         wait: opts.wait.name().into(),
         cleaned_dead_nodes: transport.cleaned_dead_nodes(),
-        rt: opts.rt.clone(),
+        rt,
         ..ControllerReport::default()
     };
     log(

@@ -307,7 +307,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         wait: opts.wait.name().into(),
         miss_policy: format!("{:?}", opts.miss_policy).to_lowercase(),
         overrun: opts.overrun.name().into(),
-        rt: opts.rt.clone(),
+        rt: run.rt.clone(),
         cleaned_dead_nodes: run.cleaned_dead_nodes,
         ..PlantReport::default()
     };
@@ -368,6 +368,7 @@ fn runner_config(opts: &PlantOptions) -> PlantConfig {
     cfg.min_subscribers = opts.min_subscribers;
     cfg.safety_bound = opts.safety_bound;
     cfg.on_signal = OnSignal::PublishStop;
+    cfg.rt = opts.rt.clone();
     cfg
 }
 
