@@ -1,4 +1,4 @@
-//! The `stabilizer` command-line tool: `lqr`, `sweep` and `run`.
+//! The `stabilizer` command-line tool: `run`, `replay`, `sweep`, `lqr`, `ipc-config`, `bridge`, and the three roles as subcommands (`plant`, `controller`, `estimator`).
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -65,7 +65,7 @@ echo "== cargo clippy --all-targets --features zenoh -- -D warnings"
 cargo clippy --release --all-targets --features zenoh -- -D warnings
 
 echo "== cargo doc (broken intra-doc links fail)"
-RUSTDOCFLAGS="-D rustdoc::broken_intra_doc_links" cargo doc --no-deps --features zenoh --quiet
+RUSTDOCFLAGS="-D rustdoc::broken_intra_doc_links -A rustdoc::private_intra_doc_links" cargo doc --no-deps --document-private-items --features zenoh --quiet
 
 echo "== cargo test --release --features zenoh (the bridge tests need the zenoh feature)"
 cargo test --release --features zenoh -- --test-threads=1

@@ -396,7 +396,7 @@ fn replay_paper(
         fit = match ls.solve() {
             Err(e) => {
                 fit_error = Some(format!(
-                    "the pooled fit of the {} pairs failed: {e} (the paper's schedule drives the state over many orders of magnitude; the pooled fit needs the bounded state, see README \"Numerics\")",
+                    "the pooled fit of the {} pairs failed: {e} (the paper's schedule drives the state over many orders of magnitude; the pooled fit needs the bounded state, see docs/guide/learners.md, \"Numerics, briefly\")",
                     ls.rows()
                 ));
                 None

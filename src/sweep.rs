@@ -489,7 +489,7 @@ impl SweepResult {
         out
     }
 
-    /// The method table (README): per combination, % stabilized, median
+    /// The method table (docs/guide/learners.md): per combination, % stabilized, median
     /// error, median and max peak ||x||, median steps to the learned gain.
     pub fn render_methods(&self) -> String {
         let w = self

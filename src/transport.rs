@@ -902,6 +902,55 @@ mod tests {
     use super::*;
     use crate::protocol::{Header, StateMsg};
 
+    /// No two (domain, user) pairs share a prefix, and none is a prefix of
+    /// another's (iceoryx2 lists its files by prefix).
+    #[test]
+    fn prefixes_of_domains_and_users_never_overlap() {
+        let domains = [
+            None,
+            Some("a"),
+            Some("a-u1"),
+            Some("a-u10"),
+            Some("u1"),
+            Some("lab"),
+        ];
+        let uids = [0, 1, 10, 1001, 100];
+        let mut all = Vec::new();
+        for d in domains {
+            for u in uids {
+                all.push(domain_prefix(d, u));
+            }
+        }
+        for (i, a) in all.iter().enumerate() {
+            for (j, b) in all.iter().enumerate() {
+                if i != j {
+                    assert!(!b.starts_with(a.as_str()), "{a} is a prefix of {b}");
+                }
+            }
+        }
+        assert_eq!(domain_prefix(None, 1001), "iox2.u1001_");
+        assert_eq!(domain_prefix(Some("lab"), 0), "lab.u0_");
+        for bad in ["", "a_b", "a.b", "iox2", &"x".repeat(33)] {
+            assert!(validate_domain(bad).is_err(), "{bad}");
+        }
+    }
+
+    /// The user's config: root path in the private directory, prefix with
+    /// the user id, as `ipc-config --toml` writes it for other languages.
+    #[test]
+    fn the_user_config_is_private_and_round_trips_as_toml() {
+        let c = user_config(Some("lab")).unwrap();
+        let root = c.global.root_path().to_string();
+        assert!(root.ends_with("/iceoryx2/"), "{root}");
+        crate::files::verify_private_dir(std::path::Path::new(&root)).unwrap();
+        let uid = crate::files::current_uid();
+        assert_eq!(c.global.prefix.to_string(), format!("lab.u{uid}_"));
+        let text = user_config_toml(Some("lab")).unwrap();
+        let back: Config = toml::from_str(&text).unwrap();
+        assert_eq!(back.global.root_path().to_string(), root);
+        assert_eq!(back.global.prefix.to_string(), format!("lab.u{uid}_"));
+    }
+
     /// An open cut short by a signal is tried again; any other failure is
     /// returned at once, and the retries are bounded.
     #[test]

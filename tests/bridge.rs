@@ -57,7 +57,7 @@ fn true_rho(gain: &Value) -> f64 {
 }
 
 /// Plant + bridge in domain A, bridge + controller + estimator in domain
-/// B, the two bridges over zenoh on 127.0.0.1: the two README commands.
+/// B, the two bridges over zenoh on 127.0.0.1: the two commands of docs/guide/two-hosts.md.
 #[test]
 fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     let id = std::process::id();
