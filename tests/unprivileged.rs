@@ -71,6 +71,13 @@ impl Stage {
                 std::fs::set_permissions(&dst, std::fs::Permissions::from_mode(0o755)).unwrap();
             }
         }
+        // The Rust example plant (built by `cargo test`, on plant_api).
+        let example = from.join("examples").join("minimal_plant");
+        if example.is_file() {
+            let dst = dir.path().join("minimal_plant");
+            std::fs::copy(&example, &dst).unwrap();
+            std::fs::set_permissions(&dst, std::fs::Permissions::from_mode(0o755)).unwrap();
+        }
         let plant = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/minimal_plant.py");
         let dst = dir.path().join("minimal_plant.py");
         std::fs::copy(plant, &dst).unwrap();
@@ -323,5 +330,45 @@ fn a_normal_users_python_plant_restarted_after_sigkill_is_stabilized() {
     let v = json_of(&out, user);
     assert_stabilized(&v, user, &stderr);
     assert_eq!(v["estimator"]["plant_restarts"], 1, "{stderr}");
+    assert_private_space(user);
+}
+
+/// The Rust example plant (on `stabilizer::plant_api`) of a normal user
+/// against that user's service: stabilized, in the user's own space.
+#[test]
+fn a_normal_users_rust_example_plant_is_stabilized() {
+    let Some(users) = users() else { return };
+    let stage = Stage::new();
+    let plant = stage.dir.path().join("minimal_plant");
+    assert!(
+        plant.is_file(),
+        "target/release/examples/minimal_plant is built by `cargo test`"
+    );
+    let user = &users[0];
+    let service = spawn_json(as_user(
+        user,
+        &stage.bin(),
+        &[
+            "run",
+            "--plant",
+            "external",
+            "--json",
+            "--loop",
+            "rsuser",
+            "--wait",
+            "event",
+            "--connect-timeout",
+            "30",
+        ],
+    ));
+    let out = as_user(user, &plant, &["rsuser"]).output().unwrap();
+    assert!(
+        out.status.success(),
+        "the Rust example plant: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = service.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_stabilized(&json_of(&out, user), user, &stderr);
     assert_private_space(user);
 }
