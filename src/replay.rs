@@ -22,8 +22,12 @@ use crate::learn::Estimator;
 use crate::learn::{BoundedLearner, Exploration, Strategy};
 use crate::math::lstsq::OnlineLs;
 use crate::math::scaled::ScaledVec;
-use crate::roles::bounded::{Arrival, BoundedCore, PairUse, arrival};
-use crate::roles::paper::{FitSummary, PaperCore, PaperPair, Phase, Timing};
+use crate::protocol::{Header, STATE_FLAG_MISSED_INPUT, StateMsg};
+use crate::roles::RateLimitedLog;
+use crate::roles::bounded::BoundedCore;
+use crate::roles::estimator::wire::{PairUse, WireGain};
+use crate::roles::estimator::{Counters, EstimatorCore};
+use crate::roles::paper::{FitSummary, PaperCore, Phase, Timing};
 
 /// Why a record cannot be replayed.
 #[derive(Debug, thiserror::Error)]
@@ -215,43 +219,10 @@ pub fn replay(
         .filter(|id| *id != 0)
         .min()
         .unwrap_or(1);
-    let (mut core, _) = BoundedCore::new(learner, 0, 0, 1, 0, base);
-    let mut prev: Option<&RecordRow> = None;
-    let (mut fitted, mut missed, mut lost) = (0, 0, 0);
-    let mut session = 0;
-    let mut decisions_match = true;
-    for row in &rec.rows {
-        if let Some(pv) = prev
-            && row.step <= pv.step
-            && row.step == 0
-        {
-            // The plant restarted (a new session starts at step 0).
-            session += 1;
-            core.on_new_session(session, 0);
-            prev = None;
-        }
-        match arrival(prev.map(|r| r.step), row.step) {
-            Arrival::First | Arrival::OutOfOrder => {}
-            Arrival::Gap(n) => {
-                lost += n;
-                core.on_gap(n);
-            }
-            Arrival::Next => {
-                let Some(pv) = prev else { continue };
-                let (used, _) = core.on_pair(pv.step, &pv.x, pv.gain_id, pv.missed, &row.x);
-                match used {
-                    PairUse::Fitted => fitted += 1,
-                    PairUse::MissedInput => missed += 1,
-                    PairUse::NotLearning => {
-                        if pv.gain_id != 0 && core.learner_id(pv.gain_id).is_none() {
-                            decisions_match = false;
-                        }
-                    }
-                }
-            }
-        }
-        prev = Some(row);
-    }
+    let (mut core, g0) = BoundedCore::new(learner, 0, 0, 1, 0, base);
+    let fed = feed(&mut core, rec, vec![g0], |_, _, _| {});
+    let (fitted, missed, lost, decisions_match) =
+        (fed.fitted, fed.missed, fed.lost, fed.decisions_match);
     let l = core.learner();
     let c = l.commitment();
     Ok(ReplayResult {
@@ -272,6 +243,85 @@ pub fn replay(
         bit_exact: None,
         fit_error: l.failure().map(str::to_string),
     })
+}
+
+/// What feeding a record to a core found.
+struct Fed {
+    fitted: usize,
+    missed: usize,
+    lost: u64,
+    /// Every gain the plant applied is one the replayed core sent.
+    decisions_match: bool,
+    sent: Vec<WireGain>,
+}
+
+/// Feeds every recorded state to `core` as the live loop passes it (the
+/// one [`EstimatorCore::on_state`] of both learners): x(t+1) carries
+/// u(t)'s gain id and deadline miss, which the record keeps with row t; a
+/// step back to 0 is a restarted plant (a new session). `fitted(gain, x(t)
+/// row, x(t+1) row)` sees each fitted pair. `sent`: the gains the core
+/// sent at its start.
+fn feed<C: EstimatorCore>(
+    core: &mut C,
+    rec: &Record,
+    mut sent: Vec<WireGain>,
+    mut fitted_pair: impl FnMut(usize, &RecordRow, &RecordRow),
+) -> Fed {
+    let (p, r) = (rec.p, rec.r);
+    let mut counters = Counters::default();
+    let mut log = RateLimitedLog::default();
+    let (mut fitted, mut missed) = (0, 0);
+    let mut session = 0;
+    let mut prev: Option<&RecordRow> = None;
+    for row in &rec.rows {
+        if prev.is_some_and(|pv| row.step <= pv.step && row.step == 0) {
+            session += 1;
+            prev = None;
+        }
+        let (applied, flags) = match prev.filter(|pv| pv.step + 1 == row.step) {
+            Some(pv) => (
+                pv.gain_id,
+                if pv.missed {
+                    STATE_FLAG_MISSED_INPUT
+                } else {
+                    0
+                },
+            ),
+            None => (0, 0),
+        };
+        let msg = StateMsg::new(
+            Header::new(p, r, row.step, 0, flags),
+            1,
+            applied,
+            session,
+            &row.x,
+        );
+        let reaction = core.on_state(&msg, &mut counters, &mut log);
+        sent.extend(reaction.send);
+        match reaction.pair {
+            Some(PairUse::Fitted { gain }) => {
+                fitted += 1;
+                if let Some(pv) = prev {
+                    fitted_pair(gain, pv, row);
+                }
+            }
+            Some(PairUse::OffSchedule) => missed += 1,
+            _ => {}
+        }
+        prev = Some(row);
+    }
+    let decisions_match = rec
+        .rows
+        .iter()
+        .filter(|row| row.gain_id != 0)
+        .all(|row| sent.iter().any(|g| g.id == row.gain_id));
+    Fed {
+        fitted,
+        missed,
+        lost: counters.lost_samples,
+        decisions_match,
+        sent,
+    }
 }
 
 /// Where the live estimator started the paper's schedule (episode 0's
@@ -319,69 +369,24 @@ fn replay_paper(
         switch_delay: 1,
         settle_steps: 0,
     };
-    let (mut core, mut sent) = PaperCore::new(learner, start.saturating_sub(lead), 0, timing);
+    let (mut core, sent) = PaperCore::new(learner, start.saturating_sub(lead), 0, timing);
     // The paper's data does not depend on the estimator: `--estimator
     // pooled` refits the same pairs pooled, for comparison.
     let mut pooled = (estimator == Estimator::Pooled).then(|| OnlineLs::new(rec.p + rec.r, rec.p));
-    let (p, rr) = (rec.p, rec.r);
-    let (mut fitted, mut missed, mut lost) = (0, 0, 0);
-    let mut session = 0;
-    let mut prev: Option<&RecordRow> = None;
-    for row in &rec.rows {
-        if prev.is_some_and(|pv| row.step <= pv.step && row.step == 0) {
-            session += 1;
-            prev = None;
+    let gains: Vec<DMatrix<f64>> = core.learner().gains().to_vec();
+    let fed = feed(&mut core, rec, sent, |episode, pv, row| {
+        if let Some(ls) = pooled.as_mut() {
+            crate::sim::add_pooled_row(
+                ls,
+                &ScaledVec::from_plain(&pv.x),
+                &gains[episode],
+                &ScaledVec::from_plain(&row.x),
+            );
         }
-        let (applied, flags) = match prev.filter(|pv| pv.step + 1 == row.step) {
-            Some(pv) => (
-                pv.gain_id,
-                if pv.missed {
-                    crate::protocol::STATE_FLAG_MISSED_INPUT
-                } else {
-                    0
-                },
-            ),
-            None => (0, 0),
-        };
-        let msg = crate::protocol::StateMsg::new(
-            crate::protocol::Header::new(p, rr, row.step, 0, flags),
-            1,
-            applied,
-            session,
-            &row.x,
-        );
-        let d = core.on_state(&msg);
-        sent.extend(d.send);
-        if let Arrival::Gap(n) = d.arrival {
-            lost += n;
-        }
-        match d.pair {
-            Some(PaperPair::Fitted { episode }) => {
-                fitted += 1;
-                if let (Some(ls), Some(pv)) = (pooled.as_mut(), prev) {
-                    let gain = &core.learner().gains()[episode as usize];
-                    crate::sim::add_pooled_row(
-                        ls,
-                        &ScaledVec::from_plain(&pv.x),
-                        gain,
-                        &ScaledVec::from_plain(&row.x),
-                    );
-                }
-            }
-            Some(PaperPair::OffSchedule { .. }) => missed += 1,
-            _ => {}
-        }
-        if d.fit_due {
-            sent.push(core.commit(row.step + 1));
-        }
-        prev = Some(row);
-    }
-    // Every gain the plant applied is one the replayed core sent.
-    let decisions_match = rec
-        .rows
-        .iter()
-        .filter(|row| row.gain_id != 0)
-        .all(|row| sent.iter().any(|g| g.id == row.gain_id));
+    });
+    let (fitted, missed, lost, decisions_match) =
+        (fed.fitted, fed.missed, fed.lost, fed.decisions_match);
+    let sent = fed.sent;
     let k = core.learner().config().episodes;
     let mut fit_error = match core.phase() {
         Phase::FitFailed { error } => Some(error.clone()),

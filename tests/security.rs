@@ -188,7 +188,7 @@ fn tampered_checkpoints_are_refused_by_name_and_the_run_starts_over() {
         stabilizer::roles::checkpoint::FORMAT_VERSION,
         "this build writes its own checkpoint format"
     );
-    let rows: u64 = ck["learner"]["episodes"]
+    let rows: u64 = ck["core"]["learner"]["episodes"]
         .as_array()
         .unwrap()
         .iter()
@@ -203,7 +203,7 @@ fn tampered_checkpoints_are_refused_by_name_and_the_run_starts_over() {
     assert!(e["resumed_rows"].as_u64().unwrap() > 20, "{e}");
     assert_eq!(e["outcome"], "finished", "{e}");
 
-    let p = ck["p"].as_u64().unwrap();
+    let p = ck["run"]["p"].as_u64().unwrap();
     let mut cases: Vec<(&str, String, u32, &str)> = vec![
         (
             "group-writable",
@@ -219,14 +219,18 @@ fn tampered_checkpoints_are_refused_by_name_and_the_run_starts_over() {
         ),
         (
             "a NaN",
-            tampered(&ck, |v| v["last_state"][4][0] = "@NAN@".into()).replace("\"@NAN@\"", "NaN"),
+            tampered(&ck, |v| v["core"]["last"]["x"][0] = "@NAN@".into())
+                .replace("\"@NAN@\"", "NaN"),
             0o600,
             "holds a number that is not finite (NaN or infinity) in `NaN`",
         ),
         (
             "a wrong dimension",
             tampered(&ck, |v| {
-                v["last_state"][4].as_array_mut().unwrap().push(0.5.into())
+                v["core"]["last"]["x"]
+                    .as_array_mut()
+                    .unwrap()
+                    .push(0.5.into())
             }),
             0o600,
             "is inconsistent: the last state has",

@@ -2,15 +2,13 @@
 //! [`crate::transport`] to a pure stage ([`crate::sim`], a gain kernel, the
 //! [`crate::algorithm::Learner`]) and writes a JSON report when it ends.
 
-pub mod bounded;
-pub mod checkpoint;
 pub mod controller;
 pub mod estimator;
-pub(crate) mod intake;
 pub mod liveness;
-pub mod paper;
 pub mod plant;
 pub mod telemetry;
+
+pub use estimator::{bounded, checkpoint, paper};
 
 use std::path::PathBuf;
 

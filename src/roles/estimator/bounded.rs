@@ -1,7 +1,8 @@
 //! The estimator with bounded exploration ([`crate::learn::BoundedLearner`]):
 //! a pure core ([`BoundedCore`]: what to send, how an incoming state is
-//! classified, what a pair means for the fit) inside a thin I/O loop
-//! ([`estimate_bounded`]: receive, decide, act, report).
+//! classified (a new plant session, an arrival, a pair), what a pair means
+//! for the fit, the last state and the gain schedule), driven by the
+//! estimator's one loop ([`super::drive`]) through [`EstimatorCore`].
 //!
 //! Gains go out as soon as the learner decides, tagged with the step they
 //! apply from (`step + switch_delay`); pairs are fitted under the gain the
@@ -12,54 +13,29 @@
 
 use std::time::Duration;
 
-use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{
-    BOUNDED_VARIANT, BoundedCheckpoint, Counters, FORMAT_VERSION, RunIdentity, wall_ns,
+use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state, wall_ns};
+use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
+use super::wire::{
+    self, Arrival, BOUNDED_SWITCH_DELAY_NS, LEARNING_NAP, LastState, MIN_LEAD_STEPS, Regime,
+    WireGain, arrival, lead_steps, row_major, switch_delay_steps,
 };
-use super::estimator::{EstimatorOptions, EstimatorReport};
-use super::intake::{Incoming, Intake, over_safety_bound};
-use super::{RateLimitedLog, RoleError, log};
 use crate::algorithm::{LearnerConfig, RestoreError};
 use crate::clock::now_ns;
 use crate::learn::{BoundedLearner, Decision, GainKind, Phase, Strategy};
-use crate::math::norm2 as norm;
 use crate::math::scaled::ScaledVec;
 use crate::outcome::Outcome;
 use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, GainMsg, Header, STATE_FLAG_MISSED_INPUT, StateMsg,
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_MISSED_INPUT, StateMsg,
 };
 use crate::report::matrix_rows;
-use crate::transport::{Publisher, Subscriber, Transport};
+use crate::roles::{RateLimitedLog, RoleError, log};
 
 /// Gain ids of one plant session span this many values.
 pub const SESSION_STRIDE: u64 = 1 << 20;
-
-/// Where an incoming state stands relative to the previous one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Arrival {
-    /// No previous state (start, or a new session).
-    First,
-    /// A repeat or a step back: ignored.
-    OutOfOrder,
-    /// `n` states never arrived: no pair across the gap.
-    Gap(u64),
-    /// The next step: the pair `(prev, this)` exists.
-    Next,
-}
-
-/// Classifies state `step` after the previous state `prev` (same session).
-pub fn arrival(prev: Option<u64>, step: u64) -> Arrival {
-    match prev {
-        None => Arrival::First,
-        Some(p) if step <= p => Arrival::OutOfOrder,
-        Some(p) if step > p + 1 => Arrival::Gap(step - p - 1),
-        Some(_) => Arrival::Next,
-    }
-}
 
 /// What a pair meant for the fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -74,39 +50,8 @@ pub enum PairUse {
     NotLearning,
 }
 
-/// A gain to publish.
-#[derive(Debug, Clone, PartialEq)]
-pub struct WireGain {
-    pub id: u64,
-    pub kind: u32,
-    pub episode: u32,
-    pub apply_from: u64,
-    pub session: u64,
-    pub settle_steps: u64,
-    /// r x p, row-major.
-    pub l: Vec<f64>,
-}
-
-impl WireGain {
-    pub fn msg(&self, p: usize, r: usize) -> GainMsg {
-        GainMsg::new(
-            Header::new(p, r, self.apply_from, now_ns(), 0),
-            self.id,
-            self.kind,
-            self.episode,
-            self.settle_steps,
-            self.session,
-            &self.l,
-        )
-    }
-}
-
-fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
-    m.transpose().as_slice().to_vec()
-}
-
 /// The pure core of the bounded estimator. Serializable: it is what a
-/// bounded checkpoint ([`super::checkpoint::BoundedCheckpoint`]) holds.
+/// bounded checkpoint ([`Checkpoint<BoundedCore>`]) holds.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct BoundedCore {
     learner: BoundedLearner,
@@ -119,6 +64,10 @@ pub struct BoundedCore {
     settle_steps: u64,
     /// Step the learned (or safe) gain is scheduled for.
     pub final_scheduled: Option<u64>,
+    /// Steps between a new plant session's first state and its gain.
+    lead: u64,
+    /// The last state processed (the first half of the next pair).
+    last: Option<LastState>,
 }
 
 impl BoundedCore {
@@ -144,6 +93,8 @@ impl BoundedCore {
             switch_delay,
             settle_steps,
             final_scheduled: None,
+            lead: MIN_LEAD_STEPS,
+            last: None,
         };
         let g = core.wire(core.learner.current(), start);
         (core, g)
@@ -151,6 +102,11 @@ impl BoundedCore {
 
     pub fn learner(&self) -> &BoundedLearner {
         &self.learner
+    }
+
+    /// A new plant session's gain applies `lead` steps after its first state.
+    pub fn set_lead(&mut self, lead: u64) {
+        self.lead = lead;
     }
 
     /// Wire id of learner gain 0 in this session.
@@ -176,6 +132,7 @@ impl BoundedCore {
             ("core.switch_delay", self.switch_delay),
             ("core.settle_steps", self.settle_steps),
             ("core.final_scheduled", self.final_scheduled.unwrap_or(0)),
+            ("core.lead", self.lead),
         ];
         if let Some((name, v)) = ids.iter().find(|(_, v)| *v >= max_count) {
             return Err(RestoreError::Inconsistent(format!(
@@ -187,6 +144,7 @@ impl BoundedCore {
                 "core.first_id = 0 (gain ids start at 1)".into(),
             ));
         }
+        check_last_state(self.last.as_ref(), p, max_count)?;
         if self.final_scheduled.is_some() != self.learner.is_done() {
             return Err(RestoreError::Inconsistent(format!(
                 "a final gain {} in phase {}",
@@ -324,367 +282,17 @@ impl BoundedCore {
     }
 }
 
-/// The I/O loop of the bounded estimator; `first` is the plant's first
-/// state (dimensions and time base known), `(q_cost, r_cost)` the LQR cost.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn estimate_bounded(
-    opts: &EstimatorOptions,
-    transport: &Transport,
-    state_sub: &Subscriber<StateMsg>,
-    gain_pub: &Publisher<GainMsg>,
-    telemetry: &mut super::telemetry::TelemetryWatch,
-    report: &mut EstimatorReport,
-    first: StateMsg,
-    (q_cost, r_cost): (DMatrix<f64>, DMatrix<f64>),
-) -> Result<(), RoleError> {
-    let (p, r) = (first.header.p as usize, first.header.r as usize);
-    let cfg = LearnerConfig {
-        method: opts.method,
-        episodes: opts.episodes,
-        sigma: opts.sigma,
-        horizon: opts.horizon,
-        noise_floor: opts.noise_floor,
-    };
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let learner = BoundedLearner::new(cfg, opts.strategy, &q_cost, &r_cost, &mut rng)?;
-    let period = first.period_ns.max(1);
-    report.plant_period_ns = period;
-    let lead = if opts.lead_steps > 0 {
-        opts.lead_steps
-    } else {
-        (20_000_000 / period).max(10)
-    };
-    // A decision should land as soon as possible (every step past the
-    // bound grows the state): 1 ms worth of steps, at least 1.
-    let switch_delay = if opts.switch_delay_steps > 0 {
-        opts.switch_delay_steps
-    } else {
-        1_000_000_u64.div_ceil(period).max(1)
-    };
-    let s0 = first.header.step + lead;
-    // Wire ids above every id an earlier incarnation can have sent.
-    let base = (wall_ns() / 1000).max(1);
-    let mut prev: Option<StateMsg> = None;
-    let mut peak: f64 = 0.0;
-    let (mut core, g0) = match load_checkpoint(opts, (p, r), report) {
-        Some(ck) => {
-            // Continue the tallies of the run so far.
-            ck.counters.restore_into(report);
-            report.resumed_from_checkpoint = true;
-            let mut core = ck.core;
-            report.learned_scheduled_step = core.final_scheduled;
-            report.resumed_rows = core.learner().rows();
-            peak = ck.peak;
-            prev = ck.last_state.map(|(step, session, gain, flags, x)| {
-                StateMsg::new(Header::new(p, r, step, 0, flags), period, gain, session, &x)
-            });
-            if prev.as_ref().is_some_and(|m| m.session != first.session) {
-                // The plant restarted too: a new session.
-                report.plant_restarts += 1;
-                prev = None;
-            }
-            let g = core.resume(first.session, first.header.step, base);
-            log(
-                "estimator",
-                &format!(
-                    "resumed from checkpoint {}: {} rows fitted, phase {}, last step {}; {} from step {}",
-                    opts.state_file
-                        .as_ref()
-                        .map(|f| f.display().to_string())
-                        .unwrap_or_default(),
-                    report.resumed_rows,
-                    core.learner().phase().name(),
-                    prev.as_ref()
-                        .map_or("-".into(), |m| m.header.step.to_string()),
-                    if core.learner().is_done() {
-                        "the final gain is sent again (nothing is explored again)"
-                    } else {
-                        "the current gain is sent again under a new id"
-                    },
-                    g.apply_from
-                ),
-            );
-            (core, g)
-        }
-        None => {
-            report.schedule_start = s0;
-            log(
-                "estimator",
-                &format!(
-                    "plant has p = {p}, r = {r}; {} learner (peak bound {:.0e} x noise), exploring from step {s0}, budget T = {} steps",
-                    opts.strategy.label(),
-                    opts.strategy.peak_bound,
-                    opts.horizon
-                ),
-            );
-            BoundedCore::new(
-                learner,
-                first.session,
-                s0,
-                switch_delay,
-                opts.settle_steps,
-                base,
-            )
-        }
-    };
-    gain_pub.send(&g0.msg(p, r))?;
-    let mut rejects = RateLimitedLog::default();
-    let mut last_checkpoint = now_ns();
-    save_checkpoint(
-        opts,
-        (p, r),
-        &core,
-        prev.as_ref(),
-        peak,
-        report,
-        &mut rejects,
-    );
-    let mut intake = Intake::new(first, opts);
-    let mut session = first.session;
-    let mut decay = crate::settle::Decay::default();
-    let outcome = loop {
-        let mut stop = false;
-        let mut diverged = false;
-        while let Some(incoming) = intake.next(state_sub, telemetry, report, &mut rejects)? {
-            let msg = match incoming {
-                Incoming::Stop => {
-                    stop = true;
-                    continue;
-                }
-                Incoming::State(m) => m,
-            };
-            let mut sent = false;
-            let s = msg.header.step;
-            if msg.session != session {
-                report.plant_restarts += 1;
-                session = msg.session;
-                prev = None;
-                let g = core.on_new_session(session, s + lead);
-                log(
-                    "estimator",
-                    &format!(
-                        "plant restarted (new session at step {s}): keeping {} fitted rows; its current gain applies from step {}",
-                        core.learner().rows(),
-                        s + lead
-                    ),
-                );
-                gain_pub.send(&g.msg(p, r))?;
-                sent = true;
-            }
-            let xnorm = norm(&msg.x[..p]);
-            if over_safety_bound(opts, xnorm, s) {
-                (stop, diverged) = (true, true);
-                break;
-            }
-            match arrival(prev.as_ref().map(|m| m.header.step), s) {
-                Arrival::First => {}
-                Arrival::OutOfOrder => {
-                    report.out_of_order += 1;
-                    rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
-                    continue;
-                }
-                Arrival::Gap(n) => {
-                    report.lost_samples += n;
-                    core.on_gap(n);
-                    rejects.log(
-                        "estimator",
-                        "lost_samples",
-                        &format!("{n} states before {s} never arrived (gap not fitted)"),
-                    );
-                }
-                Arrival::Next => {
-                    let pv = prev.as_ref().map(|m| m.x).unwrap_or(msg.x);
-                    let missed = msg.header.flags & STATE_FLAG_MISSED_INPUT != 0;
-                    let (used, send) =
-                        core.on_pair(s - 1, &pv[..p], msg.applied_gain_id, missed, &msg.x[..p]);
-                    if used == PairUse::MissedInput {
-                        report.off_schedule_pairs += 1;
-                    }
-                    if let Some(g) = send {
-                        gain_pub.send(&g.msg(p, r))?;
-                        on_decision(&core, &g, report, &msg);
-                        sent = true;
-                    }
-                }
-            }
-            // Norms for the report.
-            let final_id = core.final_wire_id();
-            if final_id.is_some_and(|id| msg.applied_gain_id == id) {
-                if report.switch_step.is_none() {
-                    report.switch_step = Some(s.saturating_sub(1));
-                }
-                decay.after_switch(xnorm);
-            } else if core.learner_id(msg.applied_gain_id).is_some() {
-                decay.exploring(xnorm);
-                peak = peak.max(xnorm);
-            }
-            prev = Some(msg);
-            if sent {
-                // After every gain sent: a restarted estimator knows it.
-                save_checkpoint(
-                    opts,
-                    (p, r),
-                    &core,
-                    prev.as_ref(),
-                    peak,
-                    report,
-                    &mut rejects,
-                );
-                last_checkpoint = now_ns();
-            }
-        }
-        telemetry.poll(Some((p, r)), &mut rejects)?;
-        if stop {
-            break if diverged {
-                Outcome::Diverged
-            } else if !core.learner().is_done() {
-                log("estimator", "the plant stopped before a gain was learned");
-                Outcome::Stopped
-            } else if core.learner().phase() == Phase::FitFailed {
-                Outcome::FitFailed
-            } else {
-                Outcome::Finished
-            };
-        }
-        if transport.stop_requested() {
-            break Outcome::Stopped;
-        }
-        if intake.lost(opts, transport, report) {
-            break Outcome::PlantLost;
-        }
-        gain_pub.update_connections();
-        if now_ns().saturating_sub(last_checkpoint) >= opts.checkpoint_every.as_nanos() as u64 {
-            save_checkpoint(
-                opts,
-                (p, r),
-                &core,
-                prev.as_ref(),
-                peak,
-                report,
-                &mut rejects,
-            );
-            last_checkpoint = now_ns();
-        }
-        // Short naps while learning (a decision should follow its state
-        // within the switch delay), the usual poll afterwards.
-        let nap = if core.learner().is_done() {
-            opts.poll
-        } else {
-            opts.poll.min(Duration::from_micros(200))
-        };
-        if !transport.sleep(nap) {
-            break Outcome::Stopped;
-        }
-    };
-    report.outcome = outcome;
-    fill_report(&core, report, &decay, peak);
-    report.rejections = rejects.counts();
-    if let Some(path) = &opts.state_file {
-        // The run is over: nothing to resume.
-        if matches!(
-            outcome,
-            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed
-        ) {
-            let _ = std::fs::remove_file(path);
-        }
-    }
-    Ok(())
-}
-
-/// The run's identity, as its checkpoint must match it.
-fn run_identity(opts: &EstimatorOptions, (p, r): (usize, usize)) -> RunIdentity {
-    RunIdentity {
-        loop_name: opts.loop_name.clone(),
-        method: opts.method,
-        episodes: opts.episodes,
-        sigma: opts.sigma,
-        horizon: opts.horizon,
-        seed: opts.seed,
-        p,
-        r,
-    }
-}
-
-/// The checkpoint to resume, if `--state-file` names one this run may
-/// resume; a refused one is logged and reported (the run starts over).
-fn load_checkpoint(
-    opts: &EstimatorOptions,
-    dims: (usize, usize),
-    report: &mut EstimatorReport,
-) -> Option<BoundedCheckpoint> {
-    let path = opts.state_file.as_ref()?;
-    match BoundedCheckpoint::load(
-        path,
-        &run_identity(opts, dims),
-        &opts.strategy,
-        opts.plant_timeout,
-    ) {
-        Ok(ck) => ck,
-        Err(e) => {
-            log("estimator", &format!("refusing to resume: {e}"));
-            report.checkpoint_refused = Some(e.to_string());
-            None
-        }
-    }
-}
-
-/// Writes the checkpoint (if `--state-file` is given): the core, the last
-/// state processed, the peak so far and the report so far.
-fn save_checkpoint(
-    opts: &EstimatorOptions,
-    (p, r): (usize, usize),
-    core: &BoundedCore,
-    prev: Option<&StateMsg>,
-    peak: f64,
-    report: &mut EstimatorReport,
-    rejects: &mut RateLimitedLog,
-) {
-    let Some(path) = &opts.state_file else {
-        return;
-    };
-    let ck = BoundedCheckpoint {
-        format_version: FORMAT_VERSION,
-        exploration: BOUNDED_VARIANT.into(),
-        loop_name: opts.loop_name.clone(),
-        method: opts.method,
-        episodes: opts.episodes,
-        sigma: opts.sigma,
-        horizon: opts.horizon,
-        seed: opts.seed,
-        p,
-        r,
-        strategy: opts.strategy,
-        core: core.clone(),
-        last_state: prev.map(|m| {
-            (
-                m.header.step,
-                m.session,
-                m.applied_gain_id,
-                m.header.flags,
-                m.x[..p].to_vec(),
-            )
-        }),
-        peak,
-        counters: Counters::of(report),
-        written_ns: wall_ns(),
-    };
-    match ck.save(path) {
-        Ok(()) => report.checkpoints_written += 1,
-        Err(e) => rejects.log("estimator", "checkpoint", &e.to_string()),
-    }
-}
-
-/// Logs a decision and records the final one in the report.
-fn on_decision(core: &BoundedCore, g: &WireGain, report: &mut EstimatorReport, msg: &StateMsg) {
+/// Logs a decision and records the final one in the tallies.
+fn on_decision(core: &BoundedCore, g: &WireGain, counters: &mut Counters, msg: &StateMsg) {
     let l = core.learner();
     let kind = l.gains()[l.current()].kind;
     match kind {
         GainKind::Learned => {
             let c = l.commitment();
-            report.learned_scheduled_step = Some(g.apply_from);
-            report.last_sample_ns = Some(msg.header.timestamp_ns);
-            report.last_sample_seen_ns = Some(now_ns());
-            report.learned_published_ns = Some(now_ns());
+            counters.learned_scheduled_step = Some(g.apply_from);
+            counters.last_sample_ns = Some(msg.header.timestamp_ns);
+            counters.last_sample_seen_ns = Some(now_ns());
+            counters.learned_published_ns = Some(now_ns());
             log(
                 "estimator",
                 &format!(
@@ -704,7 +312,7 @@ fn on_decision(core: &BoundedCore, g: &WireGain, report: &mut EstimatorReport, m
             );
         }
         GainKind::Safe => {
-            report.learned_scheduled_step = Some(g.apply_from);
+            counters.learned_scheduled_step = Some(g.apply_from);
             log(
                 "estimator",
                 &format!(
@@ -727,62 +335,254 @@ fn on_decision(core: &BoundedCore, g: &WireGain, report: &mut EstimatorReport, m
     }
 }
 
-fn fill_report(
-    core: &BoundedCore,
-    report: &mut EstimatorReport,
-    decay: &crate::settle::Decay,
-    peak: f64,
-) {
-    let l = core.learner();
-    let counts = l.counts();
-    report.strategy = l.strategy().label();
-    report.phase = Some(l.phase().name().into());
-    report.exploration_gains = l
-        .gains()
-        .iter()
-        .filter(|g| g.kind == GainKind::Exploration)
-        .map(|g| matrix_rows(&g.gain))
-        .collect();
-    report.sp_redraws = counts.redraws;
-    report.recoveries = counts.recoveries;
-    report.refits = counts.refits;
-    report.extensions = counts.extensions;
-    report.exploration_episodes = counts.episodes;
-    report.used_rows = vec![l.rows()];
-    report.dropped_rows = counts.dropped_nonfinite;
-    report.peak_norm = (peak > 0.0).then_some(peak);
-    if let Some(c) = l.commitment() {
-        report.theta_hat = Some(matrix_rows(&c.theta_hat));
-        report.learned_gain = Some(matrix_rows(&c.lqr.l));
-        report.riccati_k = Some(matrix_rows(&c.lqr.k));
-        report.estimated_rho = Some(c.estimated_rho);
-        report.confidence_rho = c.confidence_rho;
-        report.confident = Some(c.confident);
+impl Restorable for BoundedCore {
+    const VARIANT: &'static str = "bounded";
+    const DESCRIPTION: &'static str = "bounded exploration (--exploration bounded)";
+
+    fn check_restored(&self, run: &RunIdentity, max_count: u64) -> Result<(), RestoreError> {
+        let cfg = run.learner_config(self.learner.config().noise_floor);
+        BoundedCore::check_restored(self, &cfg, &run.strategy, run.p, run.r, max_count)
     }
-    if let Some(why) = l.failure() {
-        report.error = Some(why.to_string());
+}
+
+impl EstimatorCore for BoundedCore {
+    type Saved = BoundedCore;
+
+    fn start(
+        s: &Start<'_>,
+        resumed: Option<Checkpoint<BoundedCore>>,
+        counters: &mut Counters,
+    ) -> Result<(Self, Vec<WireGain>), RoleError> {
+        let (o, first) = (s.opts, s.first);
+        let (p, r) = (first.header.p, first.header.r);
+        let period = first.period_ns.max(1);
+        let lead = lead_steps(o.lead_steps, period);
+        // Wire ids above every id an earlier incarnation can have sent.
+        let base = (wall_ns() / 1000).max(1);
+        if let Some(ck) = resumed {
+            // Continue the tallies of the run so far.
+            *counters = ck.counters;
+            let mut core = ck.core;
+            counters.learned_scheduled_step = core.final_scheduled;
+            if core
+                .last
+                .as_ref()
+                .is_some_and(|l| l.session != first.session)
+            {
+                // The plant restarted too: a new session.
+                counters.plant_restarts += 1;
+            }
+            let last_step = core.last.as_ref().map(|l| l.step);
+            let g = core.resume(first.session, first.header.step, base);
+            log(
+                "estimator",
+                &format!(
+                    "resumed from checkpoint {}: {} rows fitted, phase {}, last step {}; {} from step {}",
+                    o.state_file
+                        .as_ref()
+                        .map(|f| f.display().to_string())
+                        .unwrap_or_default(),
+                    core.learner().rows(),
+                    core.learner().phase().name(),
+                    last_step.map_or("-".into(), |s| s.to_string()),
+                    if core.learner().is_done() {
+                        "the final gain is sent again (nothing is explored again)"
+                    } else {
+                        "the current gain is sent again under a new id"
+                    },
+                    g.apply_from
+                ),
+            );
+            return Ok((core, vec![g]));
+        }
+        let cfg = o.learner_config();
+        let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+        let learner = BoundedLearner::new(cfg, o.strategy, &s.cost.0, &s.cost.1, &mut rng)?;
+        let switch_delay =
+            switch_delay_steps(o.switch_delay_steps, period, BOUNDED_SWITCH_DELAY_NS);
+        let s0 = first.header.step + lead;
+        counters.schedule_start = s0;
+        log(
+            "estimator",
+            &format!(
+                "plant has p = {p}, r = {r}; {} learner (peak bound {:.0e} x noise), exploring from step {s0}, budget T = {} steps",
+                o.strategy.label(),
+                o.strategy.peak_bound,
+                o.horizon
+            ),
+        );
+        let (mut core, g0) = BoundedCore::new(
+            learner,
+            first.session,
+            s0,
+            switch_delay,
+            o.settle_steps,
+            base,
+        );
+        core.set_lead(lead);
+        Ok((core, vec![g0]))
     }
-    let predicted = l
-        .commitment()
-        .and_then(|c| crate::settle::predicted_rms(&c.theta_hat, &c.lqr.l, l.noise_variance()));
-    super::estimator::record_settle(report, decay, predicted);
+
+    fn on_state(
+        &mut self,
+        msg: &StateMsg,
+        c: &mut Counters,
+        rejects: &mut RateLimitedLog,
+    ) -> Reaction {
+        let s = msg.header.step;
+        let p = msg.header.p as usize;
+        let mut send = Vec::new();
+        if msg.session != self.session {
+            c.plant_restarts += 1;
+            self.last = None;
+            let g = self.on_new_session(msg.session, s + self.lead);
+            log(
+                "estimator",
+                &format!(
+                    "plant restarted (new session at step {s}): keeping {} fitted rows; its current gain applies from step {}",
+                    self.learner.rows(),
+                    g.apply_from
+                ),
+            );
+            send.push(g);
+        }
+        let mut pair = None;
+        match arrival(self.last.as_ref().map(|l| l.step), s) {
+            Arrival::First => {}
+            Arrival::OutOfOrder => {
+                c.out_of_order += 1;
+                rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
+                return Reaction {
+                    checkpoint: !send.is_empty(),
+                    send,
+                    ignored: true,
+                    pair: None,
+                    regime: Regime::Other,
+                };
+            }
+            Arrival::Gap(n) => {
+                c.lost_samples += n;
+                self.on_gap(n);
+                rejects.log(
+                    "estimator",
+                    "lost_samples",
+                    &format!("{n} states before {s} never arrived (gap not fitted)"),
+                );
+            }
+            Arrival::Next => {
+                let pv = self
+                    .last
+                    .as_ref()
+                    .map_or_else(|| msg.x[..p].to_vec(), |l| l.x.clone());
+                let missed = msg.header.flags & STATE_FLAG_MISSED_INPUT != 0;
+                let applied = msg.applied_gain_id;
+                let (used, decided) = self.on_pair(s - 1, &pv, applied, missed, &msg.x[..p]);
+                pair = Some(match used {
+                    PairUse::Fitted => wire::PairUse::Fitted {
+                        gain: self.learner_id(applied).unwrap_or(0),
+                    },
+                    PairUse::MissedInput => {
+                        c.off_schedule_pairs += 1;
+                        wire::PairUse::OffSchedule
+                    }
+                    PairUse::NotLearning => wire::PairUse::NotLearning,
+                });
+                if let Some(g) = decided {
+                    on_decision(self, &g, c, msg);
+                    send.push(g);
+                }
+            }
+        }
+        let regime = if self.final_wire_id() == Some(msg.applied_gain_id) {
+            Regime::AfterSwitch
+        } else if self.learner_id(msg.applied_gain_id).is_some() {
+            Regime::Exploration
+        } else {
+            Regime::Other
+        };
+        self.last = Some(LastState::of(msg, p));
+        Reaction {
+            // After every gain sent: a restarted estimator knows it.
+            checkpoint: !send.is_empty(),
+            send,
+            ignored: false,
+            pair,
+            regime,
+        }
+    }
+
+    fn stop_outcome(&self) -> Outcome {
+        if !self.learner.is_done() {
+            log("estimator", "the plant stopped before a gain was learned");
+            Outcome::Stopped
+        } else if self.learner.phase() == Phase::FitFailed {
+            Outcome::FitFailed
+        } else {
+            Outcome::Finished
+        }
+    }
+
+    fn checkpoint_due(&mut self) -> bool {
+        false
+    }
+
+    fn nap(&self, poll: Duration, _latest: (u64, u64), _period: u64, _silent: bool) -> Duration {
+        // Short naps while learning (a decision should follow its state
+        // within the switch delay), the usual poll afterwards.
+        if self.learner.is_done() {
+            poll
+        } else {
+            poll.min(LEARNING_NAP)
+        }
+    }
+
+    fn saved(&self) -> BoundedCore {
+        self.clone()
+    }
+
+    fn fill_report(&self, report: &mut EstimatorReport) -> Option<f64> {
+        let l = &self.learner;
+        let counts = l.counts();
+        report.phase = Some(l.phase().name().into());
+        report.exploration_gains = l
+            .gains()
+            .iter()
+            .filter(|g| g.kind == GainKind::Exploration)
+            .map(|g| matrix_rows(&g.gain))
+            .collect();
+        report.sp_redraws = counts.redraws;
+        report.recoveries = counts.recoveries;
+        report.refits = counts.refits;
+        report.extensions = counts.extensions;
+        report.exploration_episodes = counts.episodes;
+        report.used_rows = vec![l.rows()];
+        report.dropped_rows = counts.dropped_nonfinite;
+        if let Some(c) = l.commitment() {
+            report.theta_hat = Some(matrix_rows(&c.theta_hat));
+            report.learned_gain = Some(matrix_rows(&c.lqr.l));
+            report.riccati_k = Some(matrix_rows(&c.lqr.k));
+            report.estimated_rho = Some(c.estimated_rho);
+            report.confidence_rho = c.confidence_rho;
+            report.confident = Some(c.confident);
+        }
+        if let Some(why) = l.failure() {
+            report.error = Some(why.to_string());
+        }
+        l.commitment()
+            .and_then(|c| crate::settle::predicted_rms(&c.theta_hat, &c.lqr.l, l.noise_variance()))
+    }
+
+    fn fitted_rows(&self) -> usize {
+        self.learner.rows()
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::Strategy;
+    use crate::math::norm2 as norm;
     use crate::sim::SimPlant;
     use crate::system::System;
-
-    #[test]
-    fn arrivals_are_classified() {
-        assert_eq!(arrival(None, 5), Arrival::First);
-        assert_eq!(arrival(Some(5), 5), Arrival::OutOfOrder);
-        assert_eq!(arrival(Some(5), 3), Arrival::OutOfOrder);
-        assert_eq!(arrival(Some(5), 6), Arrival::Next);
-        assert_eq!(arrival(Some(5), 9), Arrival::Gap(3));
-    }
 
     fn core(seed: u64) -> (BoundedCore, WireGain) {
         let sys = System::paper();
@@ -825,19 +625,8 @@ mod tests {
         let mut peak: f64 = 0.0;
         for step in 0..400u64 {
             // The gain the controller applies at `step`.
-            let g = sent
-                .iter()
-                .filter(|g| g.apply_from <= step && g.session == core.session)
-                .max_by_key(|g| (g.apply_from, g.id));
-            let (u, id) = match g {
-                Some(g) => (
-                    (0..3)
-                        .map(|i| (0..3).map(|j| g.l[i * 3 + j] * x[j]).sum())
-                        .collect::<Vec<f64>>(),
-                    g.id,
-                ),
-                None => (vec![0.0; 3], 0),
-            };
+            let (u, id) =
+                crate::roles::estimator::wire::controller_rule(&sent, step, core.session, &x, 3);
             applied_log.push((step, id));
             let next = plant.step_input(&u, &mut rng).unwrap();
             peak = peak.max(norm(&next));

@@ -4,12 +4,12 @@
 //! tell the final (STOP) state apart; and, between polls, the silence
 //! check ([`Liveness`]) and the safety bound.
 
-use super::estimator::{EstimatorOptions, EstimatorReport};
-use super::liveness::{Liveness, Silence};
-use super::telemetry::TelemetryWatch;
-use super::{RateLimitedLog, RoleError, log};
+use super::core::{Counters, EstimatorOptions};
 use crate::clock::now_ns;
 use crate::protocol::{STATE_FLAG_STOP, StateMsg};
+use crate::roles::liveness::{Liveness, Silence};
+use crate::roles::telemetry::TelemetryWatch;
+use crate::roles::{RateLimitedLog, RoleError, log};
 use crate::transport::{Subscriber, Transport};
 
 /// A state taken from the buffer.
@@ -39,12 +39,12 @@ impl Intake {
     }
 
     /// The next state; `None` when the buffer is empty. Invalid states
-    /// are counted in `report.rejected_states`, logged and skipped.
+    /// are counted in `counters.rejected_states`, logged and skipped.
     pub(crate) fn next(
         &mut self,
         sub: &Subscriber<StateMsg>,
         telemetry: &mut TelemetryWatch,
-        report: &mut EstimatorReport,
+        report: &mut Counters,
         rejects: &mut RateLimitedLog,
     ) -> Result<Option<Incoming>, RoleError> {
         loop {
@@ -89,7 +89,7 @@ impl Intake {
         &mut self,
         opts: &EstimatorOptions,
         transport: &Transport,
-        report: &mut EstimatorReport,
+        report: &mut Counters,
     ) -> bool {
         match self.liveness.check(now_ns()) {
             Silence::WentSilent { quiet_ns } => {

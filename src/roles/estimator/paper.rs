@@ -4,8 +4,8 @@
 //! everything: which gains to send and when, what an incoming state means
 //! (a pair to fit, one off schedule, a gap, a new plant session), when the
 //! fit is due, and what a restarted plant or estimator must be sent again.
-//! It does no I/O; [`super::estimator`] is its thin loop (receive, decide,
-//! act, report) and [`super::checkpoint`] saves its [`PaperState`].
+//! It does no I/O; the estimator's one loop ([`super::drive`]) drives it
+//! through [`EstimatorCore`], and a checkpoint saves its [`PaperState`].
 //!
 //! Time: the learner's time `t = step - base` of the current plant
 //! session ([`Session`]); exploration covers `t` in `[0, k n)`. Wire gain
@@ -13,39 +13,51 @@
 //! `first_id + k`; a new session moves `first_id` by `k + 1`, so ids
 //! never repeat within a run.
 
+use std::time::Duration;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::bounded::{Arrival, WireGain, arrival};
-use crate::algorithm::{Learner, Observation};
+use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state};
+use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
+use super::wire::{
+    Arrival, FIT_NAP, FIT_WAKE_EARLY_NS, FIT_WINDOW_NS, LastState, PAPER_SWITCH_DELAY_NS, PairUse,
+    Regime, WireGain, arrival, lead_steps, row_major, switch_delay_steps,
+};
+use crate::algorithm::{Learner, Observation, RestoreError};
+use crate::clock::now_ns;
 use crate::math::scaled::ScaledVec;
+use crate::outcome::Outcome;
 use crate::protocol::{
     GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_MISSED_INPUT, StateMsg,
 };
 use crate::report::matrix_rows;
+use crate::roles::{RateLimitedLog, RoleError, log};
 
 /// The schedule of one plant session: learner time `t = step - base`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Session {
-    pub(crate) id: u64,
-    pub(crate) base: i64,
+pub struct Session {
+    pub id: u64,
+    pub base: i64,
     /// Pairs with learner time below this were covered by an earlier
     /// session (or its lead-in) and are not fitted.
-    pub(crate) t_floor: u64,
+    pub t_floor: u64,
     /// Gain id of episode 0 in this session (episode e has `first_id + e`,
     /// the learned gain `first_id + k`).
-    pub(crate) first_id: u64,
+    pub first_id: u64,
     /// Exploration episodes whose gain was published in this session.
-    pub(crate) sent: usize,
-    pub(crate) learned_sent: bool,
+    pub sent: usize,
+    pub learned_sent: bool,
 }
 
 impl Session {
-    pub(crate) fn t_of(&self, step: u64) -> Option<u64> {
+    pub fn t_of(&self, step: u64) -> Option<u64> {
         let t = step as i64 - self.base;
         (t >= 0).then_some(t as u64)
     }
 
-    pub(crate) fn step_of(&self, t: u64) -> u64 {
+    pub fn step_of(&self, t: u64) -> u64 {
         (self.base + t as i64).max(0) as u64
     }
 }
@@ -87,19 +99,9 @@ impl Phase {
     }
 }
 
-/// The last state the core processed (the first half of the next pair).
-#[derive(Debug, Clone, PartialEq)]
-pub(crate) struct LastState {
-    pub step: u64,
-    pub session: u64,
-    pub applied_gain_id: u64,
-    pub flags: u32,
-    pub x: Vec<f64>,
-}
-
 /// Everything a restarted estimator needs to resume (see [`super::checkpoint`]).
-#[derive(Debug, Clone)]
-pub(crate) struct PaperState {
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PaperState {
     pub learner: Learner,
     pub session: Session,
     pub phase: Phase,
@@ -120,16 +122,6 @@ pub struct Timing {
     pub settle_steps: u64,
 }
 
-/// The lead in steps: `configured`, or (0) 20 ms worth of steps of a
-/// plant ticking every `period_ns`, at least 10.
-pub fn lead_steps(configured: u64, period_ns: u64) -> u64 {
-    if configured > 0 {
-        configured
-    } else {
-        (20_000_000 / period_ns.max(1)).max(10)
-    }
-}
-
 /// What a pair `(x(s-1), x(s))` inside the exploration meant for the fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PaperPair {
@@ -144,17 +136,6 @@ pub enum PaperPair {
         expected: u64,
         applied: u64,
     },
-}
-
-/// Which part of the run a state belongs to, for the settle metrics.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Regime {
-    /// Inside the exploration window, before any final gain.
-    Exploration,
-    /// Produced under this session's final gain.
-    AfterSwitch,
-    /// Lead-in, the steps before the switch lands, other sessions' gains.
-    Other,
 }
 
 /// A new plant session began with the state just seen.
@@ -192,10 +173,8 @@ pub struct PaperCore {
     final_scheduled: Option<u64>,
     /// Gains (row-major) of the k episodes.
     gains: Vec<Vec<f64>>,
-}
-
-fn row_major(m: &nalgebra::DMatrix<f64>) -> Vec<f64> {
-    m.transpose().as_slice().to_vec()
+    /// The episode of the last checkpoint ([`EstimatorCore::checkpoint_due`]).
+    checkpoint_episode: Option<u64>,
 }
 
 impl PaperCore {
@@ -213,6 +192,7 @@ impl PaperCore {
             last: state.last,
             final_scheduled: state.final_scheduled,
             gains,
+            checkpoint_episode: None,
         }
     }
 
@@ -251,7 +231,7 @@ impl PaperCore {
     /// already has): the final gain at its scheduled step, or the running
     /// and later episodes' gains. A different session is handled by the
     /// first [`PaperCore::on_state`] as a plant restart.
-    pub(crate) fn resume(
+    pub fn resume(
         state: PaperState,
         first_step: u64,
         session: u64,
@@ -276,7 +256,7 @@ impl PaperCore {
     }
 
     /// What a checkpoint saves.
-    pub(crate) fn state(&self) -> PaperState {
+    pub fn state(&self) -> PaperState {
         PaperState {
             learner: self.learner.clone(),
             session: self.session.clone(),
@@ -428,7 +408,7 @@ impl PaperCore {
 
     /// Decides on one valid, non-final state (already checked against the
     /// plant's dimensions and the safety bound).
-    pub fn on_state(&mut self, msg: &StateMsg) -> StateStep {
+    pub fn decide(&mut self, msg: &StateMsg) -> StateStep {
         let s = msg.header.step;
         let p = self.learner.p();
         let mut send = Vec::new();
@@ -492,13 +472,7 @@ impl PaperCore {
         } else {
             Regime::Other
         };
-        self.last = Some(LastState {
-            step: s,
-            session: msg.session,
-            applied_gain_id: msg.applied_gain_id,
-            flags: msg.header.flags,
-            x: msg.x[..p].to_vec(),
-        });
+        self.last = Some(LastState::of(msg, p));
         // The next exploration gain one episode ahead; the fit at the end.
         let mut fit_due = false;
         if let Some(t) = self.session.t_of(s) {
@@ -555,6 +529,319 @@ impl PaperCore {
     }
 }
 
+/// The paper schedule's timing for a plant ticking every `period` ns: the
+/// configured lead and switch delay, or their defaults
+/// ([`lead_steps`], [`PAPER_SWITCH_DELAY_NS`]).
+pub fn timing(lead: u64, switch_delay: u64, settle_steps: u64, period: u64) -> Timing {
+    Timing {
+        lead: lead_steps(lead, period),
+        switch_delay: switch_delay_steps(switch_delay, period, PAPER_SWITCH_DELAY_NS),
+        settle_steps,
+    }
+}
+
+impl Restorable for PaperState {
+    const VARIANT: &'static str = "paper";
+    const DESCRIPTION: &'static str = "the paper's schedule (--exploration paper)";
+
+    fn check_restored(&self, run: &RunIdentity, max_count: u64) -> Result<(), RestoreError> {
+        let invalid = |what: String| Err(RestoreError::Inconsistent(what));
+        let (p, r, k) = (run.p, run.r, run.episodes);
+        let cfg = run.learner_config(self.learner.config().noise_floor);
+        self.learner.check_restored(&cfg, p, r)?;
+        let s = &self.session;
+        if s.sent > k {
+            return invalid(format!("session.sent = {} exceeds k = {k}", s.sent));
+        }
+        // t_floor passes the exploration when a plant restarts after it.
+        if s.t_floor >= max_count {
+            return invalid(format!("session.t_floor = {} out of range", s.t_floor));
+        }
+        // (Session ids are random 64-bit numbers, only ever compared.)
+        if s.first_id == 0 || s.first_id >= max_count || s.base.unsigned_abs() >= max_count {
+            return invalid(format!(
+                "session base {} or first gain id {} out of range",
+                s.base, s.first_id
+            ));
+        }
+        if let Phase::Learned(fit) = &self.phase {
+            if fit.gain.len() != p * r {
+                return invalid(format!(
+                    "the learned gain has {} entries, expected {} (r x p = {r} x {p})",
+                    fit.gain.len(),
+                    p * r
+                ));
+            }
+            let numbers = fit
+                .gain
+                .iter()
+                .chain(fit.theta_hat.iter().flatten())
+                .chain(fit.learned_gain.iter().flatten())
+                .chain(fit.riccati_k.iter().flatten())
+                .chain(std::iter::once(&fit.estimated_rho))
+                .chain(fit.predicted_rms_norm.iter());
+            if !numbers.into_iter().all(|v| v.is_finite()) {
+                return Err(RestoreError::NonFinite("phase.Learned".into()));
+            }
+            if let Some(e) = fit.skipped_episodes.iter().find(|e| **e >= k) {
+                return invalid(format!("skipped episode {e} out of range for k = {k}"));
+            }
+        }
+        check_last_state(self.last.as_ref(), p, max_count)?;
+        if let Some(v) = self.final_scheduled.filter(|v| *v >= max_count) {
+            return invalid(format!("final_scheduled = {v} out of range"));
+        }
+        Ok(())
+    }
+}
+
+impl EstimatorCore for PaperCore {
+    type Saved = PaperState;
+
+    fn start(
+        s: &Start<'_>,
+        resumed: Option<Checkpoint<PaperState>>,
+        counters: &mut Counters,
+    ) -> Result<(Self, Vec<WireGain>), RoleError> {
+        let (o, first) = (s.opts, s.first);
+        let timing = timing(
+            o.lead_steps,
+            o.switch_delay_steps,
+            o.settle_steps,
+            first.period_ns.max(1),
+        );
+        let (core, send) = match resumed {
+            Some(ck) => {
+                *counters = ck.counters;
+                let (core, send) =
+                    PaperCore::resume(ck.core, first.header.step, first.session, timing);
+                log(
+                    "estimator",
+                    &format!(
+                        "resumed from checkpoint {}: {} rows fitted, last step {}; states since then are lost and not fitted across",
+                        o.state_file
+                            .as_ref()
+                            .map(|f| f.display().to_string())
+                            .unwrap_or_default(),
+                        core.rows(),
+                        core.last_step().unwrap_or(0)
+                    ),
+                );
+                (core, send)
+            }
+            None => {
+                let cfg = o.learner_config();
+                let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+                let learner = Learner::new(cfg, &s.cost.0, &s.cost.1, &mut rng)?;
+                counters.schedule_start = first.header.step + timing.lead;
+                PaperCore::new(learner, first.header.step, first.session, timing)
+            }
+        };
+        log(
+            "estimator",
+            &format!(
+                "plant has p = {}, r = {}; episodes of {} steps from step {} (learned gain scheduled at step {})",
+                first.header.p,
+                first.header.r,
+                core.episode_len(),
+                counters.schedule_start,
+                counters.schedule_start + core.total() + timing.switch_delay
+            ),
+        );
+        Ok((core, send))
+    }
+
+    fn on_state(
+        &mut self,
+        msg: &StateMsg,
+        c: &mut Counters,
+        rejects: &mut RateLimitedLog,
+    ) -> Reaction {
+        let s = msg.header.step;
+        let d = self.decide(msg);
+        if let Some(rs) = d.restart {
+            c.plant_restarts += 1;
+            log(
+                "estimator",
+                &format!(
+                    "plant restarted (new session at step {s}): keeping {} fitted rows, resuming the schedule at exploration step {} from plant step {}",
+                    self.rows(),
+                    rs.t_resume,
+                    rs.apply_from
+                ),
+            );
+        }
+        let mut send = d.send;
+        match d.arrival {
+            Arrival::OutOfOrder => {
+                c.out_of_order += 1;
+                rejects.log("estimator", "out_of_order", &format!("state {s}: ignored"));
+                return Reaction {
+                    send,
+                    ignored: true,
+                    pair: None,
+                    regime: Regime::Other,
+                    checkpoint: false,
+                };
+            }
+            Arrival::Gap(lost) => {
+                c.lost_samples += lost;
+                rejects.log(
+                    "estimator",
+                    "lost_samples",
+                    &format!(
+                        "states {}..{} never arrived (gap not fitted)",
+                        s - lost,
+                        s - 1
+                    ),
+                );
+            }
+            Arrival::First | Arrival::Next => {}
+        }
+        let pair = d.pair.map(|pair| match pair {
+            PaperPair::OffSchedule {
+                episode,
+                expected,
+                applied,
+            } => {
+                c.off_schedule_pairs += 1;
+                rejects.log(
+                    "estimator",
+                    "off_schedule",
+                    &format!(
+                        "step {}: input used gain {applied} but episode {episode} scheduled gain {expected}; pair not fitted",
+                        s - 1
+                    ),
+                );
+                PairUse::OffSchedule
+            }
+            PaperPair::NonFinite => {
+                rejects.log(
+                    "estimator",
+                    "non_finite",
+                    &format!("step {}: non-finite pair dropped", s - 1),
+                );
+                PairUse::NonFinite
+            }
+            PaperPair::Fitted { episode } => PairUse::Fitted {
+                gain: episode as usize,
+            },
+        });
+        if d.fit_due {
+            c.last_sample_seen_ns = Some(now_ns());
+            c.last_sample_ns = Some(msg.header.timestamp_ns);
+            let t0 = now_ns();
+            let g = self.commit(s + self.timing.switch_delay);
+            let fit_ns = now_ns() - t0;
+            c.fit_ns = Some(fit_ns);
+            c.learned_published_ns = Some(now_ns());
+            c.learned_scheduled_step = Some(g.apply_from);
+            log_commit(&self.phase, g.apply_from, fit_ns);
+            send.push(g);
+        }
+        Reaction {
+            send,
+            ignored: false,
+            pair,
+            regime: d.regime,
+            checkpoint: d.fit_due,
+        }
+    }
+
+    fn stop_outcome(&self) -> Outcome {
+        match &self.phase {
+            Phase::Exploring => {
+                log(
+                    "estimator",
+                    "the plant stopped before the exploration ended",
+                );
+                Outcome::Stopped
+            }
+            Phase::FitFailed { .. } => Outcome::FitFailed,
+            Phase::Learned(_) => Outcome::Finished,
+        }
+    }
+
+    fn checkpoint_due(&mut self) -> bool {
+        let now = self.last_episode();
+        let due = now != self.checkpoint_episode;
+        self.checkpoint_episode = now;
+        due
+    }
+
+    fn nap(&self, poll: Duration, (ts, step): (u64, u64), period: u64, silent: bool) -> Duration {
+        let now = now_ns();
+        match self.exploration_end() {
+            Some(end) if !silent => {
+                let due = ts + end.saturating_sub(step) * period;
+                if due > now + FIT_WINDOW_NS {
+                    poll.min(Duration::from_nanos(due - now - FIT_WAKE_EARLY_NS))
+                } else {
+                    FIT_NAP
+                }
+            }
+            _ => poll,
+        }
+    }
+
+    fn saved(&self) -> PaperState {
+        self.state()
+    }
+
+    fn fill_report(&self, report: &mut EstimatorReport) -> Option<f64> {
+        report.episode_len = self.episode_len() as usize;
+        report.sp_redraws = self.learner.redraws();
+        report.exploration_gains = self.learner.gains().iter().map(matrix_rows).collect();
+        let summaries = self.learner.episode_summaries();
+        report.used_rows = summaries.iter().map(|e| e.used_rows).collect();
+        report.dropped_rows = summaries
+            .iter()
+            .map(|e| e.dropped_growth + e.dropped_nonfinite)
+            .sum();
+        report.phase = Some(self.phase.name().into());
+        match &self.phase {
+            Phase::Learned(fit) => {
+                report.theta_hat = Some(fit.theta_hat.clone());
+                report.learned_gain = Some(fit.learned_gain.clone());
+                report.riccati_k = Some(fit.riccati_k.clone());
+                report.estimated_rho = Some(fit.estimated_rho);
+                report.skipped_episodes = fit.skipped_episodes.clone();
+                fit.predicted_rms_norm
+            }
+            Phase::FitFailed { error } => {
+                report.error = Some(error.clone());
+                None
+            }
+            Phase::Exploring => None,
+        }
+    }
+
+    fn fitted_rows(&self) -> usize {
+        self.rows()
+    }
+}
+
+/// Logs the final gain just decided.
+fn log_commit(phase: &Phase, apply_from: u64, fit_ns: u64) {
+    match phase {
+        Phase::Learned(fit) => log(
+            "estimator",
+            &format!(
+                "learned gain published for step {apply_from} (estimated closed-loop rho {:.3}, fit {:.1} us)",
+                fit.estimated_rho,
+                fit_ns as f64 / 1e3
+            ),
+        ),
+        Phase::FitFailed { error } => log(
+            "estimator",
+            &format!(
+                "the fit failed: {error}; applying zero input (the safe input) from step {apply_from}, never the last random exploration gain"
+            ),
+        ),
+        Phase::Exploring => {}
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -607,24 +894,13 @@ mod tests {
         let (mut x, mut applied, mut session, mut step) = (vec![0.0; 3], 0, 1, 0u64);
         for _ in 0..600 {
             let st = state(step, session, applied, &x);
-            let d = core.on_state(&st);
+            let d = core.decide(&st);
             sent.extend(d.send);
             if d.fit_due {
                 sent.push(core.commit(step + TIMING.switch_delay));
             }
-            let g = sent
-                .iter()
-                .filter(|g| g.apply_from <= step && g.session == session)
-                .max_by_key(|g| (g.apply_from, g.id));
-            let (u, id) = match g {
-                Some(g) => (
-                    (0..3)
-                        .map(|i| (0..3).map(|j| g.l[i * 3 + j] * x[j]).sum())
-                        .collect::<Vec<f64>>(),
-                    g.id,
-                ),
-                None => (vec![0.0; 3], 0),
-            };
+            let (u, id) =
+                crate::roles::estimator::wire::controller_rule(&sent, step, session, &x, 3);
             applied_log.push((step, id));
             x = plant.step_input(&u, &mut rng).unwrap();
             applied = id;
@@ -732,9 +1008,9 @@ mod tests {
         let (mut core, sent) = PaperCore::new(learner(4), 0, 1, TIMING);
         let g0 = sent[0].id;
         let x = [1.0, 0.5, -0.5];
-        core.on_state(&state(10, 1, 0, &x));
+        core.decide(&state(10, 1, 0, &x));
         // Input of step 10 used no gain: off schedule.
-        let d = core.on_state(&state(11, 1, 0, &x));
+        let d = core.decide(&state(11, 1, 0, &x));
         assert_eq!(
             d.pair,
             Some(PaperPair::OffSchedule {
@@ -743,19 +1019,19 @@ mod tests {
                 applied: 0
             })
         );
-        let d = core.on_state(&state(12, 1, g0, &x));
+        let d = core.decide(&state(12, 1, g0, &x));
         assert_eq!(d.pair, Some(PaperPair::Fitted { episode: 0 }));
         assert_eq!(d.regime, Regime::Exploration);
         // A gap: no pair across it; a repeat: ignored.
-        let d = core.on_state(&state(15, 1, g0, &x));
+        let d = core.decide(&state(15, 1, g0, &x));
         assert_eq!((d.arrival, d.pair), (Arrival::Gap(2), None));
-        let d = core.on_state(&state(15, 1, g0, &x));
+        let d = core.decide(&state(15, 1, g0, &x));
         assert_eq!(d.arrival, Arrival::OutOfOrder);
         // A missed input (the plant applied its miss policy): off schedule.
         let mut m = state(16, 1, g0, &x);
         m.header.flags |= STATE_FLAG_MISSED_INPUT;
         assert!(matches!(
-            core.on_state(&m).pair,
+            core.decide(&m).pair,
             Some(PaperPair::OffSchedule { .. })
         ));
         assert_eq!(core.rows(), 1);
@@ -771,7 +1047,7 @@ mod tests {
         assert!(g.l.iter().all(|v| *v == 0.0));
         assert_eq!(core.final_scheduled(), Some(300));
         // A restarted plant gets the zero gain again.
-        let d = core.on_state(&state(0, 9, 0, &[0.0; 3]));
+        let d = core.decide(&state(0, 9, 0, &[0.0; 3]));
         assert_eq!(d.send.len(), 1);
         assert!(d.send[0].l.iter().all(|v| *v == 0.0));
         assert!(!d.fit_due);
@@ -782,7 +1058,7 @@ mod tests {
         let (mut core, sent) = PaperCore::new(learner(6), 0, 1, TIMING);
         let x = [0.1, 0.2, 0.3];
         for s in 10..70 {
-            let d = core.on_state(&state(s, 1, 1 + (s >= 61) as u64, &x));
+            let d = core.decide(&state(s, 1, 1 + (s >= 61) as u64, &x));
             assert!(!d.fit_due);
         }
         let st = core.state();

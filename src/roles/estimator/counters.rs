@@ -1,0 +1,30 @@
+//! The tallies of a run, kept by the estimator's loop (a leaf: saved in
+//! every checkpoint, written into the report once at the end).
+
+use serde::{Deserialize, Serialize};
+
+/// The tallies of a run so far: kept by the loop (and the cores it
+/// drives) while it runs, saved in every checkpoint so a resumed
+/// estimator continues them, written into the report once at the end
+/// ([`super::EstimatorReport::take_counters`]). Nothing the estimator decides on.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub samples: u64,
+    pub lost_samples: u64,
+    pub out_of_order: u64,
+    pub off_schedule_pairs: u64,
+    pub rejected_states: u64,
+    pub plant_silences: u64,
+    pub plant_restarts: u64,
+    pub checkpoints_written: u64,
+    pub schedule_start: u64,
+    pub switch_step: Option<u64>,
+    /// The final gain's scheduled step, once decided.
+    pub learned_scheduled_step: Option<u64>,
+    pub last_sample_ns: Option<u64>,
+    pub last_sample_seen_ns: Option<u64>,
+    pub learned_published_ns: Option<u64>,
+    pub fit_ns: Option<u64>,
+    /// Largest state norm seen under exploration and recovery gains.
+    pub peak: f64,
+}

@@ -1,0 +1,421 @@
+//! The estimator process: learns a stabilizing gain online from the
+//! plant's states, with either learner (`--exploration bounded`, the
+//! default, or `paper`, the paper's SF/SP schedule), and publishes the
+//! gains it decides (exploration, recovery, learned), each tagged with the
+//! step it applies from. It sleeps between polls (never spins): samples
+//! wait in its subscriber buffer ([`crate::transport::STATE_BUFFER`]).
+//!
+//! The modules form a chain, leaf first: [`wire`] (arrivals, gains on the
+//! wire, timings) <- [`core`] (options, report, the loop's [`Counters`],
+//! the [`EstimatorCore`] trait) <- [`checkpoint`] (one [`Checkpoint<S>`]
+//! for both) <- the two pure cores, [`paper::PaperCore`] and
+//! [`bounded::BoundedCore`] <- this module: [`drive`], the one I/O loop
+//! over either core (receive, decide, act, report), with [`intake`]
+//! (receiving, liveness). The replay ([`crate::replay`]) feeds a record to
+//! the same cores through the same trait.
+
+pub mod bounded;
+pub mod checkpoint;
+#[cfg(test)]
+mod checkpoint_tests;
+pub mod core;
+pub mod counters;
+pub(crate) mod intake;
+pub mod paper;
+pub mod wire;
+
+use nalgebra::DMatrix;
+
+use self::checkpoint::{Checkpoint, RunIdentity};
+pub use self::core::{Counters, EstimatorCore, EstimatorOptions, EstimatorReport, Reaction, Start};
+use self::intake::{Incoming, Intake, over_safety_bound};
+use self::wire::{FIRST_STATE_POLL, Regime};
+use crate::clock::{now_ns, set_timer_slack_ns};
+use crate::learn::Exploration;
+use crate::math::norm2 as norm;
+use crate::outcome::Outcome;
+use crate::protocol::{GainMsg, STATE_FLAG_STOP, StateMsg};
+use crate::roles::telemetry::TelemetryWatch;
+use crate::roles::{RateLimitedLog, RoleError, log};
+use crate::transport::{Publisher, Role, STATE_BUFFER, Subscriber, Transport};
+
+/// Runs until the plant's final state or a signal.
+pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleError> {
+    set_timer_slack_ns(1);
+    let transport = Transport::open(&opts.loop_name, Role::Estimator)?;
+    // The telemetry subscriber and the gain publisher before the state
+    // subscriber: a plant starts ticking once it counts its state
+    // subscribers, and telemetry sent before the subscriber exists is lost.
+    let telemetry = TelemetryWatch::new(transport.telemetry_subscriber()?);
+    let gain_pub = transport.gain_publisher()?;
+    let state_sub = transport.state_subscriber(STATE_BUFFER)?;
+    let mut report = EstimatorReport {
+        pid: std::process::id(),
+        method: opts.method.name().into(),
+        episodes: opts.episodes,
+        sigma: opts.sigma,
+        horizon: opts.horizon,
+        strategy: opts.strategy.label(),
+        cleaned_dead_nodes: transport.cleaned_dead_nodes(),
+        ..EstimatorReport::default()
+    };
+    let start = now_ns();
+    let cpu0 = crate::clock::cpu_time_ns();
+    let mut io = Io {
+        opts,
+        transport: &transport,
+        state_sub: &state_sub,
+        gain_pub: &gain_pub,
+        telemetry,
+    };
+    let result = estimate(&mut io, &mut report);
+    // Whatever the last pass of the loop left (a stop on divergence).
+    let _ = io.telemetry.poll(None, &mut RateLimitedLog::default());
+    report.plant_timing = io.telemetry.timing();
+    if let Err(e) = &result {
+        report.outcome = Outcome::Error;
+        report.error = Some(e.to_string());
+    }
+    report.wall_time_ns = now_ns() - start;
+    report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
+    crate::roles::write_report(opts.report.as_deref(), &report)?;
+    result.map(|_| report)
+}
+
+/// The estimator's ports and settings, for the loop.
+struct Io<'a> {
+    opts: &'a EstimatorOptions,
+    transport: &'a Transport,
+    state_sub: &'a Subscriber<StateMsg>,
+    gain_pub: &'a Publisher<GainMsg>,
+    telemetry: TelemetryWatch,
+}
+
+/// Waits for the plant's first state (dimensions, time base), settles the
+/// LQR cost, and drives the configured learner's core.
+fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleError> {
+    let opts = io.opts;
+    log(
+        "estimator",
+        &format!(
+            "loop `{}`: {} {} with k = {}, sigma = {}, T = {}; waiting up to {:.0} s for the plant",
+            opts.loop_name,
+            opts.method.name().to_uppercase(),
+            opts.strategy.label(),
+            opts.episodes,
+            opts.sigma,
+            opts.horizon,
+            opts.connect_timeout.as_secs_f64()
+        ),
+    );
+    let mut counters = Counters::default();
+    let Some(first) = first_state(io, &mut counters)? else {
+        report.outcome = Outcome::Stopped;
+        report.take_counters(&counters);
+        return Ok(());
+    };
+    let (p, r) = (first.header.p as usize, first.header.r as usize);
+    report.p = p;
+    report.r = r;
+    report.plant_period_ns = first.period_ns.max(1);
+    let cost = cost_for(opts, p, r, report)?;
+    let start = Start {
+        opts,
+        first: &first,
+        cost,
+    };
+    if opts.strategy.exploration == Exploration::Bounded {
+        drive::<bounded::BoundedCore>(io, &start, counters, report)
+    } else {
+        drive::<paper::PaperCore>(io, &start, counters, report)
+    }
+}
+
+/// The plant's first valid state (refused ones counted); `None` after a
+/// termination request.
+fn first_state(io: &Io<'_>, counters: &mut Counters) -> Result<Option<StateMsg>, RoleError> {
+    let opts = io.opts;
+    let give_up = now_ns() + opts.connect_timeout.as_nanos() as u64;
+    loop {
+        if let Some(s) = io.state_sub.receive()? {
+            match s.validate(None) {
+                Ok(_) if s.header.flags & STATE_FLAG_STOP == 0 => return Ok(Some(*s)),
+                Ok(_) => continue,
+                Err(e) => {
+                    counters.rejected_states += 1;
+                    log(
+                        "estimator",
+                        &format!("refused state {}: {e}", s.header.step),
+                    );
+                    continue;
+                }
+            }
+        }
+        if now_ns() > give_up {
+            return Err(RoleError::Timeout(format!(
+                "no state arrived on loop `{}` within {:.0} s; start stabilizer-plant (or your own plant) with --loop {}",
+                opts.loop_name,
+                opts.connect_timeout.as_secs_f64(),
+                opts.loop_name
+            )));
+        }
+        if !io.transport.sleep(FIRST_STATE_POLL) {
+            return Ok(None);
+        }
+    }
+}
+
+/// The LQR cost for a plant of `p` states and `r` inputs: the configured
+/// one, or `Q = I, R = I` when none was configured for these dimensions.
+fn cost_for(
+    opts: &EstimatorOptions,
+    p: usize,
+    r: usize,
+    report: &mut EstimatorReport,
+) -> Result<(DMatrix<f64>, DMatrix<f64>), RoleError> {
+    if opts.cost.0.nrows() == p && opts.cost.1.nrows() == r {
+        report.cost = "configured".into();
+        return Ok(opts.cost.clone());
+    }
+    if opts.explicit_cost {
+        return Err(RoleError::Invalid(format!(
+            "the plant announces p = {p} states and r = {r} inputs but the configured system has Q {}x{} and R {}x{}; give a system whose dimensions match the plant, or none (then Q = I, R = I)",
+            opts.cost.0.nrows(),
+            opts.cost.0.ncols(),
+            opts.cost.1.nrows(),
+            opts.cost.1.ncols()
+        )));
+    }
+    report.cost = "identity".into();
+    log(
+        "estimator",
+        &format!("no cost configured for a {p}-state, {r}-input plant: Q = I, R = I"),
+    );
+    Ok((DMatrix::identity(p, p), DMatrix::identity(r, r)))
+}
+
+/// The run's identity, as its checkpoint must match it.
+fn run_identity(opts: &EstimatorOptions, (p, r): (usize, usize)) -> RunIdentity {
+    RunIdentity {
+        loop_name: opts.loop_name.clone(),
+        method: opts.method,
+        episodes: opts.episodes,
+        sigma: opts.sigma,
+        horizon: opts.horizon,
+        seed: opts.seed,
+        p,
+        r,
+        strategy: opts.strategy,
+    }
+}
+
+/// What the loop keeps besides the core: where it reads, what it counted,
+/// what it measured, when it last saved.
+struct LoopState {
+    intake: Intake,
+    counters: Counters,
+    rejects: RateLimitedLog,
+    decay: crate::settle::Decay,
+    /// (timestamp, step) of the latest state.
+    latest: (u64, u64),
+    last_checkpoint: u64,
+}
+
+/// The one estimator loop, over either learner's core: receive each state,
+/// let the core decide, publish what it decided, checkpoint, sleep; at the
+/// end, the report from the counters and the core.
+fn drive<C: EstimatorCore>(
+    io: &mut Io<'_>,
+    start: &Start<'_>,
+    counters: Counters,
+    report: &mut EstimatorReport,
+) -> Result<(), RoleError> {
+    let opts = io.opts;
+    let first = *start.first;
+    let (p, r) = (first.header.p as usize, first.header.r as usize);
+    let id = run_identity(opts, (p, r));
+    let mut ls = LoopState {
+        intake: Intake::new(first, opts),
+        counters,
+        rejects: RateLimitedLog::default(),
+        decay: crate::settle::Decay::default(),
+        latest: (first.header.timestamp_ns, first.header.step),
+        last_checkpoint: now_ns(),
+    };
+    let resumed = load_checkpoint::<C>(opts, &id, report);
+    report.resumed_from_checkpoint = resumed.is_some();
+    let (mut core, send) = C::start(start, resumed, &mut ls.counters)?;
+    if report.resumed_from_checkpoint {
+        report.resumed_rows = core.fitted_rows();
+    }
+    for g in &send {
+        io.gain_pub.send(&g.msg(p, r))?;
+    }
+    save_checkpoint(opts, &id, &core, &mut ls);
+    let outcome = loop {
+        if let Some(outcome) = take_states(io, &mut core, &mut ls, &id)? {
+            break outcome;
+        }
+        if io.transport.stop_requested() {
+            break Outcome::Stopped;
+        }
+        if ls.intake.lost(opts, io.transport, &mut ls.counters) {
+            break Outcome::PlantLost;
+        }
+        io.gain_pub.update_connections();
+        let every = opts.checkpoint_every.as_nanos() as u64;
+        if core.checkpoint_due() || now_ns().saturating_sub(ls.last_checkpoint) >= every {
+            save_checkpoint(opts, &id, &core, &mut ls);
+        }
+        let nap = core.nap(
+            opts.poll,
+            ls.latest,
+            report.plant_period_ns,
+            ls.intake.is_silent(),
+        );
+        if !io.transport.sleep(nap) {
+            break Outcome::Stopped;
+        }
+    };
+    report.outcome = outcome;
+    report.take_counters(&ls.counters);
+    report.rejections = ls.rejects.counts();
+    let predicted = core.fill_report(report);
+    record_settle(report, &ls.decay, predicted);
+    if let Some(path) = &opts.state_file {
+        // The run is over: nothing to resume.
+        if matches!(
+            outcome,
+            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed
+        ) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+    Ok(())
+}
+
+/// Everything in the buffer through the core; the run's outcome if the
+/// plant ended it (its STOP state, or a state past the safety bound).
+fn take_states<C: EstimatorCore>(
+    io: &mut Io<'_>,
+    core: &mut C,
+    ls: &mut LoopState,
+    id: &RunIdentity,
+) -> Result<Option<Outcome>, RoleError> {
+    let (p, r) = (id.p, id.r);
+    let mut stop = None;
+    while let Some(incoming) = ls.intake.next(
+        io.state_sub,
+        &mut io.telemetry,
+        &mut ls.counters,
+        &mut ls.rejects,
+    )? {
+        let msg = match incoming {
+            Incoming::Stop => {
+                stop = Some(None);
+                continue;
+            }
+            Incoming::State(m) => m,
+        };
+        let s = msg.header.step;
+        ls.latest = (msg.header.timestamp_ns, s);
+        let xnorm = norm(&msg.x[..p]);
+        if over_safety_bound(io.opts, xnorm, s) {
+            stop = Some(Some(Outcome::Diverged));
+            break;
+        }
+        let reaction = core.on_state(&msg, &mut ls.counters, &mut ls.rejects);
+        for g in &reaction.send {
+            io.gain_pub.send(&g.msg(p, r))?;
+        }
+        if reaction.ignored {
+            continue;
+        }
+        match reaction.regime {
+            Regime::AfterSwitch => {
+                ls.counters.switch_step.get_or_insert(s.saturating_sub(1));
+                ls.decay.after_switch(xnorm);
+            }
+            Regime::Exploration => {
+                ls.decay.exploring(xnorm);
+                ls.counters.peak = ls.counters.peak.max(xnorm);
+            }
+            Regime::Other => {}
+        }
+        if reaction.checkpoint {
+            save_checkpoint(io.opts, id, core, ls);
+        }
+    }
+    // The plant publishes a step's telemetry before its next state (and
+    // all of it before its final state), so this poll has it.
+    io.telemetry.poll(Some((p, r)), &mut ls.rejects)?;
+    Ok(stop.map(|diverged| diverged.unwrap_or_else(|| core.stop_outcome())))
+}
+
+/// The checkpoint to resume, if `--state-file` names one this run may
+/// resume; a refused one is logged and reported (the run starts over).
+fn load_checkpoint<C: EstimatorCore>(
+    opts: &EstimatorOptions,
+    id: &RunIdentity,
+    report: &mut EstimatorReport,
+) -> Option<Checkpoint<C::Saved>> {
+    let path = opts.state_file.as_ref()?;
+    match Checkpoint::load(path, id, opts.plant_timeout) {
+        Ok(ck) => ck,
+        Err(e) => {
+            log("estimator", &format!("refusing to resume: {e}"));
+            report.checkpoint_refused = Some(e.to_string());
+            None
+        }
+    }
+}
+
+/// Writes the checkpoint (if `--state-file` is given): the core's saved
+/// state and the tallies so far.
+fn save_checkpoint<C: EstimatorCore>(
+    opts: &EstimatorOptions,
+    id: &RunIdentity,
+    core: &C,
+    ls: &mut LoopState,
+) {
+    let Some(path) = &opts.state_file else {
+        return;
+    };
+    ls.counters.checkpoints_written += 1;
+    let ck = Checkpoint::new(id, core.saved(), &ls.counters);
+    if let Err(e) = ck.save(path) {
+        ls.counters.checkpoints_written -= 1;
+        ls.rejects.log("estimator", "checkpoint", &e.to_string());
+    }
+    ls.last_checkpoint = now_ns();
+}
+
+/// The settle metrics of `decay` and the verdict against the steady state
+/// `predicted` by the fit, into the report.
+fn record_settle(
+    report: &mut EstimatorReport,
+    decay: &crate::settle::Decay,
+    predicted: Option<f64>,
+) {
+    let m = decay.metrics();
+    report.norm_at_switch = m.norm_at_switch;
+    report.exploration_rms_norm = m.exploration_rms_norm;
+    report.settled_rms_norm = m.settled_rms_norm;
+    report.steps_to_settle = m.steps_to_settle;
+    if m.norm_at_switch.is_some() {
+        let v = crate::settle::verdict(decay.after(), predicted);
+        log(
+            "estimator",
+            &format!(
+                "{}: {}",
+                match v.verdict.as_str() {
+                    "settled" => "settled",
+                    "not_yet_settled" => "not yet settled",
+                    _ => "settling unknown",
+                },
+                v.reason
+            ),
+        );
+        report.settle = Some(v);
+    }
+}
