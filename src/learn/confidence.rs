@@ -1,0 +1,50 @@
+//! The confident commit: draws of theta from the fit's error
+//! distribution, the quantile of the closed loop's spectral radius.
+
+use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::*;
+use crate::math::splitmix64 as splitmix;
+
+impl BoundedLearner {
+    /// The `quantile` of rho(A_s + B_s L) over draws theta_s from the
+    /// pooled fit's error distribution (deterministic: its own generator).
+    pub fn confidence_rho(&mut self, theta: &DMatrix<f64>, l: &DMatrix<f64>) -> Option<f64> {
+        self.counts.confidence_checks += 1;
+        let mut rng = ChaCha8Rng::seed_from_u64(splitmix(
+            self.seed ^ 0xc0f1_de00_0000_0000 ^ splitmix(self.counts.confidence_checks as u64),
+        ));
+        // The noise variance is itself estimated from `dof` residuals: each
+        // draw scales the error by sqrt(dof / chi2_dof), the posterior of
+        // sigma^2 under a flat prior (Student-t tails for few rows).
+        let dof = (self.p * self.pooled.rows().saturating_sub(self.p + self.r)).max(1);
+        let chi2 = rand_distr::ChiSquared::new(dof as f64).ok()?;
+        let mut rhos = Vec::with_capacity(self.strategy.samples);
+        for _ in 0..self.strategy.samples {
+            let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+            let e = self.pooled.error_draw(&mut normal)?;
+            let c: f64 = chi2.sample(&mut rng);
+            let scale = (dof as f64 / c.max(f64::MIN_POSITIVE)).sqrt();
+            rhos.push(self.estimated_rho(&(theta + e * scale), l));
+        }
+        rhos.sort_by(f64::total_cmp);
+        let idx =
+            ((self.strategy.quantile * rhos.len() as f64).ceil() as usize).clamp(1, rhos.len()) - 1;
+        let q = rhos[idx];
+        self.last_confidence = Some(q);
+        Some(q)
+    }
+
+    pub(super) fn try_confident(&mut self, t: u64) -> Option<Decision> {
+        // Enough rows for the error estimate to mean something.
+        if self.pooled.rows() < 3 * (self.p + self.r) {
+            return None;
+        }
+        let (theta, sol) = self.fit().ok()?;
+        let q = self.confidence_rho(&theta, &sol.l)?;
+        (q < self.strategy.margin).then(|| self.commit_with(t, theta, sol, Some(q)))
+    }
+}

@@ -1,0 +1,338 @@
+//! The bounded learner against the simulated paper plant.
+use super::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::algorithm::{LearnerConfig, Method, min_episodes};
+use crate::math::scaled::ScaledVec;
+use crate::math::spectral_radius;
+use crate::sim::SimPlant;
+use crate::system::System;
+
+fn cfg(horizon: usize) -> LearnerConfig {
+    LearnerConfig {
+        method: Method::Sf,
+        episodes: 4,
+        sigma: 1.0,
+        horizon,
+        noise_floor: 1.0,
+    }
+}
+
+/// Drives a learner against the simulated paper plant; returns the
+/// learner, the largest log2 ||x|| and the kinds of gains applied, in order.
+fn drive(strategy: Strategy, horizon: usize, seed: u64) -> (BoundedLearner, f64, Vec<GainKind>) {
+    let sys = System::paper();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut l = BoundedLearner::new(cfg(horizon), strategy, &sys.q, &sys.r, &mut rng).unwrap();
+    let mut plant = SimPlant::new(&sys);
+    let mut id = l.current();
+    let mut d = plant.closed_loop(l.gain(id).unwrap());
+    let mut prev = plant.state().clone();
+    let mut peak = f64::NEG_INFINITY;
+    let mut kinds = vec![l.gains()[id].kind];
+    for t in 0..(3 * horizon) as u64 {
+        plant.step_closed_loop(&d, &mut rng);
+        let next = plant.state().clone();
+        peak = peak.max(next.log2_norm());
+        if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+            id = new;
+            d = plant.closed_loop(l.gain(id).unwrap());
+            kinds.push(l.gains()[id].kind);
+        }
+        prev = next;
+        if l.is_done() {
+            break;
+        }
+    }
+    (l, peak, kinds)
+}
+
+#[test]
+fn exploration_gains_drawn_with_an_estimate_are_predicted_to_reach_the_bound() {
+    let sys = System::paper();
+    let s = Strategy {
+        commit: Commit::Schedule,
+        ..Strategy::safe()
+    };
+    let mut checked = 0;
+    let mut redrawn = 0;
+    for seed in 0..20 {
+        let cfg = LearnerConfig {
+            method: Method::Sp,
+            ..cfg(50)
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut l = BoundedLearner::new(cfg, s, &sys.q, &sys.r, &mut rng).unwrap();
+        // Episode cap 12 rows: from 3 sqrt(3) to 1e3 is a factor of 1.55
+        // per step.
+        let floor = l.growth_floor();
+        assert!((floor - (1e3 / (3.0 * 3f64.sqrt())).powf(1.0 / 12.0)).abs() < 1e-12);
+        let mut plant = SimPlant::new(&sys);
+        let mut id = l.current();
+        let mut d = plant.closed_loop(l.gain(id).unwrap());
+        let mut prev = plant.state().clone();
+        for t in 0..150u64 {
+            plant.step_closed_loop(&d, &mut rng);
+            let next = plant.state().clone();
+            let slow_before = l.counts().slow_draws;
+            if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+                id = new;
+                d = plant.closed_loop(l.gain(id).unwrap());
+                let slow = l.counts().slow_draws - slow_before;
+                redrawn += slow;
+                if l.gains()[id].kind == GainKind::Exploration
+                    && l.counts().episodes >= min_episodes(3, 3)
+                    && slow < MAX_SLOW_DRAWS
+                {
+                    // The draw was made from exactly this fit.
+                    let (th, _) = l.fit().unwrap();
+                    let g = l.gain(id).unwrap();
+                    let rho = spectral_radius(&(th.columns(0, 3) + th.columns(3, 3) * g)).unwrap();
+                    assert!(rho >= floor, "seed {seed}: rho {rho} < {floor}");
+                    checked += 1;
+                }
+            }
+            prev = next;
+            if l.is_done() {
+                break;
+            }
+        }
+        assert_eq!(l.phase(), Phase::Learned, "seed {seed}");
+    }
+    assert!(checked >= 20, "{checked} draws checked");
+    assert!(redrawn > 0, "some SP draws were too slow and redrawn");
+}
+
+#[test]
+fn bounded_exploration_respects_its_bound_and_recovers() {
+    let s = Strategy {
+        commit: Commit::Schedule,
+        ..Strategy::safe()
+    };
+    for seed in 0..20 {
+        let (l, peak, kinds) = drive(s, 50, seed);
+        assert_eq!(l.phase(), Phase::Learned, "seed {seed}: {:?}", l.failure());
+        assert!(
+            kinds.contains(&GainKind::Recovery),
+            "seed {seed}: {kinds:?}"
+        );
+        // An episode ends on its first row past the bound; one growth
+        // step past 1e3 (here a factor below 1e3) is the worst case.
+        assert!(peak < (1e6f64).log2(), "seed {seed}: peak 2^{peak}");
+        // Schedule: k episodes, or the budget T ran out first.
+        let c = l.commitment().unwrap();
+        assert!(l.counts().episodes >= 4 || c.step + 1 >= 50, "seed {seed}");
+    }
+}
+
+#[test]
+fn the_first_episodes_use_the_lower_bound() {
+    let l = BoundedLearner::new(
+        cfg(50),
+        Strategy::safe(),
+        &System::paper().q,
+        &System::paper().r,
+        &mut ChaCha8Rng::seed_from_u64(1),
+    )
+    .unwrap();
+    // p = r = 3: 1 + ceil(r/p) = 2 episodes before recovery: P^(1/2).
+    assert!((l.bound_log2() - (1e3f64).sqrt().log2()).abs() < 1e-12);
+}
+
+#[test]
+fn a_failed_fit_never_leaves_a_random_gain_applied() {
+    // T = 8 with k = 4: far too short to identify theta.
+    let s = Strategy {
+        commit: Commit::Schedule,
+        estimator: Estimator::TwoStage,
+        ..Strategy::safe()
+    };
+    for seed in 0..40 {
+        let (l, _, kinds) = drive(s, 8, seed);
+        let last = *kinds.last().unwrap();
+        assert!(l.is_done(), "seed {seed}");
+        assert_ne!(last, GainKind::Exploration, "seed {seed}: {kinds:?}");
+        if l.phase() == Phase::FitFailed {
+            assert_eq!(last, GainKind::Safe);
+            let safe = l.gain(l.current()).unwrap();
+            let is_recovery = l
+                .gains()
+                .iter()
+                .any(|g| g.kind == GainKind::Recovery && g.gain == *safe);
+            assert!(is_recovery || safe.iter().all(|v| *v == 0.0));
+            assert!(l.failure().is_some());
+        }
+        assert!(l.counts().extensions > 0 || l.phase() == Phase::Learned);
+    }
+}
+
+#[test]
+fn data_that_cannot_identify_theta_ends_in_zero_input_not_a_random_gain() {
+    // A state that never moves spans one direction: no fit can succeed.
+    let sys = System::paper();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut l = BoundedLearner::new(cfg(8), Strategy::safe(), &sys.q, &sys.r, &mut rng).unwrap();
+    let x = ScaledVec::from_plain(&[1.0, 0.0, 0.0]);
+    let mut t = 0;
+    while !l.is_done() && t < 100 {
+        let _ = l.observe(t, &x, l.current(), &x);
+        t += 1;
+    }
+    assert_eq!(l.phase(), Phase::FitFailed);
+    // Explored on past T = 8 (extensions), then gave up at 2 T.
+    assert_eq!(t, 16);
+    assert!(l.counts().extensions > 0);
+    let g = &l.gains()[l.current()];
+    assert_eq!(g.kind, GainKind::Safe);
+    assert!(
+        g.gain.iter().all(|v| *v == 0.0),
+        "no recovery gain existed: zero input"
+    );
+    assert!(l.failure().unwrap().contains("rows") || l.failure().unwrap().contains("span"));
+}
+
+#[test]
+fn the_confident_commit_reports_its_confidence() {
+    let (l, _, _) = drive(Strategy::safe(), 50, 3);
+    let c = l.commitment().expect("committed");
+    let q = c.confidence_rho.expect("pooled: a confidence figure");
+    assert_eq!(c.confident, q < 0.95);
+    assert!(c.step < 50);
+}
+
+#[test]
+fn a_recovery_whose_state_grows_refits_with_the_recovery_data() {
+    // Feed a learner synthetic data: two exploration episodes, then a
+    // recovery during which the state doubles: the learner refits and
+    // issues a new recovery gain whose fit includes the recovery rows.
+    let sys = System::paper();
+    let s = Strategy {
+        commit: Commit::Schedule,
+        ..Strategy::safe()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut l = BoundedLearner::new(cfg(400), s, &sys.q, &sys.r, &mut rng).unwrap();
+    let mut plant = SimPlant::new(&sys);
+    let mut id = l.current();
+    let mut d = plant.closed_loop(l.gain(id).unwrap());
+    let mut prev = plant.state().clone();
+    let mut t = 0;
+    while l.phase() != Phase::Recovering {
+        plant.step_closed_loop(&d, &mut rng);
+        let next = plant.state().clone();
+        if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+            id = new;
+            d = plant.closed_loop(l.gain(id).unwrap());
+        }
+        prev = next;
+        t += 1;
+    }
+    let rows_before = l.rows();
+    let rec = l.current();
+    // Two rows under the recovery gain, the second twice the first's norm.
+    let x1 = ScaledVec::from_plain(&[100.0, 0.0, 0.0]);
+    let x2 = ScaledVec::from_plain(&[0.0, 100.0, 0.0]);
+    let x3 = ScaledVec::from_plain(&[0.0, 0.0, 400.0]);
+    assert_eq!(l.observe(t, &prev, rec, &x1), Decision::Keep);
+    assert_eq!(l.observe(t + 1, &x1, rec, &x2), Decision::Keep);
+    let d = l.observe(t + 2, &x2, rec, &x3);
+    assert_eq!(d, Decision::Apply(rec + 1));
+    assert_eq!(l.gains()[rec + 1].kind, GainKind::Recovery);
+    assert_eq!(l.counts().refits, 1);
+    assert_eq!(l.rows(), rows_before + 3);
+    assert_ne!(l.gains()[rec + 1].gain, l.gains()[rec].gain);
+}
+
+#[test]
+fn a_recovery_that_hovers_above_its_level_is_rejudged_after_2_p_plus_r_rows() {
+    // A recovery gain that holds the state (never doubling) but above
+    // the recovery level: after 2 (p + r) of its rows the learner
+    // refits with them and retries, instead of waiting for the budget.
+    let sys = System::paper();
+    let s = Strategy {
+        commit: Commit::Schedule,
+        ..Strategy::safe()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut l = BoundedLearner::new(cfg(400), s, &sys.q, &sys.r, &mut rng).unwrap();
+    let mut plant = SimPlant::new(&sys);
+    let mut id = l.current();
+    let mut d = plant.closed_loop(l.gain(id).unwrap());
+    let mut prev = plant.state().clone();
+    let mut t = 0;
+    while l.phase() != Phase::Recovering {
+        plant.step_closed_loop(&d, &mut rng);
+        let next = plant.state().clone();
+        if let Decision::Apply(new) = l.observe(t, &prev, id, &next) {
+            id = new;
+            d = plant.closed_loop(l.gain(id).unwrap());
+        }
+        prev = next;
+        t += 1;
+    }
+    let rec = l.current();
+    let level = l.recovery_level();
+    let stall = 2 * (3 + 3);
+    // Norms between 10 and 12 times the level, never doubling.
+    let hover = |i: usize| {
+        let a = 10.0 * level * (1.0 + 0.02 * (i % 10) as f64);
+        ScaledVec::from_plain(&[a * 0.6, -a * 0.8, 0.0])
+    };
+    let mut x = hover(0);
+    assert_eq!(l.observe(t, &prev, rec, &x), Decision::Keep);
+    for i in 1..stall - 1 {
+        let next = hover(i);
+        assert_eq!(
+            l.observe(t + i as u64, &x, rec, &next),
+            Decision::Keep,
+            "row {i}"
+        );
+        x = next;
+    }
+    let refits = l.counts().refits;
+    let d = l.observe(t + stall as u64, &x, rec, &hover(stall));
+    assert_eq!(d, Decision::Apply(rec + 1));
+    assert_eq!(l.gains()[rec + 1].kind, GainKind::Recovery);
+    assert_eq!(l.counts().refits, refits + 1);
+    assert_ne!(l.gains()[rec + 1].gain, l.gains()[rec].gain);
+}
+
+#[test]
+fn rows_under_a_previous_gain_are_fitted_but_do_not_decide() {
+    let sys = System::paper();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut l = BoundedLearner::new(cfg(50), Strategy::safe(), &sys.q, &sys.r, &mut rng).unwrap();
+    let big = ScaledVec::from_plain(&[1e9, 0.0, 0.0]);
+    let small = ScaledVec::from_plain(&[1.0, 0.0, 0.0]);
+    // Gain 0 is current: 4 rows past the bound end the episode.
+    for t in 0..3 {
+        assert_eq!(l.observe(t, &small, 0, &big), Decision::Keep);
+    }
+    assert!(matches!(l.observe(3, &small, 0, &big), Decision::Apply(1)));
+    // Late rows under gain 0 (the new gain not applied yet): fitted, no decision.
+    let rows = l.rows();
+    for t in 4..20 {
+        assert_eq!(l.observe(t, &small, 0, &big), Decision::Keep);
+    }
+    assert_eq!(l.rows(), rows + 16);
+    assert_eq!(l.phase(), Phase::Exploring { episode: 1 });
+    // An id never issued is not fitted.
+    assert_eq!(l.observe(20, &small, 99, &big), Decision::Keep);
+    assert_eq!(l.counts().unknown_gain, 1);
+}
+
+#[test]
+fn strategies_parse_and_invalid_combinations_are_refused() {
+    assert_eq!("bounded".parse::<Exploration>(), Ok(Exploration::Bounded));
+    assert_eq!("two-stage".parse::<Estimator>(), Ok(Estimator::TwoStage));
+    let e = "fast".parse::<Commit>().unwrap_err();
+    assert!(e.contains("`schedule` or `confidence`"), "{e}");
+    let bad = Strategy {
+        exploration: Exploration::Paper,
+        ..Strategy::safe()
+    };
+    assert!(bad.validate().unwrap_err().to_string().contains("bounded"));
+    assert!(Strategy::safe().validate().is_ok());
+    assert!(Strategy::paper().validate().is_ok());
+}
