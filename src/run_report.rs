@@ -263,83 +263,16 @@ impl RunReport {
             ..RunReport::default()
         };
         if let Some(p) = &plant {
-            rep.steps = p.steps;
-            rep.deadline_misses = p.deadline_misses;
-            rep.latency_ns = p.latency_ns;
-            rep.step_latency = p.step_latency;
-            rep.latency_source = "plant".into();
-            rep.skipped_ticks = p.skipped_ticks;
-            rep.tick_jitter_ns = p.tick_jitter_ns;
-            rep.norm_at_switch = p.norm_at_switch;
-            rep.settled_rms_norm = p.settled_rms_norm;
-            rep.exploration_rms_norm = p.exploration_rms_norm;
-            rep.steps_to_settle = p.steps_to_settle;
-            rep.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
-            rep.learned_applied_step = p.switch_step;
+            rep.take_plant(p);
         }
         if let (None, Some(e)) = (&plant, &estimator) {
-            // External plant: the decay as the estimator saw it.
-            rep.steps = e.samples.saturating_sub(1);
-            rep.norm_at_switch = e.norm_at_switch;
-            rep.settled_rms_norm = e.settled_rms_norm;
-            rep.exploration_rms_norm = e.exploration_rms_norm;
-            rep.steps_to_settle = e.steps_to_settle;
-            rep.learned_applied_step = e.switch_step;
-            let timing = &e.plant_timing;
-            rep.deadline_misses = timing.missed_input_flags;
-            if let Some(lat) = timing.step_latency {
-                rep.latency_ns = lat.all;
-                rep.step_latency = lat;
-                rep.latency_source = "telemetry".into();
-                rep.deadline_misses = lat.counts.late + lat.counts.censored;
-                rep.skipped_ticks = timing.skipped_ticks;
-            }
-            if e.plant_period_ns > 0 {
-                rep.rate_hz = 1e9 / e.plant_period_ns as f64;
-            }
+            rep.take_external_plant(e);
         }
         if let Some(e) = &estimator {
-            rep.estimated_rho = e.estimated_rho;
-            rep.learned_gain = e.learned_gain.clone();
-            rep.learned_scheduled_step = e.learned_scheduled_step;
-            rep.lost_samples = e.lost_samples;
-            rep.off_schedule_pairs = e.off_schedule_pairs;
-            rep.used_rows = e.used_rows.clone();
-            rep.cpu_fraction.estimator = e.cpu_time_ns as f64 / e.wall_time_ns.max(1) as f64;
-            if let (Some(a), Some(b)) = (e.last_sample_ns, e.learned_published_ns) {
-                rep.gain_switch_latency_ns = Some(b.saturating_sub(a));
-            }
-            if let Some(truth) = parts.truth {
-                if let Some(theta) = &e.theta_hat {
-                    rep.theta_error = truth.theta_error(&rows_to_matrix(theta));
-                }
-                if let Some(l) = &e.learned_gain {
-                    rep.true_rho = truth.closed_loop_rho(&rows_to_matrix(l));
-                }
-            }
+            rep.take_estimator(e, parts.truth);
         }
         if let Some(c) = &controller {
-            rep.controller_compute_ns = c.compute_ns;
-            rep.stop_reason = c.stop_reason.clone();
-            rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
-            rep.switches_on_schedule = c
-                .switches
-                .iter()
-                .filter(|s| s.kind == SwitchKind::Exploration)
-                .all(|s| s.on_schedule)
-                && !c.switches.is_empty();
-            rep.learned_on_schedule = c
-                .switches
-                .iter()
-                .any(|s| s.kind == SwitchKind::Learned && s.on_schedule);
-            if let (Some(sw), Some(e)) = (
-                c.switches.iter().find(|s| s.kind == SwitchKind::Learned),
-                &estimator,
-            ) {
-                if let Some(last) = e.last_sample_ns {
-                    rep.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
-                }
-            }
+            rep.take_controller(c, estimator.as_ref());
         }
         rep.settle = estimator.as_ref().and_then(|e| e.settle.clone());
         let settled = rep.settle.as_ref().is_some_and(|v| v.settled());
@@ -370,6 +303,11 @@ impl RunReport {
     }
 }
 
+/// `v` with `d` decimals, or `-`.
+fn fmt_opt(v: Option<f64>, d: usize) -> String {
+    v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into())
+}
+
 fn rows_to_matrix(rows: &[Vec<f64>]) -> nalgebra::DMatrix<f64> {
     let n = rows.len();
     let m = rows.first().map_or(0, Vec::len);
@@ -377,12 +315,109 @@ fn rows_to_matrix(rows: &[Vec<f64>]) -> nalgebra::DMatrix<f64> {
 }
 
 impl RunReport {
+    /// The built-in plant's part: latency, decay, CPU.
+    fn take_plant(&mut self, p: &PlantReport) {
+        let rep = self;
+        rep.steps = p.steps;
+        rep.deadline_misses = p.deadline_misses;
+        rep.latency_ns = p.latency_ns;
+        rep.step_latency = p.step_latency;
+        rep.latency_source = "plant".into();
+        rep.skipped_ticks = p.skipped_ticks;
+        rep.tick_jitter_ns = p.tick_jitter_ns;
+        rep.norm_at_switch = p.norm_at_switch;
+        rep.settled_rms_norm = p.settled_rms_norm;
+        rep.exploration_rms_norm = p.exploration_rms_norm;
+        rep.steps_to_settle = p.steps_to_settle;
+        rep.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
+        rep.learned_applied_step = p.switch_step;
+    }
+
+    /// An external plant: its steps, decay and timing as the estimator saw them.
+    fn take_external_plant(&mut self, e: &EstimatorReport) {
+        let rep = self;
+        rep.steps = e.samples.saturating_sub(1);
+        rep.norm_at_switch = e.norm_at_switch;
+        rep.settled_rms_norm = e.settled_rms_norm;
+        rep.exploration_rms_norm = e.exploration_rms_norm;
+        rep.steps_to_settle = e.steps_to_settle;
+        rep.learned_applied_step = e.switch_step;
+        let timing = &e.plant_timing;
+        rep.deadline_misses = timing.missed_input_flags;
+        if let Some(lat) = timing.step_latency {
+            rep.latency_ns = lat.all;
+            rep.step_latency = lat;
+            rep.latency_source = "telemetry".into();
+            rep.deadline_misses = lat.counts.late + lat.counts.censored;
+            rep.skipped_ticks = timing.skipped_ticks;
+        }
+        if e.plant_period_ns > 0 {
+            rep.rate_hz = 1e9 / e.plant_period_ns as f64;
+        }
+    }
+
+    /// The estimator's part: the fit, its counters, the truth's verdict.
+    fn take_estimator(&mut self, e: &EstimatorReport, truth: Option<&System>) {
+        let rep = self;
+        rep.estimated_rho = e.estimated_rho;
+        rep.learned_gain = e.learned_gain.clone();
+        rep.learned_scheduled_step = e.learned_scheduled_step;
+        rep.lost_samples = e.lost_samples;
+        rep.off_schedule_pairs = e.off_schedule_pairs;
+        rep.used_rows = e.used_rows.clone();
+        rep.cpu_fraction.estimator = e.cpu_time_ns as f64 / e.wall_time_ns.max(1) as f64;
+        if let (Some(a), Some(b)) = (e.last_sample_ns, e.learned_published_ns) {
+            rep.gain_switch_latency_ns = Some(b.saturating_sub(a));
+        }
+        if let Some(truth) = truth {
+            if let Some(theta) = &e.theta_hat {
+                rep.theta_error = truth.theta_error(&rows_to_matrix(theta));
+            }
+            if let Some(l) = &e.learned_gain {
+                rep.true_rho = truth.closed_loop_rho(&rows_to_matrix(l));
+            }
+        }
+    }
+
+    /// The controller's part: compute time, switches on schedule.
+    fn take_controller(&mut self, c: &ControllerReport, estimator: Option<&EstimatorReport>) {
+        let rep = self;
+        rep.controller_compute_ns = c.compute_ns;
+        rep.stop_reason = c.stop_reason.clone();
+        rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
+        rep.switches_on_schedule = c
+            .switches
+            .iter()
+            .filter(|s| s.kind == SwitchKind::Exploration)
+            .all(|s| s.on_schedule)
+            && !c.switches.is_empty();
+        rep.learned_on_schedule = c
+            .switches
+            .iter()
+            .any(|s| s.kind == SwitchKind::Learned && s.on_schedule);
+        if let (Some(sw), Some(e)) = (
+            c.switches.iter().find(|s| s.kind == SwitchKind::Learned),
+            estimator,
+        ) {
+            if let Some(last) = e.last_sample_ns {
+                rep.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
+            }
+        }
+    }
+
     /// The report for people.
     pub fn render(&self) -> String {
-        let f =
-            |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
-        let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
         let mut s = String::new();
+        self.render_setup(&mut s);
+        self.render_verdict(&mut s);
+        self.render_timing(&mut s);
+        self.render_processes(&mut s);
+        s
+    }
+
+    /// What ran, where, and the real-time setup.
+    fn render_setup(&self, s: &mut String) {
+        let f = fmt_opt;
         s.push_str(&format!(
             "run `{}`: {} {} with k = {}, sigma = {}, T = {}, at {:.0} Hz, wait {}\n",
             self.loop_name,
@@ -437,6 +472,11 @@ impl RunReport {
                 ));
             }
         }
+    }
+
+    /// The outcome, the learned gain and the settling.
+    fn render_verdict(&self, s: &mut String) {
+        let f = fmt_opt;
         if let Some(why) = &self.stop_reason {
             s.push_str(&format!("stopped by the safety supervisor: {why}\n"));
         }
@@ -473,6 +513,11 @@ impl RunReport {
                 v.reason
             ));
         }
+    }
+
+    /// Steps, latency, compute, jitter and the gain switch.
+    fn render_timing(&self, s: &mut String) {
+        let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
             "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
@@ -537,6 +582,10 @@ impl RunReport {
             ns(self.gain_switch_latency_ns),
             ns(self.gain_apply_latency_ns)
         ));
+    }
+
+    /// CPU, processes, restarts, files.
+    fn render_processes(&self, s: &mut String) {
         s.push_str(&format!(
             "cpu: plant {:.0}%  controller {:.0}%  estimator {:.0}% of a core\n",
             100.0 * self.cpu_fraction.plant,
@@ -586,7 +635,6 @@ impl RunReport {
         if let Some(r) = &self.record {
             s.push_str(&format!("record: {}\n", r.display()));
         }
-        s
     }
 
     /// The JSON object of `stabilizer run --json`.
