@@ -16,7 +16,7 @@ impl BoundedLearner {
         p: usize,
         r: usize,
     ) -> Result<(), RestoreError> {
-        use RestoreError::{Inconsistent, NonFinite};
+        use RestoreError::Inconsistent;
         self.cfg.check_restored(cfg)?;
         let c = &self.cfg;
         if &self.strategy != strategy {
@@ -34,6 +34,19 @@ impl BoundedLearner {
                 self.p, self.r
             )));
         }
+        // A run of 2 T steps issues at most one gain per step, plus the first.
+        let max_gains = 2 * c.horizon + 2;
+        let explorations = self.check_gains(p, r, max_gains)?;
+        self.check_phase(explorations)?;
+        self.check_counts(max_gains)?;
+        self.check_commitment(p, r)
+    }
+
+    /// The costs, the pooled fit and every issued gain: shapes, finite
+    /// numbers, kinds in order; the number of exploration episodes.
+    fn check_gains(&self, p: usize, r: usize, max_gains: usize) -> Result<usize, RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let c = &self.cfg;
         let shape = crate::algorithm::check_restored_matrix;
         let ls = |what: &str, f: &OnlineLs, n: usize| {
             f.check_shape(n, p)
@@ -47,8 +60,6 @@ impl BoundedLearner {
         shape("learner.q_cost", &self.q_cost, p, p)?;
         shape("learner.r_cost", &self.r_cost, r, r)?;
         ls("learner.pooled", &self.pooled, p + r)?;
-        // A run of 2 T steps issues at most one gain per step, plus the first.
-        let max_gains = 2 * c.horizon + 2;
         if self.gains.is_empty() || self.gains.len() > max_gains {
             return Err(Inconsistent(format!(
                 "{} gains issued, expected 1 to {max_gains} for T = {}",
@@ -83,6 +94,12 @@ impl BoundedLearner {
                 }
             }
         }
+        Ok(explorations)
+    }
+
+    /// The current gain is the last one, of the kind the phase says.
+    fn check_phase(&self, explorations: usize) -> Result<(), RestoreError> {
+        use RestoreError::Inconsistent;
         if self.current + 1 != self.gains.len() {
             return Err(Inconsistent(format!(
                 "current gain {} of {} issued (the current gain is the last one)",
@@ -105,6 +122,13 @@ impl BoundedLearner {
                 self.phase.name()
             )));
         }
+        Ok(())
+    }
+
+    /// The budget, the rows and the counts are in range.
+    fn check_counts(&self, max_gains: usize) -> Result<(), RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let c = &self.cfg;
         let horizon = c.horizon as u64;
         if self.deadline != horizon && self.deadline != 2 * horizon {
             return Err(Inconsistent(format!(
@@ -143,6 +167,13 @@ impl BoundedLearner {
                 "counts out of range for T = {horizon}: {n:?}"
             )));
         }
+        Ok(())
+    }
+
+    /// The commitment, if any: shapes, the current gain, finite numbers.
+    fn check_commitment(&self, p: usize, r: usize) -> Result<(), RestoreError> {
+        use RestoreError::{Inconsistent, NonFinite};
+        let shape = crate::algorithm::check_restored_matrix;
         if let Some(cm) = &self.commitment {
             shape("learner.commitment.theta_hat", &cm.theta_hat, p, p + r)?;
             shape("learner.commitment.lqr.k", &cm.lqr.k, p, p)?;
