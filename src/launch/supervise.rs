@@ -76,30 +76,14 @@ pub fn supervise(
                 continue;
             };
             let crashed = status.signal().is_some() || status.code() == Some(1);
-            if restart_on_crash && crashed && term_sent_at.is_none() && r.restarts < MAX_RESTARTS {
-                match r.spec.spawn() {
-                    Ok((new, tap)) => {
-                        r.taps.push(tap);
-                        r.restarts += 1;
-                        eprintln!(
-                            "[run] the {} died ({}); restarted it as pid {} (restart {} of at most {MAX_RESTARTS})",
-                            r.spec.role.name(),
-                            describe(status),
-                            new.id(),
-                            r.restarts
-                        );
-                        out.restarts.push(RestartRecord {
-                            role: r.spec.role.name().to_string(),
-                            after_ms: started.elapsed().as_millis() as u64,
-                            exit_code: status.code(),
-                            signal: status.signal(),
-                            new_pid: new.id(),
-                        });
-                        r.child = new;
-                        continue;
-                    }
-                    Err(e) => eprintln!("[run] could not restart the {}: {e}", r.spec.role.name()),
-                }
+            if restart_on_crash
+                && crashed
+                && term_sent_at.is_none()
+                && r.restarts < MAX_RESTARTS
+                && let Some(record) = restart(r, status, started)
+            {
+                out.restarts.push(record);
+                continue;
             }
             r.status = Some(status);
             if r.spec.role == Role::Plant {
@@ -150,6 +134,37 @@ pub fn supervise(
         out.errors.set(r.spec.role, first);
     }
     Ok(out)
+}
+
+/// Starts a dead child again; what the report records of it, or `None`
+/// (logged) if it could not be started.
+fn restart(r: &mut Running, status: ExitStatus, started: Instant) -> Option<RestartRecord> {
+    match r.spec.spawn() {
+        Ok((new, tap)) => {
+            r.taps.push(tap);
+            r.restarts += 1;
+            eprintln!(
+                "[run] the {} died ({}); restarted it as pid {} (restart {} of at most {MAX_RESTARTS})",
+                r.spec.role.name(),
+                describe(status),
+                new.id(),
+                r.restarts
+            );
+            let record = RestartRecord {
+                role: r.spec.role.name().to_string(),
+                after_ms: started.elapsed().as_millis() as u64,
+                exit_code: status.code(),
+                signal: status.signal(),
+                new_pid: new.id(),
+            };
+            r.child = new;
+            Some(record)
+        }
+        Err(e) => {
+            eprintln!("[run] could not restart the {}: {e}", r.spec.role.name());
+            None
+        }
+    }
 }
 
 fn describe(status: ExitStatus) -> String {
