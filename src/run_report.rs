@@ -317,81 +317,77 @@ fn rows_to_matrix(rows: &[Vec<f64>]) -> nalgebra::DMatrix<f64> {
 impl RunReport {
     /// The built-in plant's part: latency, decay, CPU.
     fn take_plant(&mut self, p: &PlantReport) {
-        let rep = self;
-        rep.steps = p.steps;
-        rep.deadline_misses = p.deadline_misses;
-        rep.latency_ns = p.latency_ns;
-        rep.step_latency = p.step_latency;
-        rep.latency_source = "plant".into();
-        rep.skipped_ticks = p.skipped_ticks;
-        rep.tick_jitter_ns = p.tick_jitter_ns;
-        rep.norm_at_switch = p.norm_at_switch;
-        rep.settled_rms_norm = p.settled_rms_norm;
-        rep.exploration_rms_norm = p.exploration_rms_norm;
-        rep.steps_to_settle = p.steps_to_settle;
-        rep.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
-        rep.learned_applied_step = p.switch_step;
+        self.steps = p.steps;
+        self.deadline_misses = p.deadline_misses;
+        self.latency_ns = p.latency_ns;
+        self.step_latency = p.step_latency;
+        self.latency_source = "plant".into();
+        self.skipped_ticks = p.skipped_ticks;
+        self.tick_jitter_ns = p.tick_jitter_ns;
+        self.norm_at_switch = p.norm_at_switch;
+        self.settled_rms_norm = p.settled_rms_norm;
+        self.exploration_rms_norm = p.exploration_rms_norm;
+        self.steps_to_settle = p.steps_to_settle;
+        self.cpu_fraction.plant = p.cpu_time_ns as f64 / p.wall_time_ns.max(1) as f64;
+        self.learned_applied_step = p.switch_step;
     }
 
     /// An external plant: its steps, decay and timing as the estimator saw them.
     fn take_external_plant(&mut self, e: &EstimatorReport) {
-        let rep = self;
-        rep.steps = e.samples.saturating_sub(1);
-        rep.norm_at_switch = e.norm_at_switch;
-        rep.settled_rms_norm = e.settled_rms_norm;
-        rep.exploration_rms_norm = e.exploration_rms_norm;
-        rep.steps_to_settle = e.steps_to_settle;
-        rep.learned_applied_step = e.switch_step;
+        self.steps = e.samples.saturating_sub(1);
+        self.norm_at_switch = e.norm_at_switch;
+        self.settled_rms_norm = e.settled_rms_norm;
+        self.exploration_rms_norm = e.exploration_rms_norm;
+        self.steps_to_settle = e.steps_to_settle;
+        self.learned_applied_step = e.switch_step;
         let timing = &e.plant_timing;
-        rep.deadline_misses = timing.missed_input_flags;
+        self.deadline_misses = timing.missed_input_flags;
         if let Some(lat) = timing.step_latency {
-            rep.latency_ns = lat.all;
-            rep.step_latency = lat;
-            rep.latency_source = "telemetry".into();
-            rep.deadline_misses = lat.counts.late + lat.counts.censored;
-            rep.skipped_ticks = timing.skipped_ticks;
+            self.latency_ns = lat.all;
+            self.step_latency = lat;
+            self.latency_source = "telemetry".into();
+            self.deadline_misses = lat.counts.late + lat.counts.censored;
+            self.skipped_ticks = timing.skipped_ticks;
         }
         if e.plant_period_ns > 0 {
-            rep.rate_hz = 1e9 / e.plant_period_ns as f64;
+            self.rate_hz = 1e9 / e.plant_period_ns as f64;
         }
     }
 
     /// The estimator's part: the fit, its counters, the truth's verdict.
     fn take_estimator(&mut self, e: &EstimatorReport, truth: Option<&System>) {
-        let rep = self;
-        rep.estimated_rho = e.estimated_rho;
-        rep.learned_gain = e.learned_gain.clone();
-        rep.learned_scheduled_step = e.learned_scheduled_step;
-        rep.lost_samples = e.lost_samples;
-        rep.off_schedule_pairs = e.off_schedule_pairs;
-        rep.used_rows = e.used_rows.clone();
-        rep.cpu_fraction.estimator = e.cpu_time_ns as f64 / e.wall_time_ns.max(1) as f64;
+        self.estimated_rho = e.estimated_rho;
+        self.learned_gain = e.learned_gain.clone();
+        self.learned_scheduled_step = e.learned_scheduled_step;
+        self.lost_samples = e.lost_samples;
+        self.off_schedule_pairs = e.off_schedule_pairs;
+        self.used_rows = e.used_rows.clone();
+        self.cpu_fraction.estimator = e.cpu_time_ns as f64 / e.wall_time_ns.max(1) as f64;
         if let (Some(a), Some(b)) = (e.last_sample_ns, e.learned_published_ns) {
-            rep.gain_switch_latency_ns = Some(b.saturating_sub(a));
+            self.gain_switch_latency_ns = Some(b.saturating_sub(a));
         }
         if let Some(truth) = truth {
             if let Some(theta) = &e.theta_hat {
-                rep.theta_error = truth.theta_error(&rows_to_matrix(theta));
+                self.theta_error = truth.theta_error(&rows_to_matrix(theta));
             }
             if let Some(l) = &e.learned_gain {
-                rep.true_rho = truth.closed_loop_rho(&rows_to_matrix(l));
+                self.true_rho = truth.closed_loop_rho(&rows_to_matrix(l));
             }
         }
     }
 
     /// The controller's part: compute time, switches on schedule.
     fn take_controller(&mut self, c: &ControllerReport, estimator: Option<&EstimatorReport>) {
-        let rep = self;
-        rep.controller_compute_ns = c.compute_ns;
-        rep.stop_reason = c.stop_reason.clone();
-        rep.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
-        rep.switches_on_schedule = c
+        self.controller_compute_ns = c.compute_ns;
+        self.stop_reason = c.stop_reason.clone();
+        self.cpu_fraction.controller = c.cpu_time_ns as f64 / c.wall_time_ns.max(1) as f64;
+        self.switches_on_schedule = c
             .switches
             .iter()
             .filter(|s| s.kind == SwitchKind::Exploration)
             .all(|s| s.on_schedule)
             && !c.switches.is_empty();
-        rep.learned_on_schedule = c
+        self.learned_on_schedule = c
             .switches
             .iter()
             .any(|s| s.kind == SwitchKind::Learned && s.on_schedule);
@@ -400,7 +396,7 @@ impl RunReport {
             estimator,
         ) {
             if let Some(last) = e.last_sample_ns {
-                rep.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
+                self.gain_apply_latency_ns = Some(sw.applied_ns.saturating_sub(last));
             }
         }
     }

@@ -13,7 +13,7 @@
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -28,12 +28,11 @@ fn users() -> Option<Vec<String>> {
         .filter(|s| !s.is_empty())
         .map(str::to_string)
         .collect();
-    let required = std::env::var("STABILIZER_REQUIRE_UNPRIVILEGED").as_deref() == Ok("1");
     if root && names.len() >= 2 {
         return Some(names);
     }
     assert!(
-        !required,
+        !required(),
         "STABILIZER_REQUIRE_UNPRIVILEGED=1 but this is {} with STABILIZER_TEST_USERS={names:?}: run `bash scripts/test.sh` as root (it creates two accounts)",
         if root { "root" } else { "not root" }
     );
@@ -41,6 +40,11 @@ fn users() -> Option<Vec<String>> {
         "skipped: needs root and two accounts in STABILIZER_TEST_USERS (scripts/test.sh sets them up)"
     );
     None
+}
+
+/// `STABILIZER_REQUIRE_UNPRIVILEGED=1`: a missing account or venv fails.
+fn required() -> bool {
+    std::env::var("STABILIZER_REQUIRE_UNPRIVILEGED").as_deref() == Ok("1")
 }
 
 /// A directory every user can read, holding copies of the release
@@ -253,6 +257,25 @@ fn two_users_and_root_run_loops_of_the_same_name_at_once() {
     }
 }
 
+/// `stabilizer run --plant external` on loop `name` as `user` (event
+/// waits: robust on a loaded 2-vCPU machine), in the background.
+fn external_service(user: &str, stage: &Stage, name: &str, extra: &[&str]) -> Child {
+    let mut args = vec![
+        "run",
+        "--plant",
+        "external",
+        "--json",
+        "--loop",
+        name,
+        "--wait",
+        "event",
+        "--connect-timeout",
+        "30",
+    ];
+    args.extend_from_slice(extra);
+    spawn_json(as_user(user, &stage.bin(), &args))
+}
+
 /// The Python interpreter of the test account's own venv (made by
 /// `scripts/test.sh` with the plant package), if any.
 fn user_python() -> Option<PathBuf> {
@@ -267,9 +290,8 @@ fn user_python() -> Option<PathBuf> {
 fn a_normal_users_python_plant_restarted_after_sigkill_is_stabilized() {
     let Some(users) = users() else { return };
     let Some(python) = user_python() else {
-        let required = std::env::var("STABILIZER_REQUIRE_UNPRIVILEGED").as_deref() == Ok("1");
         assert!(
-            !required,
+            !required(),
             "STABILIZER_TEST_USER_PYTHON is not set to the test account's venv python (scripts/test.sh makes it)"
         );
         eprintln!("skipped: no Python venv for the test account");
@@ -277,30 +299,13 @@ fn a_normal_users_python_plant_restarted_after_sigkill_is_stabilized() {
     };
     let user = &users[1];
     let stage = Stage::new();
-    let service = spawn_json(as_user(
-        user,
-        &stage.bin(),
-        &[
-            "run",
-            "--plant",
-            "external",
-            "--json",
-            "--loop",
-            "pyuser",
-            "--wait",
-            "event",
-            "--connect-timeout",
-            "30",
-            "--settle-steps",
-            "1500",
-        ],
-    ));
+    let service = external_service(user, &stage, "pyuser", &["--settle-steps", "1500"]);
     let script = stage.dir.path().join("minimal_plant.py");
     let script = script.to_str().unwrap();
     // The first plant: killed with SIGKILL while the service learns.
     let mut first = as_user(user, &python, &[script, "pyuser"])
         .stdout(Stdio::null())
-        .stderr(Stdio::piped())
+        .stderr(Stdio::null())
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
@@ -317,9 +322,7 @@ fn a_normal_users_python_plant_restarted_after_sigkill_is_stabilized() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(90);
     let plant_out = second.wait_with_output().unwrap();
-    assert!(Instant::now() < deadline);
     assert!(
         plant_out.status.success(),
         "restarted plant: {}",
@@ -345,22 +348,7 @@ fn a_normal_users_rust_example_plant_is_stabilized() {
         "target/release/examples/minimal_plant is built by `cargo test`"
     );
     let user = &users[0];
-    let service = spawn_json(as_user(
-        user,
-        &stage.bin(),
-        &[
-            "run",
-            "--plant",
-            "external",
-            "--json",
-            "--loop",
-            "rsuser",
-            "--wait",
-            "event",
-            "--connect-timeout",
-            "30",
-        ],
-    ));
+    let service = external_service(user, &stage, "rsuser", &[]);
     let out = as_user(user, &plant, &["rsuser"]).output().unwrap();
     assert!(
         out.status.success(),

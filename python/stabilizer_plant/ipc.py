@@ -95,10 +95,11 @@ def root_path() -> str:
     return root + "/"
 
 
-def config(domain: Optional[str] = None) -> Any:
-    """An iceoryx2 ``Config`` for ``domain`` (``None``: the default one) of this user."""
+def config(domain: Optional[str] = None, root: Optional[str] = None) -> Any:
+    """An iceoryx2 ``Config`` for ``domain`` (``None``: the default one) of this
+    user; ``root``: :func:`root_path`, if the caller already has it."""
     cfg = iox2.config.default()
-    cfg.global_cfg.root_path = iox2.Path.new(root_path())
+    cfg.global_cfg.root_path = iox2.Path.new(root or root_path())
     cfg.global_cfg.prefix = iox2.FileName.new(prefix(domain))
     return cfg
 

@@ -230,11 +230,11 @@ class _Loop:
         # The loop's iceoryx2 place: this user's root path and prefix, as the
         # Rust processes use them (stabilizer_plant.ipc).
         try:
-            cfg = ipc.config(domain)
+            root = ipc.root_path()
+            cfg = ipc.config(domain, root)
             ipc.guard_management_segments(domain)
         except ipc.IpcError as e:
             raise PlantError(str(e)) from e
-        root = ipc.root_path()
         try:
             self.node = iox2.NodeBuilder.new().name(iox2.NodeName.new(f"stabilizer-{loop}-pyplant")).config(cfg).create(iox2.ServiceType.Ipc)
         except Exception as e:

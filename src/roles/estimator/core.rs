@@ -255,22 +255,21 @@ pub trait EstimatorCore: Sized {
 impl EstimatorReport {
     /// The loop's tallies into the report (at the end of the run).
     pub fn take_counters(&mut self, c: &Counters) {
-        let r = self;
-        r.samples = c.samples;
-        r.lost_samples = c.lost_samples;
-        r.out_of_order = c.out_of_order;
-        r.off_schedule_pairs = c.off_schedule_pairs;
-        r.rejected_states = c.rejected_states;
-        r.plant_silences = c.plant_silences;
-        r.plant_restarts = c.plant_restarts;
-        r.checkpoints_written = c.checkpoints_written;
-        r.schedule_start = c.schedule_start;
-        r.switch_step = c.switch_step;
-        r.learned_scheduled_step = c.learned_scheduled_step;
-        r.last_sample_ns = c.last_sample_ns;
-        r.last_sample_seen_ns = c.last_sample_seen_ns;
-        r.learned_published_ns = c.learned_published_ns;
-        r.fit_ns = c.fit_ns;
-        r.peak_norm = (c.peak > 0.0).then_some(c.peak);
+        self.samples = c.samples;
+        self.lost_samples = c.lost_samples;
+        self.out_of_order = c.out_of_order;
+        self.off_schedule_pairs = c.off_schedule_pairs;
+        self.rejected_states = c.rejected_states;
+        self.plant_silences = c.plant_silences;
+        self.plant_restarts = c.plant_restarts;
+        self.checkpoints_written = c.checkpoints_written;
+        self.schedule_start = c.schedule_start;
+        self.switch_step = c.switch_step;
+        self.learned_scheduled_step = c.learned_scheduled_step;
+        self.last_sample_ns = c.last_sample_ns;
+        self.last_sample_seen_ns = c.last_sample_seen_ns;
+        self.learned_published_ns = c.learned_published_ns;
+        self.fit_ns = c.fit_ns;
+        self.peak_norm = (c.peak > 0.0).then_some(c.peak);
     }
 }
