@@ -576,6 +576,215 @@ struct Accounts {
     run: PlantRun,
 }
 
+impl Accounts {
+    fn new(cfg: &PlantConfig, cleaned_dead_nodes: u64) -> Self {
+        Accounts {
+            steps: StepLatencies::new(),
+            resolved: Vec::with_capacity(crate::latency::MAX_PENDING + 1),
+            jitter: LatencyHistogram::new(),
+            run: PlantRun {
+                outcome: PlantOutcome::Interrupted,
+                steps: 0,
+                session: 0,
+                deadline_misses: 0,
+                counts: StepCounts::default(),
+                skipped_ticks: 0,
+                rejected_inputs: 0,
+                stale_inputs: 0,
+                step_latency: StepLatencyReport::default(),
+                latency_cdf: Vec::new(),
+                tick_jitter_ns: LatencySummary::default(),
+                start_ns: 0,
+                cleaned_dead_nodes,
+                final_state: Vec::new(),
+                rt: cfg.rt.clone(),
+            },
+        }
+    }
+}
+
+/// What the tick loop carries from one tick to the next.
+struct Ticker {
+    dims: (usize, usize),
+    session: u64,
+    period: u64,
+    /// The time of tick 0 of the grid (moved by a pause).
+    t0: u64,
+    /// The next tick of the grid.
+    tick_index: u64,
+    /// The step of the next state.
+    step: u64,
+    x: Vec<f64>,
+    /// The input held (the last one applied, or the miss policy's).
+    u: Vec<f64>,
+    /// The gain id of the input applied last (0: none).
+    applied: u64,
+    /// The last step had no input in time (the next state says so).
+    missed: bool,
+    controller_gone_since: Option<Instant>,
+}
+
+impl Ticker {
+    /// Steps through whole ticks the process was descheduled past, with
+    /// the miss policy's input, unpublished, keeping the grid (counted);
+    /// then waits for the next tick. Returns its time.
+    fn next_tick(
+        &mut self,
+        plant: &mut dyn Plant,
+        ports: &Ports,
+        cfg: &PlantConfig,
+        acct: &mut Accounts,
+    ) -> Result<u64, PlantApiError> {
+        let mut tick = self.t0 + self.tick_index * self.period;
+        let passed = overrun_ticks(cfg.overrun, now_ns(), tick, self.period);
+        if passed > 0 {
+            plant.observe(&Event::Skipped {
+                first_step: self.step,
+                count: passed,
+            });
+            apply_miss_policy(cfg.miss_policy, &mut self.u);
+            for i in 0..passed {
+                plant.observe(&Event::Step {
+                    step: self.step,
+                    time_ns: self.t0 + (self.tick_index + i) * self.period,
+                    x: &self.x,
+                    u: &self.u,
+                    input: StepInput::Skipped,
+                });
+                self.x = checked_state(plant.step(&self.x, &self.u), self.dims.0, self.step)?;
+                self.step += 1;
+            }
+            self.tick_index += passed;
+            acct.run.skipped_ticks += passed;
+            self.applied = 0;
+            self.missed = true;
+            tick = self.t0 + self.tick_index * self.period;
+        }
+        sleep_until_ns(tick.saturating_sub(cfg.wake_margin_ns));
+        if cfg.wait.notifies_before_tick() {
+            ports.notifier.notify()?;
+        }
+        spin_until_ns(tick);
+        acct.jitter.record(now_ns().saturating_sub(tick));
+        self.tick_index += 1;
+        match plant.before_tick(self.step) {
+            BeforeTick::Publish => {}
+            BeforeTick::SkipSteps(n) => self.step += n,
+            BeforeTick::Pause(d) => {
+                std::thread::sleep(d);
+                self.t0 = now_ns();
+                self.tick_index = 1;
+                tick = self.t0;
+            }
+        }
+        Ok(tick)
+    }
+
+    /// Publishes `x(t)` (as many copies as [`Plant::tamper`] says);
+    /// returns the publication time.
+    fn publish(
+        &self,
+        plant: &mut dyn Plant,
+        ports: &Ports,
+        cfg: &PlantConfig,
+    ) -> Result<u64, PlantApiError> {
+        let (p, r) = self.dims;
+        let pub_ts = now_ns();
+        let flags = if self.missed {
+            STATE_FLAG_MISSED_INPUT
+        } else {
+            0
+        };
+        let mut msg = StateMsg::new(
+            Header::with_version(cfg.protocol, p, r, self.step, pub_ts, flags),
+            self.period,
+            self.applied,
+            self.session,
+            &self.x,
+        );
+        for _ in 0..plant.tamper(&mut msg) {
+            ports.state.send(&msg)?;
+        }
+        if cfg.wait.notifies_each_state() {
+            ports.notifier.notify()?;
+        }
+        Ok(pub_ts)
+    }
+
+    /// True once no controller has published for `controller_timeout`
+    /// and none answered this step.
+    fn controller_gone(&mut self, inputs: &StepInputs, ports: &Ports, cfg: &PlantConfig) -> bool {
+        if inputs.on_time().is_none() && ports.transport.input_publishers() == 0 {
+            self.controller_gone_since
+                .get_or_insert_with(Instant::now)
+                .elapsed()
+                > cfg.controller_timeout
+        } else {
+            self.controller_gone_since = None;
+            false
+        }
+    }
+
+    /// The input of this step: the controller's if it came in time, else
+    /// the miss policy's (the step counted as missed, a late arrival
+    /// resolving its latency).
+    fn decide_input(
+        &mut self,
+        inputs: &StepInputs,
+        (pub_ts, deadline): (u64, u64),
+        cfg: &PlantConfig,
+        acct: &mut Accounts,
+    ) -> StepInput {
+        let step = self.step;
+        match inputs.on_time() {
+            Some((recv, m)) => {
+                let latency_ns = recv - pub_ts;
+                acct.steps.on_time(step, latency_ns, &mut acct.resolved);
+                self.u.copy_from_slice(&m.u[..self.dims.1]);
+                self.applied = m.gain_id;
+                self.missed = false;
+                StepInput::OnTime {
+                    gain_id: m.gain_id,
+                    episode: m.episode,
+                    latency_ns,
+                    learned: m.header.flags & INPUT_FLAG_LEARNED != 0,
+                }
+            }
+            None => {
+                acct.run.deadline_misses += 1;
+                acct.steps
+                    .missed(step, pub_ts, deadline, &mut acct.resolved);
+                if let Some(arrival) = inputs.late_arrival() {
+                    acct.steps.late_input(step, arrival, &mut acct.resolved);
+                }
+                apply_miss_policy(cfg.miss_policy, &mut self.u);
+                self.applied = 0;
+                self.missed = true;
+                StepInput::Missed
+            }
+        }
+    }
+
+    /// Steps the plant with the input decided.
+    fn act(
+        &mut self,
+        plant: &mut dyn Plant,
+        time_ns: u64,
+        input: StepInput,
+    ) -> Result<(), PlantApiError> {
+        plant.observe(&Event::Step {
+            step: self.step,
+            time_ns,
+            x: &self.x,
+            u: &self.u,
+            input,
+        });
+        self.x = checked_state(plant.step(&self.x, &self.u), self.dims.0, self.step)?;
+        self.step += 1;
+        Ok(())
+    }
+}
+
 /// Runs `plant` on loop `cfg.loop_name` until the service ends the run (see
 /// the module docs). The loop of every tick: publish `x(t)`, receive
 /// inputs until `u(t)` or the deadline, decide the input (on time or the
@@ -593,28 +802,7 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     }
     let ports = Ports::open(cfg)?;
     set_timer_slack_ns(1); // precise wake-ups
-    let mut acct = Accounts {
-        steps: StepLatencies::new(),
-        resolved: Vec::with_capacity(crate::latency::MAX_PENDING + 1),
-        jitter: LatencyHistogram::new(),
-        run: PlantRun {
-            outcome: PlantOutcome::Interrupted,
-            steps: 0,
-            session: 0,
-            deadline_misses: 0,
-            counts: StepCounts::default(),
-            skipped_ticks: 0,
-            rejected_inputs: 0,
-            stale_inputs: 0,
-            step_latency: StepLatencyReport::default(),
-            latency_cdf: Vec::new(),
-            tick_jitter_ns: LatencySummary::default(),
-            start_ns: 0,
-            cleaned_dead_nodes: ports.transport.cleaned_dead_nodes(),
-            final_state: Vec::new(),
-            rt: cfg.rt.clone(),
-        },
-    };
+    let mut acct = Accounts::new(cfg, ports.transport.cleaned_dead_nodes());
     if !ports.wait_for_peers(cfg)? {
         acct.run.final_state = plant.initial_state();
         return Ok(acct.run);
@@ -624,165 +812,71 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     if let Some(rt) = acct.run.rt.as_mut() {
         crate::clock::finish_memory_lock(rt);
     }
-
-    let session = new_session_id();
     let period = ((1e9 / cfg.rate_hz) as u64).max(1);
-    let dims = (p, r);
-    let mut x = checked_state(plant.initial_state(), p, 0)?;
-    let mut u = vec![0.0; r];
-    let mut applied = 0_u64;
-    let mut missed = false;
-    let mut controller_gone_since: Option<Instant> = None;
-    let mut t0 = now_ns() + 2 * period.max(1_000_000);
-    let mut tick_index = 0_u64;
-    let mut step = 0_u64;
-    acct.run.session = session;
-    acct.run.start_ns = t0;
+    let mut s = Ticker {
+        dims: (p, r),
+        session: new_session_id(),
+        period,
+        t0: now_ns() + 2 * period.max(1_000_000),
+        tick_index: 0,
+        step: 0,
+        x: checked_state(plant.initial_state(), p, 0)?,
+        u: vec![0.0; r],
+        applied: 0,
+        missed: false,
+        controller_gone_since: None,
+    };
+    acct.run.session = s.session;
+    acct.run.start_ns = s.t0;
     plant.observe(&Event::Started {
-        session,
-        first_tick_ns: t0,
+        session: s.session,
+        first_tick_ns: s.t0,
     });
     let outcome = loop {
-        let mut tick = t0 + tick_index * period;
-        let passed = overrun_ticks(cfg.overrun, now_ns(), tick, period);
-        if passed > 0 {
-            // Descheduled past whole ticks: step through them with the miss
-            // policy's input, unpublished, and keep the grid (counted).
-            plant.observe(&Event::Skipped {
-                first_step: step,
-                count: passed,
-            });
-            apply_miss_policy(cfg.miss_policy, &mut u);
-            for i in 0..passed {
-                plant.observe(&Event::Step {
-                    step,
-                    time_ns: t0 + (tick_index + i) * period,
-                    x: &x,
-                    u: &u,
-                    input: StepInput::Skipped,
-                });
-                x = checked_state(plant.step(&x, &u), p, step)?;
-                step += 1;
-            }
-            tick_index += passed;
-            acct.run.skipped_ticks += passed;
-            applied = 0;
-            missed = true;
-            tick = t0 + tick_index * period;
-        }
-        sleep_until_ns(tick.saturating_sub(cfg.wake_margin_ns));
-        if cfg.wait.notifies_before_tick() {
-            ports.notifier.notify()?;
-        }
-        spin_until_ns(tick);
-        acct.jitter.record(now_ns().saturating_sub(tick));
-        tick_index += 1;
-        match plant.before_tick(step) {
-            BeforeTick::Publish => {}
-            BeforeTick::SkipSteps(n) => step += n,
-            BeforeTick::Pause(d) => {
-                std::thread::sleep(d);
-                t0 = now_ns();
-                tick_index = 1;
-                tick = t0;
-            }
-        }
-
-        // Publish x(t).
-        let pub_ts = now_ns();
-        let flags = if missed { STATE_FLAG_MISSED_INPUT } else { 0 };
-        let mut msg = StateMsg::new(
-            Header::with_version(cfg.protocol, p, r, step, pub_ts, flags),
-            period,
-            applied,
-            session,
-            &x,
-        );
-        for _ in 0..plant.tamper(&mut msg) {
-            ports.state.send(&msg)?;
-        }
-        if cfg.wait.notifies_each_state() {
-            ports.notifier.notify()?;
-        }
-
-        // Receive until u(t) or the deadline.
+        let tick = s.next_tick(plant, &ports, cfg, &mut acct)?;
+        let pub_ts = s.publish(plant, &ports, cfg)?;
         let deadline = deadline_ns(tick, period);
         let inputs = receive(
-            &ports, plant, &cfg.wait, step, pub_ts, deadline, dims, &mut acct,
+            &ports, plant, &cfg.wait, s.step, pub_ts, deadline, s.dims, &mut acct,
         )?;
-
-        // Decide the input.
-        if inputs.on_time().is_none() && ports.transport.input_publishers() == 0 {
-            if controller_gone_since
-                .get_or_insert_with(Instant::now)
-                .elapsed()
-                > cfg.controller_timeout
-            {
-                break PlantOutcome::ControllerGone;
-            }
-        } else {
-            controller_gone_since = None;
+        if s.controller_gone(&inputs, &ports, cfg) {
+            break PlantOutcome::ControllerGone;
         }
-        let input = match inputs.on_time() {
-            Some((recv, m)) => {
-                let latency_ns = recv - pub_ts;
-                acct.steps.on_time(step, latency_ns, &mut acct.resolved);
-                u.copy_from_slice(&m.u[..r]);
-                applied = m.gain_id;
-                missed = false;
-                StepInput::OnTime {
-                    gain_id: m.gain_id,
-                    episode: m.episode,
-                    latency_ns,
-                    learned: m.header.flags & INPUT_FLAG_LEARNED != 0,
-                }
-            }
-            None => {
-                acct.run.deadline_misses += 1;
-                acct.steps
-                    .missed(step, pub_ts, deadline, &mut acct.resolved);
-                if let Some(arrival) = inputs.late_arrival() {
-                    acct.steps.late_input(step, arrival, &mut acct.resolved);
-                }
-                apply_miss_policy(cfg.miss_policy, &mut u);
-                applied = 0;
-                missed = true;
-                StepInput::Missed
-            }
-        };
-
-        // Act: step the plant.
-        plant.observe(&Event::Step {
-            step,
-            time_ns: pub_ts,
-            x: &x,
-            u: &u,
-            input,
-        });
-        x = checked_state(plant.step(&x, &u), p, step)?;
-        step += 1;
-
-        // Report.
-        send_telemetry(&ports, cfg.protocol, dims, session, &mut acct)?;
+        let input = s.decide_input(&inputs, (pub_ts, deadline), cfg, &mut acct);
+        s.act(plant, pub_ts, input)?;
+        send_telemetry(&ports, cfg.protocol, s.dims, s.session, &mut acct)?;
         let signal = ports.transport.stop_requested();
         if let Some(end) = end_of_step(
-            &x,
+            &s.x,
             cfg.safety_bound,
             inputs.final_seen(),
             signal,
-            step,
+            s.step,
             cfg.max_steps,
         ) {
             break end;
         }
     };
+    finish(s, outcome, &ports, cfg, acct)
+}
 
+/// The end of a run: the telemetry of every step, then the STOP state
+/// (unless the controller is gone, or a signal said not to), and the
+/// report.
+fn finish(
+    mut s: Ticker,
+    outcome: PlantOutcome,
+    ports: &Ports,
+    cfg: &PlantConfig,
+    mut acct: Accounts,
+) -> Result<PlantRun, PlantApiError> {
+    let (p, r) = s.dims;
     // Pending steps will get no input now: their telemetry goes before
     // the STOP state, so the service has every step when it stops.
     acct.steps.finish(&mut acct.resolved);
-    send_telemetry(&ports, cfg.protocol, dims, session, &mut acct)?;
-    if !x.iter().all(|v| v.is_finite()) {
-        x = vec![0.0; p]; // the STOP state carries only finite values
+    send_telemetry(ports, cfg.protocol, s.dims, s.session, &mut acct)?;
+    if !s.x.iter().all(|v| v.is_finite()) {
+        s.x = vec![0.0; p]; // the STOP state carries only finite values
     }
     let publish_stop = match outcome {
         PlantOutcome::ControllerGone => false,
@@ -791,11 +885,11 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     };
     if publish_stop {
         let stop = StateMsg::new(
-            Header::with_version(cfg.protocol, p, r, step, now_ns(), STATE_FLAG_STOP),
-            period,
-            applied,
-            session,
-            &x,
+            Header::with_version(cfg.protocol, p, r, s.step, now_ns(), STATE_FLAG_STOP),
+            s.period,
+            s.applied,
+            s.session,
+            &s.x,
         );
         ports.state.send(&stop)?;
         ports.notifier.notify()?;
@@ -808,12 +902,12 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     }
     let mut run = acct.run;
     run.outcome = outcome;
-    run.steps = step;
+    run.steps = s.step;
     run.counts = acct.steps.counts();
     run.step_latency = acct.steps.report();
     run.latency_cdf = acct.steps.cdf();
     run.tick_jitter_ns = acct.jitter.summary();
-    run.final_state = x;
+    run.final_state = s.x;
     Ok(run)
 }
 

@@ -115,16 +115,101 @@ fn horizon_range(result: &SweepResult) -> (f64, f64) {
     (lo.max(1.0) * 0.9, hi.max(lo + 1.0) * 1.1)
 }
 
+/// A solid line with a dot at each point, named in the legend.
+fn marked_line<'a, CT>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    points: Vec<(f64, f64)>,
+    color: RGBColor,
+    label: String,
+    path: &Path,
+) -> Result<(), SweepError>
+where
+    CT: CoordTranslate<From = (f64, f64)>,
+{
+    let err = plot_err(path);
+    chart
+        .draw_series(
+            points
+                .iter()
+                .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
+        )
+        .map_err(&err)?;
+    chart
+        .draw_series(LineSeries::new(points, color.stroke_width(2)))
+        .map_err(&err)?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    Ok(())
+}
+
+/// A straight segment; with a label, also a legend entry drawn in `style`.
+fn segment<'a, CT>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    ends: [(f64, f64); 2],
+    style: ShapeStyle,
+    label: Option<String>,
+    path: &Path,
+) -> Result<(), SweepError>
+where
+    CT: CoordTranslate<From = (f64, f64)>,
+{
+    let drawn = chart
+        .draw_series(std::iter::once(PathElement::new(ends.to_vec(), style)))
+        .map_err(plot_err(path))?;
+    if let Some(label) = label {
+        drawn
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+    }
+    Ok(())
+}
+
+/// The legend box every figure uses.
+fn legend<'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    position: SeriesLabelPosition,
+    font_size: u32,
+    path: &Path,
+) -> Result<(), SweepError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font_size))
+        .draw()
+        .map_err(plot_err(path))
+}
+
+/// One figure of one panel per sigma, `draw` fills each panel.
+fn per_sigma(
+    result: &SweepResult,
+    path: &Path,
+    panel_size: (u32, u32),
+    mut draw: impl FnMut(&Area<'_>, f64) -> Result<(), SweepError>,
+) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let sigmas = &result.config.sigmas;
+    let width = panel_size.0 * sigmas.len().max(1) as u32;
+    let root = BitMapBackend::new(path, (width, panel_size.1)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
+        draw(panel, sigma)?;
+    }
+    root.present().map_err(&err)?;
+    Ok(())
+}
+
+/// The summaries of one curve, in order of T.
+fn curve(result: &SweepResult, keep: impl Fn(&Summary) -> bool) -> Vec<&Summary> {
+    let mut rows: Vec<&Summary> = result.summaries.iter().filter(|s| keep(s)).collect();
+    rows.sort_by_key(|s| s.combo.horizon);
+    rows
+}
+
 /// Fig. 6: the median peak state norm against T, per learner (method and
 /// strategy) and k, one panel per sigma; dotted: the largest peak.
 fn peak_vs_t(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
-    let err = plot_err(path);
-    let sigmas = &result.config.sigmas;
-    let root =
-        BitMapBackend::new(path, (560 * sigmas.len().max(1) as u32, 520)).into_drawing_area();
-    root.fill(&WHITE).map_err(&err)?;
-    let (tmin, tmax) = horizon_range(result);
-    let log10 = |l2: f64| l2 * std::f64::consts::LOG10_2;
     let mut curves: Vec<(String, usize)> = Vec::new();
     for s in &result.summaries {
         let key = (s.combo.learner(), s.combo.k);
@@ -132,100 +217,90 @@ fn peak_vs_t(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
             curves.push(key);
         }
     }
+    per_sigma(result, path, (560, 520), |panel, sigma| {
+        peak_panel(panel, result, sigma, &curves, path)
+    })
+}
+
+fn peak_panel(
+    panel: &Area<'_>,
+    result: &SweepResult,
+    sigma: f64,
+    curves: &[(String, usize)],
+    path: &Path,
+) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let (tmin, tmax) = horizon_range(result);
+    let log10 = |l2: f64| l2 * std::f64::consts::LOG10_2;
+    let vals: Vec<f64> = result
+        .summaries
+        .iter()
+        .filter(|s| s.combo.sigma == sigma)
+        .flat_map(|s| [log10(s.peak_log2_median), log10(s.peak_log2_max)])
+        .filter(|v| v.is_finite())
+        .collect();
+    let ymax = vals.iter().copied().fold(1.0_f64, f64::max) * 1.08 + 0.5;
+    let ymin = vals.iter().copied().fold(0.0_f64, f64::min).min(0.0);
+    let mut chart = ChartBuilder::on(panel)
+        .caption(
+            format!("Fig. 6: peak ||x|| vs T, sigma = {sigma}"),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d((tmin..tmax).log_scale(), ymin..ymax)
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc("T")
+        .y_desc("log10 peak ||x|| (median; dotted: max)")
+        .x_label_formatter(&log_label)
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(&err)?;
     let many_k = result.config.ks.len() > 1;
-    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
-        let vals: Vec<f64> = result
-            .summaries
-            .iter()
-            .filter(|s| s.combo.sigma == sigma)
-            .flat_map(|s| [log10(s.peak_log2_median), log10(s.peak_log2_max)])
-            .filter(|v| v.is_finite())
-            .collect();
-        let ymax = vals.iter().copied().fold(1.0_f64, f64::max) * 1.08 + 0.5;
-        let ymin = vals.iter().copied().fold(0.0_f64, f64::min).min(0.0);
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("Fig. 6: peak ||x|| vs T, sigma = {sigma}"),
-                ("sans-serif", 18),
+    for (i, (learner, k)) in curves.iter().enumerate() {
+        let (r, g, b) = Palette99::pick(i).to_rgba().rgb();
+        let color = RGBColor(r, g, b);
+        let rows = curve(result, |s| {
+            s.combo.sigma == sigma && s.combo.learner() == *learner && s.combo.k == *k
+        });
+        let points = |value: fn(&Summary) -> f64| -> Vec<(f64, f64)> {
+            rows.iter()
+                .map(|s| (s.combo.horizon as f64, log10(value(s))))
+                .filter(|p| p.1.is_finite())
+                .collect()
+        };
+        let name = if many_k {
+            format!("{learner}, k = {k}")
+        } else {
+            learner.clone()
+        };
+        marked_line(
+            &mut chart,
+            points(|s| s.peak_log2_median),
+            color,
+            name,
+            path,
+        )?;
+        let max = points(|s| s.peak_log2_max);
+        chart
+            .draw_series(
+                max.iter()
+                    .map(|&(x, y)| Circle::new((x, y), 2, color.mix(0.6).filled())),
             )
-            .margin(12)
-            .x_label_area_size(45)
-            .y_label_area_size(60)
-            .build_cartesian_2d((tmin..tmax).log_scale(), ymin..ymax)
             .map_err(&err)?;
         chart
-            .configure_mesh()
-            .x_desc("T")
-            .y_desc("log10 peak ||x|| (median; dotted: max)")
-            .x_label_formatter(&log_label)
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(&err)?;
-        for (i, (learner, k)) in curves.iter().enumerate() {
-            let (r, g, b) = Palette99::pick(i).to_rgba().rgb();
-            let color = RGBColor(r, g, b);
-            let mut rows: Vec<&Summary> = result
-                .summaries
-                .iter()
-                .filter(|s| {
-                    s.combo.sigma == sigma && s.combo.learner() == *learner && s.combo.k == *k
-                })
-                .collect();
-            rows.sort_by_key(|s| s.combo.horizon);
-            let med: Vec<(f64, f64)> = rows
-                .iter()
-                .map(|s| (s.combo.horizon as f64, log10(s.peak_log2_median)))
-                .filter(|p| p.1.is_finite())
-                .collect();
-            let max: Vec<(f64, f64)> = rows
-                .iter()
-                .map(|s| (s.combo.horizon as f64, log10(s.peak_log2_max)))
-                .filter(|p| p.1.is_finite())
-                .collect();
-            let name = if many_k {
-                format!("{learner}, k = {k}")
-            } else {
-                learner.clone()
-            };
-            chart
-                .draw_series(LineSeries::new(med.clone(), color.stroke_width(2)))
-                .map_err(&err)?
-                .label(name)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                });
-            chart
-                .draw_series(
-                    med.iter()
-                        .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
-                )
-                .map_err(&err)?;
-            chart
-                .draw_series(
-                    max.iter()
-                        .map(|&(x, y)| Circle::new((x, y), 2, color.mix(0.6).filled())),
-                )
-                .map_err(&err)?;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    max,
-                    2,
-                    4,
-                    color.mix(0.6).stroke_width(1),
-                ))
-                .map_err(&err)?;
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 12))
-            .draw()
+            .draw_series(DashedLineSeries::new(
+                max,
+                2,
+                4,
+                color.mix(0.6).stroke_width(1),
+            ))
             .map_err(&err)?;
     }
-    root.present().map_err(&err)?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::UpperLeft, 12, path)
 }
 
 /// Fig. 1: rho(A0 + B0 L(theta_hat)) against ||theta_hat - theta0||_2.
@@ -316,236 +391,194 @@ fn fig1(result: &SweepResult, path: &Path) -> Result<(), SweepError> {
 /// Figs. 2 and 4: median error vs T for k = 3, 4, 5 (with the interquartile
 /// band), one panel per sigma.
 fn error_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
-    let err = plot_err(path);
-    let sigmas = &result.config.sigmas;
-    let root =
-        BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
-    root.fill(&WHITE).map_err(&err)?;
-    let (tmin, tmax) = horizon_range(result);
-    let ks: Vec<usize> = {
-        let big: Vec<usize> = result
-            .config
-            .ks
-            .iter()
-            .copied()
-            .filter(|&k| k >= 3)
-            .collect();
-        if big.is_empty() {
-            result.config.ks.clone()
-        } else {
-            big
-        }
+    let big: Vec<usize> = result
+        .config
+        .ks
+        .iter()
+        .copied()
+        .filter(|&k| k >= 3)
+        .collect();
+    let ks = if big.is_empty() {
+        result.config.ks.clone()
+    } else {
+        big
     };
+    per_sigma(result, path, (480, 480), |panel, sigma| {
+        error_panel(panel, result, method, sigma, &ks, path)
+    })
+}
+
+fn error_panel(
+    panel: &Area<'_>,
+    result: &SweepResult,
+    method: Method,
+    sigma: f64,
+    ks: &[usize],
+    path: &Path,
+) -> Result<(), SweepError> {
+    let err = plot_err(path);
+    let (tmin, tmax) = horizon_range(result);
     let fig = if method == Method::Sf { 2 } else { 4 };
-    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
-        let vals: Vec<f64> = result
-            .summaries
-            .iter()
-            .filter(|s| {
-                s.combo.method == method
-                    && primary(result, s)
-                    && s.combo.sigma == sigma
-                    && ks.contains(&s.combo.k)
-            })
-            .flat_map(|s| [s.error_q1, s.error_median, s.error_q3])
-            .filter(|v| v.is_finite() && *v > 0.0)
-            .collect();
-        let ymin = vals.iter().copied().fold(f64::INFINITY, f64::min).min(1e3);
-        let ymax = vals
-            .iter()
-            .copied()
-            .fold(0.0_f64, f64::max)
-            .max(ymin * 10.0);
-        let (ymin, ymax) = if vals.is_empty() {
-            (1e-3, 10.0)
-        } else {
-            (ymin * 0.7, ymax * 1.4)
-        };
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!(
-                    "Fig. {fig}: {} error vs T, sigma = {sigma}",
-                    method.name().to_uppercase()
-                ),
-                ("sans-serif", 18),
-            )
-            .margin(12)
-            .x_label_area_size(45)
-            .y_label_area_size(65)
-            .build_cartesian_2d((tmin..tmax).log_scale(), (ymin..ymax).log_scale())
-            .map_err(&err)?;
-        chart
-            .configure_mesh()
-            .x_desc("T")
-            .y_desc("||theta_hat - theta0||_2 (median, IQR)")
-            .x_label_formatter(&log_label)
-            .y_label_formatter(&log_label)
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(&err)?;
-        for &k in &ks {
-            let color = k_color(k);
-            let mut rows: Vec<_> = result
-                .summaries
-                .iter()
-                .filter(|s| {
-                    s.combo.method == method
-                        && primary(result, s)
-                        && s.combo.sigma == sigma
-                        && s.combo.k == k
-                })
-                .collect();
-            rows.sort_by_key(|s| s.combo.horizon);
-            let band: Vec<(f64, f64)> = rows
-                .iter()
+    let shown =
+        |s: &Summary| s.combo.method == method && primary(result, s) && s.combo.sigma == sigma;
+    let vals: Vec<f64> = result
+        .summaries
+        .iter()
+        .filter(|s| shown(s) && ks.contains(&s.combo.k))
+        .flat_map(|s| [s.error_q1, s.error_median, s.error_q3])
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .collect();
+    let ymin = vals.iter().copied().fold(f64::INFINITY, f64::min).min(1e3);
+    let ymax = vals
+        .iter()
+        .copied()
+        .fold(0.0_f64, f64::max)
+        .max(ymin * 10.0);
+    let (ymin, ymax) = if vals.is_empty() {
+        (1e-3, 10.0)
+    } else {
+        (ymin * 0.7, ymax * 1.4)
+    };
+    let mut chart = ChartBuilder::on(panel)
+        .caption(
+            format!(
+                "Fig. {fig}: {} error vs T, sigma = {sigma}",
+                method.name().to_uppercase()
+            ),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(65)
+        .build_cartesian_2d((tmin..tmax).log_scale(), (ymin..ymax).log_scale())
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc("T")
+        .y_desc("||theta_hat - theta0||_2 (median, IQR)")
+        .x_label_formatter(&log_label)
+        .y_label_formatter(&log_label)
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(&err)?;
+    for &k in ks {
+        let color = k_color(k);
+        let rows = curve(result, |s| shown(s) && s.combo.k == k);
+        let quartiles = || {
+            rows.iter()
                 .filter(|s| s.error_q1.is_finite() && s.error_q3.is_finite())
-                .map(|s| (s.combo.horizon as f64, s.error_q3))
-                .chain(
-                    rows.iter()
-                        .rev()
-                        .filter(|s| s.error_q1.is_finite() && s.error_q3.is_finite())
-                        .map(|s| (s.combo.horizon as f64, s.error_q1.max(ymin))),
-                )
-                .collect();
-            if band.len() >= 3 {
-                chart
-                    .draw_series(std::iter::once(Polygon::new(
-                        band,
-                        color.mix(0.12).filled(),
-                    )))
-                    .map_err(&err)?;
-            }
-            let line: Vec<(f64, f64)> = rows
-                .iter()
-                .filter(|s| s.error_median.is_finite())
-                .map(|s| (s.combo.horizon as f64, s.error_median))
-                .collect();
+        };
+        let band: Vec<(f64, f64)> = quartiles()
+            .map(|s| (s.combo.horizon as f64, s.error_q3))
+            .chain(
+                quartiles()
+                    .rev()
+                    .map(|s| (s.combo.horizon as f64, s.error_q1.max(ymin))),
+            )
+            .collect();
+        if band.len() >= 3 {
             chart
-                .draw_series(LineSeries::new(line.clone(), color.stroke_width(2)))
-                .map_err(&err)?
-                .label(format!("k = {k}"))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                });
-            chart
-                .draw_series(
-                    line.iter()
-                        .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
-                )
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    color.mix(0.12).filled(),
+                )))
                 .map_err(&err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(&err)?;
+        let line: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|s| s.error_median.is_finite())
+            .map(|s| (s.combo.horizon as f64, s.error_median))
+            .collect();
+        marked_line(&mut chart, line, color, format!("k = {k}"), path)?;
     }
-    root.present().map_err(&err)?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::UpperRight, 14, path)
 }
 
 /// Figs. 3 and 5: percentage stabilized vs T for every k (solid), and the
 /// percentage whose state left f64's range during exploration (dashed),
 /// one panel per sigma.
 fn stabilized_vs_t(result: &SweepResult, method: Method, path: &Path) -> Result<(), SweepError> {
+    per_sigma(result, path, (480, 480), |panel, sigma| {
+        stabilized_panel(panel, result, method, sigma, path)
+    })
+}
+
+fn stabilized_panel(
+    panel: &Area<'_>,
+    result: &SweepResult,
+    method: Method,
+    sigma: f64,
+    path: &Path,
+) -> Result<(), SweepError> {
     let err = plot_err(path);
-    let sigmas = &result.config.sigmas;
-    let root =
-        BitMapBackend::new(path, (480 * sigmas.len().max(1) as u32, 480)).into_drawing_area();
-    root.fill(&WHITE).map_err(&err)?;
     let (tmin, tmax) = horizon_range(result);
     let fig = if method == Method::Sf { 3 } else { 5 };
-    for (panel, &sigma) in panels(&root, sigmas.len()).iter().zip(sigmas) {
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!(
-                    "Fig. {fig}: {} % stabilized, sigma = {sigma}",
-                    method.name().to_uppercase()
-                ),
-                ("sans-serif", 18),
-            )
-            .margin(12)
-            .x_label_area_size(45)
-            .y_label_area_size(55)
-            .build_cartesian_2d((tmin..tmax).log_scale(), -2.0..102.0)
-            .map_err(&err)?;
-        chart
-            .configure_mesh()
-            .x_desc("T")
-            .y_desc("% of replications")
-            .x_label_formatter(&log_label)
-            .y_label_formatter(&|v| format!("{v:.0}"))
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(&err)?;
-        let mut any_exploded = false;
-        for &k in &result.config.ks {
-            let color = k_color(k);
-            let mut rows: Vec<_> = result
-                .summaries
-                .iter()
-                .filter(|s| {
-                    s.combo.method == method
-                        && primary(result, s)
-                        && s.combo.sigma == sigma
-                        && s.combo.k == k
-                })
-                .collect();
-            rows.sort_by_key(|s| s.combo.horizon);
-            let stab: Vec<(f64, f64)> = rows
-                .iter()
-                .map(|s| (s.combo.horizon as f64, 100.0 * s.frac_stabilized))
-                .collect();
+    let mut chart = ChartBuilder::on(panel)
+        .caption(
+            format!(
+                "Fig. {fig}: {} % stabilized, sigma = {sigma}",
+                method.name().to_uppercase()
+            ),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d((tmin..tmax).log_scale(), -2.0..102.0)
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc("T")
+        .y_desc("% of replications")
+        .x_label_formatter(&log_label)
+        .y_label_formatter(&|v| format!("{v:.0}"))
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(&err)?;
+    let mut any_exploded = false;
+    for &k in &result.config.ks {
+        let color = k_color(k);
+        let rows = curve(result, |s| {
+            s.combo.method == method
+                && primary(result, s)
+                && s.combo.sigma == sigma
+                && s.combo.k == k
+        });
+        let percent = |frac: fn(&Summary) -> f64| -> Vec<(f64, f64)> {
+            rows.iter()
+                .map(|s| (s.combo.horizon as f64, 100.0 * frac(s)))
+                .collect()
+        };
+        marked_line(
+            &mut chart,
+            percent(|s| s.frac_stabilized),
+            color,
+            format!("k = {k}"),
+            path,
+        )?;
+        if rows.iter().any(|s| s.frac_exploded > 0.0) {
+            any_exploded = true;
             chart
-                .draw_series(LineSeries::new(stab.clone(), color.stroke_width(2)))
-                .map_err(&err)?
-                .label(format!("k = {k}"))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                });
-            chart
-                .draw_series(
-                    stab.iter()
-                        .map(|&(x, y)| Circle::new((x, y), 3, color.filled())),
-                )
+                .draw_series(DashedLineSeries::new(
+                    percent(|s| s.frac_exploded),
+                    6,
+                    4,
+                    color.stroke_width(1),
+                ))
                 .map_err(&err)?;
-            if rows.iter().any(|s| s.frac_exploded > 0.0) {
-                any_exploded = true;
-                let expl: Vec<(f64, f64)> = rows
-                    .iter()
-                    .map(|s| (s.combo.horizon as f64, 100.0 * s.frac_exploded))
-                    .collect();
-                chart
-                    .draw_series(DashedLineSeries::new(expl, 6, 4, color.stroke_width(1)))
-                    .map_err(&err)?;
-            }
         }
-        if any_exploded {
-            chart
-                .draw_series(std::iter::once(PathElement::new(
-                    vec![(tmin, -10.0), (tmin, -10.0)],
-                    BLACK,
-                )))
-                .map_err(&err)?
-                .label("dashed: % state left f64 range")
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(&err)?;
     }
-    root.present().map_err(&err)?;
-    Ok(())
+    if any_exploded {
+        // Off the plotted range: only its legend entry shows.
+        segment(
+            &mut chart,
+            [(tmin, -10.0), (tmin, -10.0)],
+            BLACK.stroke_width(1),
+            Some("dashed: % state left f64 range".into()),
+            path,
+        )?;
+    }
+    legend(&mut chart, SeriesLabelPosition::LowerRight, 14, path)
 }
 
 /// What the picture of a live run reads from the plant's record CSV:
@@ -655,6 +688,7 @@ fn draw_run_norms(
         .map(|p| p.1)
         .fold(0.0_f64, f64::max)
         .max(nmin * 10.0);
+    let (ylo, yhi) = (nmin * 0.5, nmax * 2.0);
     let mut chart = ChartBuilder::on(area)
         .caption(
             format!(
@@ -669,7 +703,7 @@ fn draw_run_norms(
         .margin(12)
         .x_label_area_size(45)
         .y_label_area_size(70)
-        .build_cartesian_2d(0.0..smax, (nmin * 0.5..nmax * 2.0).log_scale())
+        .build_cartesian_2d(0.0..smax, (ylo..yhi).log_scale())
         .map_err(&err)?;
     chart
         .configure_mesh()
@@ -679,82 +713,45 @@ fn draw_run_norms(
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(&err)?;
+    let blue = RGBColor(31, 90, 220);
+    chart
+        .draw_series(LineSeries::new(norms.iter().copied(), blue.stroke_width(1)))
+        .map_err(&err)?
+        .label("||x(t)||")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(2)));
     // Fixed episodes (the paper's schedule) only: bounded episodes end at
     // the peak bound, at steps the report does not list.
     if let Some(e) = report.estimator.as_ref().filter(|e| e.episode_len > 0) {
+        let gray = RGBColor(120, 120, 120).stroke_width(1);
         for i in 0..=e.episodes {
             let b = (e.schedule_start + (i * e.episode_len) as u64) as f64;
-            chart
-                .draw_series(std::iter::once(PathElement::new(
-                    vec![(b, nmin * 0.5), (b, nmax * 2.0)],
-                    RGBColor(120, 120, 120).stroke_width(1),
-                )))
-                .map_err(&err)?;
+            let label = (i == 0).then(|| "episode boundaries".to_string());
+            segment(&mut chart, [(b, ylo), (b, yhi)], gray, label, path)?;
         }
     }
-    chart
-        .draw_series(LineSeries::new(
-            norms.iter().copied(),
-            RGBColor(31, 90, 220).stroke_width(1),
-        ))
-        .map_err(&err)?
-        .label("||x(t)||")
-        .legend(|(x, y)| {
-            PathElement::new(
-                vec![(x, y), (x + 20, y)],
-                RGBColor(31, 90, 220).stroke_width(2),
-            )
-        });
-    if report.estimator.as_ref().is_some_and(|e| e.episode_len > 0) {
-        chart
-            .draw_series(std::iter::once(PathElement::new(
-                vec![(0.0, nmin), (0.0, nmin)],
-                RGBColor(120, 120, 120),
-            )))
-            .map_err(&err)?
-            .label("episode boundaries")
-            .legend(|(x, y)| {
-                PathElement::new(
-                    vec![(x, y), (x + 20, y)],
-                    RGBColor(120, 120, 120).stroke_width(1),
-                )
-            });
-    }
     if let Some(level) = report.settle.as_ref().and_then(|v| v.predicted_rms_norm) {
-        chart
-            .draw_series(std::iter::once(PathElement::new(
-                vec![(0.0, level), (smax, level)],
-                RGBColor(230, 140, 0).stroke_width(2),
-            )))
-            .map_err(&err)?
-            .label(format!("predicted steady-state RMS {level:.2}"))
-            .legend(|(x, y)| {
-                PathElement::new(
-                    vec![(x, y), (x + 20, y)],
-                    RGBColor(230, 140, 0).stroke_width(2),
-                )
-            });
+        let label = format!("predicted steady-state RMS {level:.2}");
+        let orange = RGBColor(230, 140, 0).stroke_width(2);
+        segment(
+            &mut chart,
+            [(0.0, level), (smax, level)],
+            orange,
+            Some(label),
+            path,
+        )?;
     }
     if let Some(sw) = report.learned_applied_step {
         let x = sw as f64;
-        chart
-            .draw_series(std::iter::once(PathElement::new(
-                vec![(x, nmin * 0.5), (x, nmax * 2.0)],
-                RED.stroke_width(2),
-            )))
-            .map_err(&err)?
-            .label(format!("learned gain applied (step {sw})"))
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
+        let label = format!("learned gain applied (step {sw})");
+        segment(
+            &mut chart,
+            [(x, ylo), (x, yhi)],
+            RED.stroke_width(2),
+            Some(label),
+            path,
+        )?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(&err)?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::UpperRight, 14, path)
 }
 
 /// The CDF of the step latency, `points` = (nanoseconds, fraction).

@@ -271,55 +271,16 @@ fn plant_side(
         .map_err(zerr("cannot declare this bridge's liveliness token"))?;
     let state_pub = put_publisher(session, key(&opts.loop_name, "state"))?;
     let telemetry_pub = put_publisher(session, key(&opts.loop_name, "telemetry"))?;
-
-    // Inputs from zenoh, in arrival order, to the downlink thread.
-    let (tx, rx) = mpsc::channel::<(Vec<u8>, Option<u64>, u64)>();
-    let _inputs = session
-        .declare_subscriber(key(&opts.loop_name, "input"))
-        .callback(move |s| {
-            let at = now_ns();
-            let remote = s.attachment().and_then(|a| {
-                let b = a.to_bytes();
-                <[u8; 8]>::try_from(&b[..]).ok().map(u64::from_le_bytes)
-            });
-            let _ = tx.send((s.payload().to_bytes().into_owned(), remote, at));
-        })
-        .wait()
-        .map_err(zerr("cannot subscribe to the inputs on zenoh"))?;
-    let down = {
-        let loop_name = opts.loop_name.clone();
-        let shared = shared.clone();
-        let stop = stop.clone();
-        std::thread::Builder::new()
-            .name("bridge-input".into())
-            .spawn(move || plant_downlink(&loop_name, rx, &shared, &stop))
-            .map_err(|e| BridgeError::Zenoh(format!("cannot start the input thread: {e}")))?
-    };
-
+    let (_inputs, down) = start_input_path(opts, session, shared, stop)?;
     let mut ticker = Ticker {
         next: Instant::now(),
     };
     // Subscribe to the plant only once the service side is there: the
     // plant waits for its subscribers before the first tick.
-    let mut waited = Instant::now();
-    while !remote_up.load(Ordering::SeqCst) {
-        if local.stop_requested() || stop.load(Ordering::SeqCst) {
-            stop.store(true, Ordering::SeqCst);
-            let _ = down.join();
-            return Ok(());
-        }
-        if waited.elapsed() > Duration::from_secs(5) {
-            eprintln!(
-                "[bridge] still waiting for the service-side bridge of loop `{}` on zenoh (key {})",
-                opts.loop_name,
-                liveliness_key(&opts.loop_name, Side::Service)
-            );
-            waited = Instant::now();
-        }
-        if ticker.due() {
-            write_report(opts, shared);
-        }
-        std::thread::sleep(Duration::from_millis(10));
+    if !wait_for_service_side(opts, &local, shared, remote_up, stop, &mut ticker) {
+        stop.store(true, Ordering::SeqCst);
+        let _ = down.join();
+        return Ok(());
     }
     let states = local.state_subscriber(STATE_BUFFER)?;
     let telemetry = local.telemetry_subscriber()?;
@@ -329,10 +290,7 @@ fn plant_side(
         opts.loop_name
     );
     let mut batch: Vec<StateMsg> = Vec::with_capacity(64);
-    loop {
-        if local.stop_requested() || stop.load(Ordering::SeqCst) {
-            break;
-        }
+    while !(local.stop_requested() || stop.load(Ordering::SeqCst)) {
         // States first, then telemetry, then send telemetry before states:
         // the plant publishes a step's telemetry before the next state and
         // all pending telemetry before its STOP state, and so it arrives.
@@ -354,31 +312,7 @@ fn plant_side(
             }
         }
         for s in &batch {
-            let up = remote_up.load(Ordering::SeqCst);
-            let period = s.period_ns;
-            let margin = (period / 10).min(20_000);
-            let at = now_ns();
-            // Noted before the put: the answer may come back at once.
-            *lock(shared).slot(s.header.step) = Slot {
-                step: s.header.step,
-                valid: true,
-                at_ns: at,
-                deadline_ns: s.header.timestamp_ns + period.saturating_sub(margin),
-            };
-            let ok = state_pub.put(as_bytes(s).to_vec()).wait().is_ok();
-            let mut sh = lock(shared);
-            if !ok {
-                sh.report.counters.dropped += 1;
-                continue;
-            }
-            if !up {
-                sh.report.counters.dropped += 1;
-                sh.report.counters.dropped_no_remote += 1;
-                continue;
-            }
-            sh.report.counters.states_forwarded += 1;
-            sh.plant_to_zenoh
-                .record(at.saturating_sub(s.header.timestamp_ns));
+            put_state(s, &state_pub, shared, remote_up.load(Ordering::SeqCst));
         }
         if ticker.due() {
             write_report(opts, shared);
@@ -390,6 +324,100 @@ fn plant_side(
     stop.store(true, Ordering::SeqCst);
     let _ = down.join();
     Ok(())
+}
+
+/// The zenoh subscriber of the inputs and the thread that publishes them
+/// locally, in arrival order.
+fn start_input_path(
+    opts: &BridgeOptions,
+    session: &zenoh::Session,
+    shared: &SharedRef,
+    stop: &Arc<AtomicBool>,
+) -> Result<(zenoh::pubsub::Subscriber<()>, std::thread::JoinHandle<()>), BridgeError> {
+    let (tx, rx) = mpsc::channel::<(Vec<u8>, Option<u64>, u64)>();
+    let inputs = session
+        .declare_subscriber(key(&opts.loop_name, "input"))
+        .callback(move |s| {
+            let at = now_ns();
+            let remote = s.attachment().and_then(|a| {
+                let b = a.to_bytes();
+                <[u8; 8]>::try_from(&b[..]).ok().map(u64::from_le_bytes)
+            });
+            let _ = tx.send((s.payload().to_bytes().into_owned(), remote, at));
+        })
+        .wait()
+        .map_err(zerr("cannot subscribe to the inputs on zenoh"))?;
+    let loop_name = opts.loop_name.clone();
+    let shared = shared.clone();
+    let stop = stop.clone();
+    let down = std::thread::Builder::new()
+        .name("bridge-input".into())
+        .spawn(move || plant_downlink(&loop_name, rx, &shared, &stop))
+        .map_err(|e| BridgeError::Zenoh(format!("cannot start the input thread: {e}")))?;
+    Ok((inputs, down))
+}
+
+/// Waits until the service-side bridge is announced (`true`), or a stop
+/// (`false`), saying every 5 s what it waits for.
+fn wait_for_service_side(
+    opts: &BridgeOptions,
+    local: &Transport,
+    shared: &SharedRef,
+    remote_up: &AtomicBool,
+    stop: &AtomicBool,
+    ticker: &mut Ticker,
+) -> bool {
+    let mut waited = Instant::now();
+    while !remote_up.load(Ordering::SeqCst) {
+        if local.stop_requested() || stop.load(Ordering::SeqCst) {
+            return false;
+        }
+        if waited.elapsed() > Duration::from_secs(5) {
+            eprintln!(
+                "[bridge] still waiting for the service-side bridge of loop `{}` on zenoh (key {})",
+                opts.loop_name,
+                liveliness_key(&opts.loop_name, Side::Service)
+            );
+            waited = Instant::now();
+        }
+        if ticker.due() {
+            write_report(opts, shared);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    true
+}
+
+/// Puts one state on zenoh, noting when (to match its input), and counts
+/// it: forwarded, or dropped (zenoh refused it, or no service side).
+fn put_state(
+    s: &StateMsg,
+    state_pub: &zenoh::pubsub::Publisher<'_>,
+    shared: &SharedRef,
+    remote_up: bool,
+) {
+    let period = s.period_ns;
+    let margin = (period / 10).min(20_000);
+    let at = now_ns();
+    // Noted before the put: the answer may come back at once.
+    *lock(shared).slot(s.header.step) = Slot {
+        step: s.header.step,
+        valid: true,
+        at_ns: at,
+        deadline_ns: s.header.timestamp_ns + period.saturating_sub(margin),
+    };
+    let ok = state_pub.put(as_bytes(s).to_vec()).wait().is_ok();
+    let mut sh = lock(shared);
+    if !ok {
+        sh.report.counters.dropped += 1;
+    } else if !remote_up {
+        sh.report.counters.dropped += 1;
+        sh.report.counters.dropped_no_remote += 1;
+    } else {
+        sh.report.counters.states_forwarded += 1;
+        sh.plant_to_zenoh
+            .record(at.saturating_sub(s.header.timestamp_ns));
+    }
 }
 
 fn plant_downlink(
@@ -460,59 +488,8 @@ fn service_side(
     stop: &Arc<AtomicBool>,
 ) -> Result<(), BridgeError> {
     let input_pub = put_publisher(session, key(&opts.loop_name, "input"))?;
-    // States and telemetry through one channel, in zenoh's arrival order
-    // (telemetry before the STOP state).
-    let (tx, rx) = mpsc::channel::<Incoming>();
-    let tx2 = tx.clone();
-    let _states = session
-        .declare_subscriber(key(&opts.loop_name, "state"))
-        .callback(move |s| {
-            let at = now_ns();
-            let m = crate::protocol::state_from_bytes(&s.payload().to_bytes())
-                .filter(|m: &StateMsg| m.validate(None).is_ok());
-            let _ = tx.send(match m {
-                Some(m) => Incoming::State(m, at),
-                None => Incoming::Malformed,
-            });
-        })
-        .wait()
-        .map_err(zerr("cannot subscribe to the states on zenoh"))?;
-    let _telemetry = session
-        .declare_subscriber(key(&opts.loop_name, "telemetry"))
-        .callback(move |s| {
-            let m = crate::protocol::telemetry_from_bytes(&s.payload().to_bytes())
-                .filter(|m: &TelemetryMsg| m.validate(None).is_ok());
-            let _ = tx2.send(match m {
-                Some(m) => Incoming::Telemetry(m),
-                None => Incoming::Malformed,
-            });
-        })
-        .wait()
-        .map_err(zerr("cannot subscribe to the telemetry on zenoh"))?;
     let newest = Arc::new(AtomicU64::new(0));
-    let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
-    let down = {
-        let loop_name = opts.loop_name.clone();
-        let shared = shared.clone();
-        let stop = stop.clone();
-        let newest = newest.clone();
-        std::thread::Builder::new()
-            .name("bridge-state".into())
-            .spawn(move || service_downlink(&loop_name, rx, &shared, &stop, &newest, ready_tx))
-            .map_err(|e| BridgeError::Zenoh(format!("cannot start the state thread: {e}")))?
-    };
-    // The state publisher exists once the downlink thread says so.
-    match ready_rx.recv() {
-        Ok(Ok(())) => {}
-        Ok(Err(e)) => {
-            let _ = down.join();
-            return Err(BridgeError::Zenoh(e));
-        }
-        Err(_) => {
-            let _ = down.join();
-            return Err(BridgeError::Zenoh("the state thread ended at start".into()));
-        }
-    }
+    let (_subscribers, down) = start_state_path(opts, session, shared, stop, &newest)?;
     let inputs = local.input_subscriber()?;
     let listener = local.input_listener()?;
     let mut ticker = Ticker {
@@ -520,62 +497,15 @@ fn service_side(
     };
     let mut token = None;
     let mut waited = Instant::now();
-    loop {
-        if local.stop_requested() || stop.load(Ordering::SeqCst) {
-            break;
-        }
+    while !(local.stop_requested() || stop.load(Ordering::SeqCst)) {
         if token.is_none() {
-            if local.state_subscribers() >= opts.min_subscribers {
-                token = Some(
-                    session
-                        .liveliness()
-                        .declare_token(liveliness_key(&opts.loop_name, Side::Service))
-                        .wait()
-                        .map_err(zerr("cannot declare this bridge's liveliness token"))?,
-                );
-                eprintln!(
-                    "[bridge] controller and estimator of loop `{}` are subscribed: announced to the plant side",
-                    opts.loop_name
-                );
-            } else if waited.elapsed() > Duration::from_secs(5) {
-                eprintln!(
-                    "[bridge] waiting for {} local subscribers of stabilizer/{}/state (the controller and estimator), {} so far",
-                    opts.min_subscribers,
-                    opts.loop_name,
-                    local.state_subscribers()
-                );
-                waited = Instant::now();
-            }
+            token = announce_when_subscribed(opts, session, &local, &mut waited)?;
         }
         let mut any = false;
         while let Some(u) = inputs.receive()? {
             any = true;
-            let u: InputMsg = *u;
-            let at = now_ns();
-            let (turnaround, late) = {
-                let mut sh = lock(shared);
-                let slot = *sh.slot(u.header.step);
-                let t = (slot.valid && slot.step == u.header.step)
-                    .then(|| at.saturating_sub(slot.at_ns));
-                (t, u.header.step < newest.load(Ordering::SeqCst))
-            };
-            let mut put = input_pub.put(as_bytes(&u).to_vec());
-            if let Some(t) = turnaround {
-                put = put.attachment(t.to_le_bytes().to_vec());
-            }
-            let ok = put.wait().is_ok();
-            let mut sh = lock(shared);
-            if !ok {
-                sh.report.counters.dropped += 1;
-                continue;
-            }
-            sh.report.counters.inputs_forwarded += 1;
-            if late {
-                sh.report.counters.late += 1;
-            }
-            if let Some(t) = turnaround {
-                sh.turnaround.record(t);
-            }
+            let u: InputMsg = *u; // the sample goes back before the put
+            put_input(&u, &input_pub, shared, &newest);
         }
         if ticker.due() {
             write_report(opts, shared);
@@ -588,6 +518,138 @@ fn service_side(
     drop(token);
     let _ = down.join();
     Ok(())
+}
+
+/// The zenoh subscribers of the states and telemetry, feeding one channel
+/// in zenoh's arrival order (telemetry before the STOP state), and the
+/// thread that publishes them locally, once it has its publisher.
+#[allow(clippy::type_complexity)]
+fn start_state_path(
+    opts: &BridgeOptions,
+    session: &zenoh::Session,
+    shared: &SharedRef,
+    stop: &Arc<AtomicBool>,
+    newest: &Arc<AtomicU64>,
+) -> Result<
+    (
+        [zenoh::pubsub::Subscriber<()>; 2],
+        std::thread::JoinHandle<()>,
+    ),
+    BridgeError,
+> {
+    let (tx, rx) = mpsc::channel::<Incoming>();
+    let tx2 = tx.clone();
+    let states = session
+        .declare_subscriber(key(&opts.loop_name, "state"))
+        .callback(move |s| {
+            let at = now_ns();
+            let m = crate::protocol::state_from_bytes(&s.payload().to_bytes())
+                .filter(|m: &StateMsg| m.validate(None).is_ok());
+            let _ = tx.send(match m {
+                Some(m) => Incoming::State(m, at),
+                None => Incoming::Malformed,
+            });
+        })
+        .wait()
+        .map_err(zerr("cannot subscribe to the states on zenoh"))?;
+    let telemetry = session
+        .declare_subscriber(key(&opts.loop_name, "telemetry"))
+        .callback(move |s| {
+            let m = crate::protocol::telemetry_from_bytes(&s.payload().to_bytes())
+                .filter(|m: &TelemetryMsg| m.validate(None).is_ok());
+            let _ = tx2.send(match m {
+                Some(m) => Incoming::Telemetry(m),
+                None => Incoming::Malformed,
+            });
+        })
+        .wait()
+        .map_err(zerr("cannot subscribe to the telemetry on zenoh"))?;
+    let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
+    let down = {
+        let loop_name = opts.loop_name.clone();
+        let shared = shared.clone();
+        let stop = stop.clone();
+        let newest = newest.clone();
+        std::thread::Builder::new()
+            .name("bridge-state".into())
+            .spawn(move || service_downlink(&loop_name, rx, &shared, &stop, &newest, ready_tx))
+            .map_err(|e| BridgeError::Zenoh(format!("cannot start the state thread: {e}")))?
+    };
+    // The state publisher exists once the downlink thread says so.
+    let failed = match ready_rx.recv() {
+        Ok(Ok(())) => return Ok(([states, telemetry], down)),
+        Ok(Err(e)) => e,
+        Err(_) => "the state thread ended at start".to_string(),
+    };
+    let _ = down.join();
+    Err(BridgeError::Zenoh(failed))
+}
+
+/// Once the controller and estimator are subscribed locally, announces
+/// this side on zenoh (the plant side then subscribes to its plant);
+/// until then says every 5 s what it waits for.
+fn announce_when_subscribed(
+    opts: &BridgeOptions,
+    session: &zenoh::Session,
+    local: &Transport,
+    waited: &mut Instant,
+) -> Result<Option<zenoh::liveliness::LivelinessToken>, BridgeError> {
+    if local.state_subscribers() >= opts.min_subscribers {
+        let token = session
+            .liveliness()
+            .declare_token(liveliness_key(&opts.loop_name, Side::Service))
+            .wait()
+            .map_err(zerr("cannot declare this bridge's liveliness token"))?;
+        eprintln!(
+            "[bridge] controller and estimator of loop `{}` are subscribed: announced to the plant side",
+            opts.loop_name
+        );
+        return Ok(Some(token));
+    }
+    if waited.elapsed() > Duration::from_secs(5) {
+        eprintln!(
+            "[bridge] waiting for {} local subscribers of stabilizer/{}/state (the controller and estimator), {} so far",
+            opts.min_subscribers,
+            opts.loop_name,
+            local.state_subscribers()
+        );
+        *waited = Instant::now();
+    }
+    Ok(None)
+}
+
+/// Puts one input on zenoh with its turnaround here attached, and counts
+/// it: forwarded (late if a newer state already came), or dropped.
+fn put_input(
+    u: &InputMsg,
+    input_pub: &zenoh::pubsub::Publisher<'_>,
+    shared: &SharedRef,
+    newest: &AtomicU64,
+) {
+    let at = now_ns();
+    let (turnaround, late) = {
+        let mut sh = lock(shared);
+        let slot = *sh.slot(u.header.step);
+        let t = (slot.valid && slot.step == u.header.step).then(|| at.saturating_sub(slot.at_ns));
+        (t, u.header.step < newest.load(Ordering::SeqCst))
+    };
+    let mut put = input_pub.put(as_bytes(u).to_vec());
+    if let Some(t) = turnaround {
+        put = put.attachment(t.to_le_bytes().to_vec());
+    }
+    let ok = put.wait().is_ok();
+    let mut sh = lock(shared);
+    if !ok {
+        sh.report.counters.dropped += 1;
+        return;
+    }
+    sh.report.counters.inputs_forwarded += 1;
+    if late {
+        sh.report.counters.late += 1;
+    }
+    if let Some(t) = turnaround {
+        sh.turnaround.record(t);
+    }
 }
 
 fn service_downlink(

@@ -18,7 +18,7 @@ use crate::protocol::{
     InputMsg, MAX_INPUTS, STATE_FLAG_STOP, StateMsg,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
-use crate::transport::{Role, Transport};
+use crate::transport::{Listener, Notifier, Publisher, Role, Subscriber, Transport};
 use crate::wait::StateWaiter;
 
 /// `u = L x`: a dense row-major loop (the default, fastest here) or glam's
@@ -224,6 +224,14 @@ pub struct Reply {
     pub u: [f64; MAX_INPUTS],
 }
 
+/// Why [`ControllerCore::admit`] lets a state go unanswered.
+enum Unanswered {
+    /// Refused (counted in `rejected_states`).
+    Refused { kind: &'static str, message: String },
+    /// The plant's STOP state.
+    Stop,
+}
+
 impl Reply {
     /// The wire message, stamped `ts`.
     pub fn message(&self, ts: u64) -> InputMsg {
@@ -369,42 +377,19 @@ impl ControllerCore {
     /// Decides what to do with the state `state` (of the session last
     /// given to [`Self::observe_session`]).
     pub fn on_state(&mut self, state: &StateMsg) -> StateDecision {
-        let flags = state.header.flags;
         let step = state.header.step;
-        let x = match state.validate(self.dims) {
-            Ok(x) => x,
-            Err(e) => {
+        let (x, previous_step) = match self.admit(state) {
+            Ok(admitted) => admitted,
+            Err(Unanswered::Refused { kind, message }) => {
                 self.rejected_states += 1;
-                return StateDecision::Refuse {
-                    kind: "invalid_state",
-                    message: format!("refused state {step}: {e}"),
-                };
+                return StateDecision::Refuse { kind, message };
             }
+            Err(Unanswered::Stop) => return StateDecision::Finished,
         };
-        if let Some(l) = self
-            .last_step
-            .filter(|l| step <= *l && flags & STATE_FLAG_STOP == 0)
-        {
-            self.rejected_states += 1;
-            return StateDecision::Refuse {
-                kind: "step_not_increasing",
-                message: format!("refused state for step {step}: not after step {l}"),
-            };
-        }
-        let previous_step = self.last_step.replace(step);
-        if self.dims.is_none() {
-            let d = (state.header.p as usize, state.header.r as usize);
-            self.dims = Some(d);
-            // Gains that arrived before the first state must fit the plant.
-            let before = self.pending.len();
-            self.pending.retain(|g| g.dims == d);
-            self.rejected_gains += (before - self.pending.len()) as u64;
-        }
         let (p, r) = self.dims.unwrap_or((0, 0));
-        if flags & STATE_FLAG_STOP != 0 {
-            return StateDecision::Finished;
-        }
-        let mut reply = Reply {
+        // The final zero input: the answer to a state that must not be
+        // answered with feedback.
+        let final_reply = Reply {
             version: state.header.version,
             p,
             r,
@@ -422,10 +407,66 @@ impl ControllerCore {
                     "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
                     self.safety_bound
                 ),
-                reply,
+                reply: final_reply,
             };
         }
-        // The gain for this step.
+        self.take_due_gains(step, previous_step);
+        let mut reply = final_reply;
+        self.feedback(x, &mut reply);
+        let unorm = crate::math::norm2(&reply.u[..r]);
+        if unorm.is_nan() || unorm > self.input_bound {
+            return StateDecision::Diverge {
+                reason: format!(
+                    "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
+                    self.input_bound
+                ),
+                reply: final_reply,
+            };
+        }
+        if self.stop_after.is_some_and(|s| step >= s) {
+            reply.flags |= INPUT_FLAG_FINAL;
+            self.final_step = Some(step);
+        }
+        StateDecision::Answer(reply)
+    }
+
+    /// Checks a state: valid, after the last step answered (a STOP may
+    /// repeat it), of the plant's size (the first state fixes it and
+    /// refuses gains of another size). Returns `x` and the step before.
+    fn admit<'s>(&mut self, state: &'s StateMsg) -> Result<(&'s [f64], Option<u64>), Unanswered> {
+        let flags = state.header.flags;
+        let step = state.header.step;
+        let x = state.validate(self.dims).map_err(|e| Unanswered::Refused {
+            kind: "invalid_state",
+            message: format!("refused state {step}: {e}"),
+        })?;
+        if let Some(l) = self
+            .last_step
+            .filter(|l| step <= *l && flags & STATE_FLAG_STOP == 0)
+        {
+            return Err(Unanswered::Refused {
+                kind: "step_not_increasing",
+                message: format!("refused state for step {step}: not after step {l}"),
+            });
+        }
+        let previous_step = self.last_step.replace(step);
+        if self.dims.is_none() {
+            let d = (state.header.p as usize, state.header.r as usize);
+            self.dims = Some(d);
+            // Gains that arrived before the first state must fit the plant.
+            let before = self.pending.len();
+            self.pending.retain(|g| g.dims == d);
+            self.rejected_gains += (before - self.pending.len()) as u64;
+        }
+        if flags & STATE_FLAG_STOP != 0 {
+            return Err(Unanswered::Stop);
+        }
+        Ok((x, previous_step))
+    }
+
+    /// Switches to every pending gain due at `step` (recorded: on schedule
+    /// unless the step before was already past its start).
+    fn take_due_gains(&mut self, step: u64, previous_step: Option<u64>) {
         while self.pending.first().is_some_and(|g| g.apply_from <= step) {
             let g = self.pending.remove(0);
             self.switches.push(SwitchRecord {
@@ -448,11 +489,15 @@ impl ControllerCore {
             }
             self.current = Some(g);
         }
-        // u = L x.
+    }
+
+    /// `u = L x` with the current gain into `reply` (zero and flagged
+    /// when there is none yet).
+    fn feedback(&mut self, x: &[f64], reply: &mut Reply) {
         reply.flags = 0;
         match &self.current {
             Some(g) => {
-                g.kernel.apply(x, &mut reply.u[..r]);
+                g.kernel.apply(x, &mut reply.u[..reply.r]);
                 reply.gain_id = g.id;
                 if g.kind == GAIN_KIND_LEARNED {
                     reply.flags |= INPUT_FLAG_LEARNED;
@@ -465,26 +510,6 @@ impl ControllerCore {
                 self.steps_without_gain += 1;
             }
         }
-        let unorm = crate::math::norm2(&reply.u[..r]);
-        if unorm.is_nan() || unorm > self.input_bound {
-            let mut stop = reply;
-            stop.u = [0.0; MAX_INPUTS];
-            stop.gain_id = 0;
-            stop.episode = u32::MAX;
-            stop.flags = INPUT_FLAG_FINAL;
-            return StateDecision::Diverge {
-                reason: format!(
-                    "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
-                    self.input_bound
-                ),
-                reply: stop,
-            };
-        }
-        if self.stop_after.is_some_and(|s| step >= s) {
-            reply.flags |= INPUT_FLAG_FINAL;
-            self.final_step = Some(step);
-        }
-        StateDecision::Answer(reply)
     }
 
     /// The input of the newest switch was published at `ts`.
@@ -505,105 +530,121 @@ impl ControllerCore {
     }
 }
 
-/// Runs until the plant's final state, a signal, or the plant vanishing:
-/// receive the newest state, [`ControllerCore::on_state`], publish, report.
-pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, RoleError> {
-    set_timer_slack_ns(1);
-    let transport = Transport::open(&opts.loop_name, Role::Controller)?;
-    let gain_sub = transport.gain_subscriber()?;
-    let state_sub = transport.state_subscriber(16)?;
-    let input_pub = transport.input_publisher()?;
-    let input_notifier = transport.input_notifier()?;
-    let state_listener = transport.state_listener()?;
-    let mut rt = opts.rt.clone();
-    if let Some(rt) = rt.as_mut() {
-        // Its own segments are mapped; a pending lock (a finite memlock
-        // limit) covers them, never a later mapping.
-        crate::clock::finish_memory_lock(rt);
+/// The controller's ports on one loop.
+struct ControllerPorts {
+    transport: Transport,
+    gains: Subscriber<GainMsg>,
+    states: Subscriber<StateMsg>,
+    inputs: Publisher<InputMsg>,
+    input_notifier: Notifier,
+    state_listener: Listener,
+}
+
+impl ControllerPorts {
+    fn open(loop_name: &str) -> Result<Self, RoleError> {
+        let transport = Transport::open(loop_name, Role::Controller)?;
+        Ok(ControllerPorts {
+            gains: transport.gain_subscriber()?,
+            states: transport.state_subscriber(16)?,
+            inputs: transport.input_publisher()?,
+            input_notifier: transport.input_notifier()?,
+            state_listener: transport.state_listener()?,
+            transport,
+        })
     }
-    let mut report = ControllerReport {
-        pid: std::process::id(),
-        wait: opts.wait.name().into(),
-        cleaned_dead_nodes: transport.cleaned_dead_nodes(),
-        rt,
-        ..ControllerReport::default()
-    };
-    log(
-        "controller",
-        &format!(
-            "loop `{}`: waiting for states ({})",
-            opts.loop_name,
-            opts.wait.name()
-        ),
-    );
-    let mut rejects = RateLimitedLog::default();
-    let mut core = ControllerCore::new(opts.safety_bound, opts.input_bound);
-    let mut compute = LatencyHistogram::new();
-    let mut waiter = StateWaiter::new(opts.wait, opts.wake_margin_ns, opts.late_budget_ns);
-    let poll = |core: &mut ControllerCore, rejects: &mut RateLimitedLog| {
-        while let Some(sample) = gain_sub.receive()? {
+
+    /// Takes every gain waiting (refused ones are logged and counted).
+    fn poll_gains(
+        &self,
+        core: &mut ControllerCore,
+        rejects: &mut RateLimitedLog,
+    ) -> Result<(), RoleError> {
+        while let Some(sample) = self.gains.receive()? {
             if let Err(msg) = core.on_gain(&sample, now_ns()) {
                 rejects.log("controller", "invalid_gain", &msg);
             }
         }
-        Ok::<(), RoleError>(())
-    };
-    // A controller (re)started while an estimator runs takes the gain
-    // schedule from the gain history before it answers its first state, so
-    // it never applies none or a stale one.
-    if transport.gain_publishers() > 0 {
-        let until = now_ns() + 200_000_000;
-        while core.pending_gains() == 0 && now_ns() < until {
-            poll(&mut core, &mut rejects)?;
-            if !transport.sleep(Duration::from_millis(1)) {
-                break;
-            }
-        }
+        Ok(())
     }
-    let start = now_ns();
-    let cpu0 = crate::clock::cpu_time_ns();
-    let mut liveness = Liveness::new(opts.silence, opts.plant_timeout, start);
 
-    'run: loop {
-        // 1. Wait for the next state according to the strategy.
+    /// Publishes an input (and wakes a plant that blocks for it).
+    fn send(&self, msg: &InputMsg, wait: WaitStrategy) -> Result<(), RoleError> {
+        self.inputs.send(msg)?;
+        if wait != WaitStrategy::Spin {
+            self.input_notifier.notify()?;
+        }
+        Ok(())
+    }
+}
+
+/// What the loop does with one state.
+enum Turn {
+    Answer(Reply),
+    Refused,
+    End,
+}
+
+/// What the controller's loop keeps between states.
+struct ControllerLoop<'o> {
+    opts: &'o ControllerOptions,
+    ports: ControllerPorts,
+    core: ControllerCore,
+    report: ControllerReport,
+    rejects: RateLimitedLog,
+    waiter: StateWaiter,
+    liveness: Liveness,
+}
+
+impl ControllerLoop<'_> {
+    /// The next state to answer, waiting as the strategy says; `None`
+    /// when the run ends first (a signal, the plant lost; the outcome is
+    /// set).
+    fn next_state(&mut self) -> Result<Option<StateMsg>, RoleError> {
+        let opts = self.opts;
         let mut idle: u32 = 0;
-        let state: StateMsg = loop {
-            if let Some(s) = latest_state(&state_sub, &mut core, &mut report, &mut rejects)? {
-                break s;
+        loop {
+            let latest = latest_state(
+                &self.ports.states,
+                &mut self.core,
+                &mut self.report,
+                &mut self.rejects,
+            )?;
+            if latest.is_some() {
+                return Ok(latest);
             }
             idle = idle.wrapping_add(1);
-            if !waiter.housekeeping_due(idle) {
+            if !self.waiter.housekeeping_due(idle) {
                 std::hint::spin_loop();
                 continue;
             }
-            if transport.stop_requested() {
-                report.outcome = Outcome::Stopped;
-                break 'run;
+            if self.ports.transport.stop_requested() {
+                self.report.outcome = Outcome::Stopped;
+                return Ok(None);
             }
             // Plant liveness: a plant that published before and is silent
             // for `silence` is reported; after `plant_timeout` we give up.
-            match liveness.check(now_ns()) {
+            match self.liveness.check(now_ns()) {
                 Silence::Heard => {}
                 Silence::WentSilent { quiet_ns } => {
-                    report.plant_silences += 1;
+                    self.report.plant_silences += 1;
                     log(
                         "controller",
                         &format!(
                             "the plant is silent (no state for {:.0} ms after step {}): holding the current gain, waiting up to {:.0} s for it to return",
                             quiet_ns as f64 / 1e6,
-                            core.last_step().unwrap_or(0),
+                            self.core.last_step().unwrap_or(0),
                             opts.plant_timeout.as_secs_f64()
                         ),
                     );
-                    transport.cleanup_dead_nodes();
+                    self.ports.transport.cleanup_dead_nodes();
                 }
                 Silence::Lost => {
                     log(
                         "controller",
                         "the plant did not return: stopping (plant_lost)",
                     );
-                    report.outcome = Outcome::PlantLost;
-                    break 'run;
+                    self.report.outcome = Outcome::PlantLost;
+                    return Ok(None);
                 }
                 Silence::NeverHeard { waited_ns } => {
                     if waited_ns > opts.connect_timeout.as_nanos() as u64 {
@@ -616,17 +657,20 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                     }
                 }
             }
-            poll(&mut core, &mut rejects)?;
-            waiter.wait(&state_listener)?;
-        };
-        let recv = now_ns();
-        if liveness.heard(recv) {
+            self.ports.poll_gains(&mut self.core, &mut self.rejects)?;
+            self.waiter.wait(&self.ports.state_listener)?;
+        }
+    }
+
+    /// A state received at `recv`: the plant back or restarted is logged.
+    fn note_arrival(&mut self, state: &StateMsg, recv: u64) {
+        if self.liveness.heard(recv) {
             log(
                 "controller",
                 &format!("the plant is back (state {})", state.header.step),
             );
         }
-        if let Some(c) = core.observe_session(state.session, state.header.step) {
+        if let Some(c) = self.core.observe_session(state.session, state.header.step) {
             log(
                 "controller",
                 &format!(
@@ -634,44 +678,129 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
                     c.old, c.new, c.step
                 ),
             );
-            waiter.forget_grid();
+            self.waiter.forget_grid();
         }
-        // 2. A process that slept or blocked until this state polls the
-        // gains once more (one empty receive), so a gain that arrived
-        // meanwhile applies at its scheduled step.
-        if opts.wait != WaitStrategy::Spin {
-            poll(&mut core, &mut rejects)?;
-        }
-        let reply = match core.on_state(&state) {
+    }
+
+    /// What to do with `state`: answer it, leave it (refused), or end the
+    /// run (the outcome is set; a diverging state got its final zero
+    /// input).
+    fn decide(&mut self, state: &StateMsg) -> Result<Turn, RoleError> {
+        match self.core.on_state(state) {
             StateDecision::Refuse { kind, message } => {
-                rejects.log("controller", kind, &message);
-                continue;
+                self.rejects.log("controller", kind, &message);
+                Ok(Turn::Refused)
             }
             StateDecision::Finished => {
-                report.outcome = Outcome::Finished;
-                break;
+                self.report.outcome = Outcome::Finished;
+                Ok(Turn::End)
             }
             StateDecision::Diverge { reason, reply } => {
                 log(
                     "controller",
                     &format!("{reason}: final zero input sent, stopping (diverged)"),
                 );
-                report.stop_reason = Some(reason);
-                report.outcome = Outcome::Diverged;
-                input_pub.send(&reply.message(now_ns()))?;
-                if opts.wait != WaitStrategy::Spin {
-                    input_notifier.notify()?;
-                }
+                self.report.stop_reason = Some(reason);
+                self.report.outcome = Outcome::Diverged;
+                self.ports.send(&reply.message(now_ns()), self.opts.wait)?;
+                Ok(Turn::End)
+            }
+            StateDecision::Answer(reply) => Ok(Turn::Answer(reply)),
+        }
+    }
+
+    /// The report, from the core's counters, once at the end.
+    fn into_report(self, compute: &LatencyHistogram, start: u64, cpu0: u64) -> ControllerReport {
+        let core = self.core;
+        ControllerReport {
+            switches: core.switches,
+            steps_without_gain: core.steps_without_gain,
+            rejected_states: core.rejected_states,
+            rejected_gains: core.rejected_gains,
+            plant_restarts: core.plant_restarts,
+            final_step: core.final_step,
+            compute_ns: compute.summary(),
+            rejections: self.rejects.counts(),
+            wall_time_ns: now_ns() - start,
+            cpu_time_ns: crate::clock::cpu_time_ns() - cpu0,
+            ..self.report
+        }
+    }
+}
+
+/// Runs until the plant's final state, a signal, or the plant vanishing:
+/// receive the newest state, [`ControllerCore::on_state`], publish, report.
+pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, RoleError> {
+    set_timer_slack_ns(1);
+    let ports = ControllerPorts::open(&opts.loop_name)?;
+    let mut rt = opts.rt.clone();
+    if let Some(rt) = rt.as_mut() {
+        // Its own segments are mapped; a pending lock (a finite memlock
+        // limit) covers them, never a later mapping.
+        crate::clock::finish_memory_lock(rt);
+    }
+    let report = ControllerReport {
+        pid: std::process::id(),
+        wait: opts.wait.name().into(),
+        cleaned_dead_nodes: ports.transport.cleaned_dead_nodes(),
+        rt,
+        ..ControllerReport::default()
+    };
+    log(
+        "controller",
+        &format!(
+            "loop `{}`: waiting for states ({})",
+            opts.loop_name,
+            opts.wait.name()
+        ),
+    );
+    let mut core = ControllerCore::new(opts.safety_bound, opts.input_bound);
+    let mut rejects = RateLimitedLog::default();
+    // A controller (re)started while an estimator runs takes the gain
+    // schedule from the gain history before it answers its first state, so
+    // it never applies none or a stale one.
+    if ports.transport.gain_publishers() > 0 {
+        let until = now_ns() + 200_000_000;
+        while core.pending_gains() == 0 && now_ns() < until {
+            ports.poll_gains(&mut core, &mut rejects)?;
+            if !ports.transport.sleep(Duration::from_millis(1)) {
                 break;
             }
-            StateDecision::Answer(reply) => reply,
+        }
+    }
+    let start = now_ns();
+    let cpu0 = crate::clock::cpu_time_ns();
+    let mut c = ControllerLoop {
+        opts,
+        ports,
+        core,
+        report,
+        rejects,
+        waiter: StateWaiter::new(opts.wait, opts.wake_margin_ns, opts.late_budget_ns),
+        liveness: Liveness::new(opts.silence, opts.plant_timeout, start),
+    };
+    let mut compute = LatencyHistogram::new();
+    // 1. Wait for the next state according to the strategy.
+    while let Some(state) = c.next_state()? {
+        let recv = now_ns();
+        c.note_arrival(&state, recv);
+        // 2. A process that slept or blocked until this state polls the
+        // gains once more (one empty receive), so a gain that arrived
+        // meanwhile applies at its scheduled step.
+        if opts.wait != WaitStrategy::Spin {
+            c.ports.poll_gains(&mut c.core, &mut c.rejects)?;
+        }
+        let reply = match c.decide(&state)? {
+            Turn::Answer(reply) => reply,
+            Turn::Refused => continue,
+            Turn::End => break,
         };
-        waiter.on_state(
+        c.waiter.on_state(
             state.header.step,
             state.header.timestamp_ns,
             state.period_ns,
         );
-        if let Some(sw) = core.learned_switch_at(reply.step) {
+        if let Some(sw) = c.core.learned_switch_at(reply.step) {
             log(
                 "controller",
                 &format!(
@@ -688,25 +817,13 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
         }
         let ts = now_ns();
-        input_pub.send(&reply.message(ts))?;
+        c.ports.send(&reply.message(ts), opts.wait)?;
         compute.record(ts - recv);
-        if opts.wait != WaitStrategy::Spin {
-            input_notifier.notify()?;
-        }
-        poll(&mut core, &mut rejects)?;
-        core.mark_applied(ts);
-        report.steps += 1;
+        c.ports.poll_gains(&mut c.core, &mut c.rejects)?;
+        c.core.mark_applied(ts);
+        c.report.steps += 1;
     }
-    report.switches = core.switches.clone();
-    report.steps_without_gain = core.steps_without_gain;
-    report.rejected_states = core.rejected_states;
-    report.rejected_gains = core.rejected_gains;
-    report.plant_restarts = core.plant_restarts;
-    report.final_step = core.final_step;
-    report.compute_ns = compute.summary();
-    report.rejections = rejects.counts();
-    report.wall_time_ns = now_ns() - start;
-    report.cpu_time_ns = crate::clock::cpu_time_ns() - cpu0;
+    let report = c.into_report(&compute, start, cpu0);
     super::write_report(opts.report.as_deref(), &report)?;
     Ok(report)
 }
