@@ -11,8 +11,11 @@ use serde_json::Value;
 
 /// Files iceoryx2 keeps on purpose (a global counter) are ignored. The
 /// loop's iceoryx2 directory is this user's own (`ipc-config`).
+/// The iceoryx2 files of this user's default domain (the tests' loops);
+/// other domains' (a developer's own loops) are not the tests' business.
 fn ipc_files() -> BTreeSet<String> {
     let root = stabilizer::transport::iceoryx2_root().expect("this user's iceoryx2 directory");
+    let prefix = stabilizer::transport::domain_prefix(None, stabilizer::files::current_uid());
     let mut out = BTreeSet::new();
     for dir in [
         "/dev/shm".to_string(),
@@ -24,7 +27,7 @@ fn ipc_files() -> BTreeSet<String> {
             for e in rd.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();
                 let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
-                if !name.ends_with(".global_mgmt") && !is_dir {
+                if name.starts_with(&prefix) && !name.ends_with(".global_mgmt") && !is_dir {
                     out.insert(format!("{dir}/{name}"));
                 }
             }
