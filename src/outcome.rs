@@ -24,13 +24,16 @@ pub enum Outcome {
     FitFailed,
     /// The plant went silent and did not return within `plant_timeout_s`.
     PlantLost,
+    /// The plant ended the run itself (a terminated STOP state: it fell,
+    /// or left its limits). Never `stabilized`.
+    PlantTerminated,
     /// A process failed (its log says why) or wrote no report.
     #[default]
     Error,
 }
 
 /// Every outcome, for documentation and tests.
-pub const ALL: [Outcome; 8] = [
+pub const ALL: [Outcome; 9] = [
     Outcome::Finished,
     Outcome::Stopped,
     Outcome::Interrupted,
@@ -38,6 +41,7 @@ pub const ALL: [Outcome; 8] = [
     Outcome::Diverged,
     Outcome::FitFailed,
     Outcome::PlantLost,
+    Outcome::PlantTerminated,
     Outcome::Error,
 ];
 
@@ -52,13 +56,14 @@ impl Outcome {
             Outcome::Diverged => "diverged",
             Outcome::FitFailed => "fit_failed",
             Outcome::PlantLost => "plant_lost",
+            Outcome::PlantTerminated => "plant_terminated",
             Outcome::Error => "error",
         }
     }
 
     /// The exit code of a process or `stabilizer run` that ended this way:
     /// 0 finished or stopped, 1 error, 2 diverged, 3 fit failed, 4 plant
-    /// lost, 5 timeout, 130 interrupted (as a shell reports Ctrl-C).
+    /// lost, 5 timeout, 6 plant terminated, 130 interrupted (as a shell reports Ctrl-C).
     /// (`stabilizer run` also exits 2, before starting anything, when its
     /// configuration is invalid; clap does the same for a bad command line.)
     pub fn exit_code(self) -> i32 {
@@ -69,6 +74,7 @@ impl Outcome {
             Outcome::FitFailed => 3,
             Outcome::PlantLost => 4,
             Outcome::Timeout => 5,
+            Outcome::PlantTerminated => 6,
             Outcome::Interrupted => 130,
         }
     }
@@ -116,6 +122,8 @@ pub struct RunEnds {
 /// The run's outcome, in order of precedence:
 /// 1. the launcher's own (`interrupted`, `timeout`);
 /// 2. `diverged` if any process stopped at a safety bound;
+///    `plant_terminated` if the plant ended the run itself (any process
+///    saw its terminated STOP state);
 /// 3. `plant_lost` if the controller or estimator lost the plant;
 /// 4. `fit_failed` if the estimator could not learn;
 /// 5. `finished` if the controller and estimator exited 0 and the built-in
@@ -133,6 +141,9 @@ pub fn run_outcome(ends: &RunEnds) -> Outcome {
     ];
     if all.iter().any(|e| e.is(Outcome::Diverged)) {
         return Outcome::Diverged;
+    }
+    if all.iter().any(|e| e.is(Outcome::PlantTerminated)) {
+        return Outcome::PlantTerminated;
     }
     if ends.controller.is(Outcome::PlantLost) || ends.estimator.is(Outcome::PlantLost) {
         return Outcome::PlantLost;
@@ -228,6 +239,18 @@ mod tests {
             ..lost
         };
         assert_eq!(run_outcome(&failed), Outcome::FitFailed);
+        // A plant that ended the run itself: before lost and fit failed,
+        // after diverged.
+        let terminated = RunEnds {
+            estimator: end(Outcome::PlantTerminated, 6),
+            ..lost
+        };
+        assert_eq!(run_outcome(&terminated), Outcome::PlantTerminated);
+        let terminated_and_diverged = RunEnds {
+            estimator: end(Outcome::PlantTerminated, 6),
+            ..base
+        };
+        assert_eq!(run_outcome(&terminated_and_diverged), Outcome::Diverged);
     }
 
     #[test]

@@ -70,6 +70,15 @@ pub trait Plant {
     /// What the runner did (for recorders, metrics and logs; the built-in
     /// plant records its CSV and settle metrics here). Ignored by default.
     fn observe(&mut self, _event: &Event<'_>) {}
+    /// Checked after every step: `Some(code)` ends the run as the plant's
+    /// own termination (it fell, it left its limits): the runner publishes
+    /// the state with STOP and TERMINATED flags and reason `code` (0: the
+    /// plant's own reason, `j + 1`: state coordinate `j` crossed its
+    /// limit; docs/PROTOCOL.md) and returns [`PlantOutcome::Terminated`].
+    /// The service then reports `plant_terminated`, never stabilized.
+    fn terminated(&mut self, _x: &[f64]) -> Option<u16> {
+        None
+    }
 }
 
 /// What the runner tells [`Plant::observe`].
@@ -222,6 +231,9 @@ pub enum PlantOutcome {
     /// No controller for [`PlantConfig::controller_timeout`] (a
     /// `Duration::MAX` timeout never ends a run).
     ControllerGone,
+    /// The plant ended the run itself ([`Plant::terminated`], reason code
+    /// `code`); a terminated STOP state was sent.
+    Terminated { code: u16 },
 }
 
 /// What happened in one run.
@@ -845,6 +857,9 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         let input = s.decide_input(&inputs, (pub_ts, deadline), cfg, &mut acct);
         s.act(plant, pub_ts, input)?;
         send_telemetry(&ports, cfg.protocol, s.dims, s.session, &mut acct)?;
+        if let Some(code) = plant.terminated(&s.x) {
+            break PlantOutcome::Terminated { code };
+        }
         let signal = ports.transport.stop_requested();
         if let Some(end) = end_of_step(
             &s.x,
@@ -884,8 +899,12 @@ fn finish(
         _ => true,
     };
     if publish_stop {
+        let flags = match outcome {
+            PlantOutcome::Terminated { code } => crate::protocol::terminated_flags(code),
+            _ => STATE_FLAG_STOP,
+        };
         let stop = StateMsg::new(
-            Header::with_version(cfg.protocol, p, r, s.step, now_ns(), STATE_FLAG_STOP),
+            Header::with_version(cfg.protocol, p, r, s.step, now_ns(), flags),
             s.period,
             s.applied,
             s.session,

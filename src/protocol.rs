@@ -32,6 +32,34 @@ pub const INPUT_FLAG_LEARNED: u32 = 4;
 /// StateMsg flag: the input of the previous step missed its deadline (the
 /// plant applied its miss policy instead).
 pub const STATE_FLAG_MISSED_INPUT: u32 = 2;
+/// StateMsg flag, with [`STATE_FLAG_STOP`]: the plant ended the run
+/// itself (it fell, it left its limits, its episode terminated). The run's
+/// outcome is `plant_terminated`, never `stabilized`. The reason is the
+/// code in bits 16..32 of the flags ([`termination_code`]).
+pub const STATE_FLAG_TERMINATED: u32 = 4;
+/// Where a terminated state's reason code sits in its flags.
+pub const TERMINATION_CODE_SHIFT: u32 = 16;
+
+/// The flags of a STOP state that ends the run for reason `code`: 0 the
+/// plant's own reason (its log says which), `j + 1` state coordinate `j`
+/// crossed its limit.
+pub fn terminated_flags(code: u16) -> u32 {
+    STATE_FLAG_STOP | STATE_FLAG_TERMINATED | (u32::from(code) << TERMINATION_CODE_SHIFT)
+}
+
+/// The reason code of a state flagged [`STATE_FLAG_TERMINATED`], `None`
+/// for any other state.
+pub fn termination_code(flags: u32) -> Option<u16> {
+    (flags & STATE_FLAG_TERMINATED != 0).then_some((flags >> TERMINATION_CODE_SHIFT) as u16)
+}
+
+/// The reason of termination code `code`, in words.
+pub fn termination_reason(code: u16) -> String {
+    match code {
+        0 => "the plant ended the run itself (its own termination; its log says why)".into(),
+        j => format!("state coordinate {} crossed its limit", j - 1),
+    }
+}
 
 /// GainMsg kind: an exploration gain (episode `episode`).
 pub const GAIN_KIND_EXPLORATION: u32 = 0;

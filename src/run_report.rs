@@ -37,6 +37,80 @@ pub struct Pids {
     pub estimator: u32,
 }
 
+/// Whether the learned gain stabilizes the plant, and why.
+///
+/// A plant whose truth is known (the built-in plant): `rho(A0 + B0 L_hat)
+/// < 1`. Otherwise the verdict needs evidence from the plant's own data:
+/// the run was not ended by the plant (terminated) or a safety bound, the
+/// fit's own closed loop is stable, the state after the switch settled
+/// both at the level the fit predicts and near the plant's level before
+/// exploration ([`crate::settle::verdict`]), and a learner that makes a
+/// confidence statement committed confidently. Missing evidence is
+/// `unknown`, never `stabilized`.
+fn stabilized_verdict(
+    rep: &RunReport,
+    estimator: Option<&EstimatorReport>,
+) -> (&'static str, String) {
+    if let Some(rho) = rep.true_rho {
+        return if rho < 1.0 {
+            (
+                "stabilized",
+                format!("rho(A0 + B0 L_hat) = {rho:.3} < 1 (the plant's truth)"),
+            )
+        } else {
+            (
+                "not_stabilized",
+                format!("rho(A0 + B0 L_hat) = {rho:.3} >= 1 (the plant's truth)"),
+            )
+        };
+    }
+    let Some(e) = estimator else {
+        return ("unknown", "no estimator report".into());
+    };
+    if let Some(why) = &e.terminated {
+        return (
+            "not_stabilized",
+            format!("the plant terminated the run: {why}"),
+        );
+    }
+    if rep.outcome == Outcome::Diverged {
+        return (
+            "not_stabilized",
+            "the run diverged (a safety bound stopped it)".into(),
+        );
+    }
+    let Some(rho) = rep.estimated_rho else {
+        return ("unknown", "no gain was learned".into());
+    };
+    if !(rho < 1.0) {
+        return (
+            "not_stabilized",
+            format!("the fit's own closed loop has rho {rho:.3} >= 1"),
+        );
+    }
+    let Some(settle) = &rep.settle else {
+        return ("unknown", "no state after the switch was seen".into());
+    };
+    match settle.verdict.as_str() {
+        "settled" => {}
+        "unknown" => return ("unknown", settle.reason.clone()),
+        _ => return ("not_stabilized", settle.reason.clone()),
+    }
+    if e.confident == Some(false) {
+        return (
+            "unknown",
+            format!(
+                "the state settled ({}), but the learner committed at its budget without confidence that the gain stabilizes",
+                settle.reason
+            ),
+        );
+    }
+    (
+        "stabilized",
+        format!("estimated rho {rho:.3} < 1 and {}", settle.reason),
+    )
+}
+
 /// The merged report of one run.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct RunReport {
@@ -62,6 +136,12 @@ pub struct RunReport {
     /// the plant's truth is known, else the estimated rho < 1 and the state
     /// settled at the steady-state level the fit predicts (`settle`).
     pub stabilized: bool,
+    /// `stabilized`, `not_stabilized` or `unknown`: the verdict behind
+    /// `stabilized`, with its evidence in `verdict_reason`.
+    #[serde(default)]
+    pub verdict: String,
+    #[serde(default)]
+    pub verdict_reason: String,
     /// Did the state settle at the level the learned closed loop and the
     /// fit's residual noise predict (the Lyapunov equation), over enough
     /// steps to tell? From the estimator's view of the states.
@@ -275,11 +355,6 @@ impl RunReport {
             rep.take_controller(c, estimator.as_ref());
         }
         rep.settle = estimator.as_ref().and_then(|e| e.settle.clone());
-        let settled = rep.settle.as_ref().is_some_and(|v| v.settled());
-        rep.stabilized = match rep.true_rho {
-            Some(rho) => rho < 1.0,
-            None => rep.estimated_rho.is_some_and(|r| r < 1.0) && settled,
-        };
         let codes = &parts.exit_codes;
         rep.outcome = run_outcome(&RunEnds {
             launcher: parts.launcher_outcome,
@@ -296,6 +371,10 @@ impl RunReport {
                 exit_code: codes.estimator,
             },
         });
+        let (verdict, reason) = stabilized_verdict(&rep, estimator.as_ref());
+        rep.stabilized = verdict == "stabilized";
+        rep.verdict = verdict.into();
+        rep.verdict_reason = reason;
         rep.plant = plant;
         rep.controller = controller;
         rep.estimator = estimator;
@@ -474,13 +553,24 @@ impl RunReport {
     fn render_verdict(&self, s: &mut String) {
         let f = fmt_opt;
         if let Some(why) = &self.stop_reason {
-            s.push_str(&format!("stopped by the safety supervisor: {why}\n"));
+            if self.outcome == Outcome::PlantTerminated {
+                s.push_str(&format!("{why}\n"));
+            } else {
+                s.push_str(&format!("stopped by the safety supervisor: {why}\n"));
+            }
         }
         s.push_str(&format!(
             "outcome: {}   learned gain stabilizes: {}\n",
             self.outcome,
-            if self.stabilized { "YES" } else { "NO" }
+            match self.verdict.as_str() {
+                "stabilized" => "YES",
+                "unknown" => "UNKNOWN",
+                _ => "NO",
+            }
         ));
+        if !self.verdict_reason.is_empty() {
+            s.push_str(&format!("  why: {}\n", self.verdict_reason));
+        }
         for (role, line) in self.errors.iter() {
             s.push_str(&format!("  the {role} failed: {line}\n"));
         }
@@ -504,6 +594,7 @@ impl RunReport {
                 match v.verdict.as_str() {
                     "settled" => "yes",
                     "not_yet_settled" => "not yet settled",
+                    "not_settled" => "no",
                     _ => "unknown",
                 },
                 v.reason

@@ -29,6 +29,15 @@ pub const VERDICT_MIN_STEPS: usize = 2 * VERDICT_TAIL_MIN;
 /// comparing RMS with RMS.
 pub const VERDICT_FACTOR: f64 = 3.0;
 
+/// The tail's median norm may sit this far above the plant's own level
+/// before anyone explored (the RMS of the states seen then, the
+/// reference) and still count as settled. The reference is the RMS of a
+/// few states, so it spreads (a chi distribution of few degrees of
+/// freedom); a learned closed loop of spectral radius up to 0.9 holds its
+/// noise at up to 2.3x the open loop's one-step level. A plant that fell
+/// or ran off sits tens of times above where it started.
+pub const REFERENCE_FACTOR: f64 = 5.0;
+
 /// Decay metrics of one run (all `None` until there is data for them).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct SettleMetrics {
@@ -147,10 +156,17 @@ pub fn predicted_rms(
 /// Whether the state settled where the learned closed loop predicts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct SettleVerdict {
-    /// `settled`, `not_yet_settled` or `unknown` (no prediction to compare with).
+    /// `settled`; `not_yet_settled` (too few steps, or still above the
+    /// level the fit predicts); `not_settled` (far from where the plant
+    /// started, or the plant terminated the run); `unknown` (nothing
+    /// independent of the fit to compare with).
     pub verdict: String,
     /// The predicted steady-state RMS of ||x||.
     pub predicted_rms_norm: Option<f64>,
+    /// The plant's own level before exploration: the RMS of ||x|| over the
+    /// states seen before the first exploration gain applied.
+    #[serde(default)]
+    pub reference_rms_norm: Option<f64>,
     /// Median of ||x|| over the window judged (the last quarter of the
     /// post-switch states, at least [`VERDICT_TAIL_MIN`]): the figure the
     /// verdict compares with the predicted level.
@@ -169,8 +185,13 @@ impl SettleVerdict {
     }
 }
 
-/// Judges the post-switch norms `after` against the predicted level.
-pub fn verdict(after: &[f64], predicted_rms: Option<f64>) -> SettleVerdict {
+/// Judges the post-switch norms `after` against the level the fit
+/// predicts and against `reference`, the plant's own level before anyone
+/// explored (the RMS of `||x||` over the states seen then): settled only
+/// when the state is back near both, so a bad fit that predicts a huge
+/// level cannot pass a plant lying far from where it started. No
+/// reference: `unknown`.
+pub fn verdict(after: &[f64], predicted_rms: Option<f64>, reference: Option<f64>) -> SettleVerdict {
     let Some(level) = predicted_rms.filter(|l| l.is_finite() && *l > 0.0) else {
         return SettleVerdict {
             verdict: "unknown".into(),
@@ -183,6 +204,7 @@ pub fn verdict(after: &[f64], predicted_rms: Option<f64>) -> SettleVerdict {
         return SettleVerdict {
             verdict: "not_yet_settled".into(),
             predicted_rms_norm: Some(level),
+            reference_rms_norm: reference,
             window_steps: after.len(),
             reason: format!(
                 "only {} steps after the switch; at least {VERDICT_MIN_STEPS} are needed to tell (run longer: --settle-steps)",
@@ -196,33 +218,64 @@ pub fn verdict(after: &[f64], predicted_rms: Option<f64>) -> SettleVerdict {
     // The end of the window too: a transient that has not decayed by the
     // last states is not settled, however quiet the window was before it.
     let end = median(&window[window.len() - VERDICT_TAIL_MIN..]);
-    let within = |x: f64| x.is_finite() && x <= VERDICT_FACTOR * level;
-    let ok = within(med) && within(end);
     let n = window.len();
-    let reason = if !within(med) {
-        format!(
-            "the last {n} states have median norm {med:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the plant has not come down to its noise level"
-        )
-    } else if !within(end) {
-        format!(
-            "the last {n} states have median norm {med:.3e}, but the last {VERDICT_TAIL_MIN} have {end:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the state has not come back down from a transient at the end (a stall of the loop? see the deadline misses)"
-        )
-    } else if within(w) {
-        format!(
-            "the last {n} states have median norm {med:.3e} (RMS {w:.3e}), within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e}"
-        )
-    } else {
-        format!(
-            "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e}; their RMS {w:.3e} is higher: a transient inside the window that has decayed since (a stall of the loop? see the deadline misses)"
-        )
-    };
-    SettleVerdict {
-        verdict: if ok { "settled" } else { "not_yet_settled" }.into(),
+    let mut v = SettleVerdict {
+        verdict: "not_yet_settled".into(),
         predicted_rms_norm: Some(level),
+        reference_rms_norm: reference,
         window_median_norm: Some(med),
         window_rms_norm: Some(w),
         window_steps: n,
-        reason,
+        reason: String::new(),
+    };
+    let within = |x: f64| x.is_finite() && x <= VERDICT_FACTOR * level;
+    if !within(med) {
+        v.reason = format!(
+            "the last {n} states have median norm {med:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the plant has not come down to its noise level"
+        );
+        return v;
+    }
+    if !within(end) {
+        v.reason = format!(
+            "the last {n} states have median norm {med:.3e}, but the last {VERDICT_TAIL_MIN} have {end:.3e}, more than {VERDICT_FACTOR}x the predicted steady-state RMS {level:.3e}: the state has not come back down from a transient at the end (a stall of the loop? see the deadline misses)"
+        );
+        return v;
+    }
+    let Some(reference) = reference.filter(|r| r.is_finite() && *r > 0.0) else {
+        v.verdict = "unknown".into();
+        v.reason = format!(
+            "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the level the fit predicts ({level:.3e}), but no state before exploration was seen to tell the plant's own level (a fit alone cannot vouch for itself)"
+        );
+        return v;
+    };
+    let cap = REFERENCE_FACTOR * reference;
+    if !(med <= cap && end <= cap) {
+        v.verdict = "not_settled".into();
+        v.reason = format!(
+            "the last {n} states have median norm {med:.3e} (the last {VERDICT_TAIL_MIN}: {end:.3e}), more than {REFERENCE_FACTOR}x the plant's own level before exploration (RMS {reference:.3e}): the plant did not come back to where it started, whatever the fit predicts"
+        );
+        return v;
+    }
+    v.verdict = "settled".into();
+    v.reason = if w <= VERDICT_FACTOR * level {
+        format!(
+            "the last {n} states have median norm {med:.3e} (RMS {w:.3e}), within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e} and {REFERENCE_FACTOR}x of the level before exploration {reference:.3e}"
+        )
+    } else {
+        format!(
+            "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e} and {REFERENCE_FACTOR}x of the level before exploration {reference:.3e}; their RMS {w:.3e} is higher: a transient inside the window that has decayed since (a stall of the loop? see the deadline misses)"
+        )
+    };
+    v
+}
+
+/// The verdict on a run the plant ended itself (`reason`): never settled.
+pub fn terminated(after: &[f64], reason: &str) -> SettleVerdict {
+    SettleVerdict {
+        verdict: "not_settled".into(),
+        window_steps: after.len(),
+        reason: format!("the plant terminated the run: {reason}"),
+        ..SettleVerdict::default()
     }
 }
 
@@ -268,15 +321,15 @@ mod tests {
     fn a_state_still_far_above_the_noise_level_is_not_settled() {
         // The case: a stop 89 steps after the switch at 7e16.
         let after: Vec<f64> = (0..89).map(|i| 7e16 * 0.99_f64.powi(i)).collect();
-        let v = verdict(&after, Some(1.7));
+        let v = verdict(&after, Some(1.7), Some(1.0));
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.reason.contains("noise level"), "{}", v.reason);
         // Too few steps to tell, whatever the level.
-        let v = verdict(&[1.0; 10], Some(1.0));
+        let v = verdict(&[1.0; 10], Some(1.0), Some(1.0));
         assert_eq!(v.verdict, "not_yet_settled");
         assert!(v.reason.contains("--settle-steps"), "{}", v.reason);
         // No prediction: unknown, never settled.
-        let v = verdict(&[1.0; 100], None);
+        let v = verdict(&[1.0; 100], None, Some(1.0));
         assert_eq!(v.verdict, "unknown");
         assert!(!v.settled());
     }
@@ -293,7 +346,7 @@ mod tests {
             x = 0.5 * x + w;
             after.push(f64::abs(x));
         }
-        let v = verdict(&after, Some(level));
+        let v = verdict(&after, Some(level), Some(1.0));
         assert!(v.settled(), "{v:?}");
         assert_eq!(v.window_steps, 50);
     }
@@ -325,21 +378,43 @@ mod tests {
         // 25 steps without input in the last quarter: the state grows
         // ~700x and comes back; the median sees the noise level.
         let after = disturbed(1600, 1450..1475, 0..0);
-        let v = verdict(&after, Some(1.0));
+        let v = verdict(&after, Some(1.0), Some(1.0));
         assert!(v.settled(), "{v:?}");
         assert!(v.window_rms_norm.unwrap() > 3.0, "{v:?}");
         assert!(v.reason.contains("transient"), "{}", v.reason);
         // Undisturbed: median and RMS agree, no transient named.
-        let v = verdict(&disturbed(1600, 0..0, 0..0), Some(1.0));
+        let v = verdict(&disturbed(1600, 0..0, 0..0), Some(1.0), Some(1.0));
         assert!(v.settled() && !v.reason.contains("transient"), "{v:?}");
         // Held at 10x the level over most of the window: not settled.
-        let v = verdict(&disturbed(1600, 0..0, 1300..1600), Some(1.0));
+        let v = verdict(&disturbed(1600, 0..0, 1300..1600), Some(1.0), Some(1.0));
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.window_median_norm.unwrap() >= 10.0, "{v:?}");
         // A stall at the very end: the state has not come back down.
-        let v = verdict(&disturbed(1600, 1570..1590, 0..0), Some(1.0));
+        let v = verdict(&disturbed(1600, 1570..1590, 0..0), Some(1.0), Some(1.0));
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.reason.contains("at the end"), "{}", v.reason);
+    }
+
+    #[test]
+    fn a_fallen_plant_is_never_settled_whatever_the_fit_predicts() {
+        // The cart-pole: it started near 0.01 and lies on its stop
+        // at 1.67 rad; a bad fit predicts a level of 100, which it passes.
+        let lying: Vec<f64> = (0..400).map(|i| 1.67 + 1e-3 * (i % 3) as f64).collect();
+        let v = verdict(&lying, Some(100.0), Some(0.012));
+        assert_eq!(v.verdict, "not_settled", "{v:?}");
+        assert!(v.reason.contains("where it started"), "{}", v.reason);
+        assert!(!v.settled());
+        // The same states without a reference: unknown, never settled.
+        let v = verdict(&lying, Some(100.0), None);
+        assert_eq!(v.verdict, "unknown", "{v:?}");
+        // Held up at its starting level: settled.
+        let up = disturbed(400, 0..0, 0..0);
+        let v = verdict(&up, Some(1.0), Some(0.8));
+        assert!(v.settled(), "{v:?}");
+        // A run the plant terminated: never settled.
+        let v = terminated(&up, "state coordinate 1 crossed its limit");
+        assert_eq!(v.verdict, "not_settled");
+        assert!(v.reason.contains("coordinate 1"), "{}", v.reason);
     }
 
     #[test]

@@ -9,7 +9,7 @@ See :func:`run_plant`, :func:`run` (for a :class:`Plant` object) and
 
 from . import ipc
 from .latency import StepLatencies
-from .plant import LinearPlant, Plant, PlantError, RunSummary, run, run_plant
+from .plant import LinearPlant, Plant, PlantError, RunSummary, Terminated, run, run_plant
 from .protocol import PROTOCOL_VERSION, ProtocolError, ServiceNames
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "RunSummary",
     "ServiceNames",
     "StepLatencies",
+    "Terminated",
     "run",
     "run_plant",
 ]

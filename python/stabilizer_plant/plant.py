@@ -53,6 +53,22 @@ class PlantError(RuntimeError):
     """The plant cannot run: the message says what was wrong and what to do."""
 
 
+class Terminated(Exception):
+    """Raise it from ``step(u)`` to end the run as the plant's own
+    termination (it fell, it left its limits): the run publishes ``state``
+    (or the last state) flagged STOP and TERMINATED with ``code`` (0: the
+    plant's own reason; ``j + 1``: state coordinate ``j`` crossed its
+    limit), and the service reports ``plant_terminated``, never
+    stabilized. ``reason`` goes to the log and the :class:`RunSummary`.
+    """
+
+    def __init__(self, reason: str, state: Optional[ArrayLike] = None, code: int = 0) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.state = state
+        self.code = int(code)
+
+
 class Plant:
     """A plant with state. Subclass it, or pass any object with these members.
 
@@ -123,8 +139,9 @@ class RunSummary:
     """What happened in one run of the plant.
 
     ``outcome``: ``finished`` (FINAL input), ``max_steps``, ``diverged``
-    (the plant returned a non-finite state), ``interrupted`` (SIGINT or
-    SIGTERM: went silent) or ``controller_gone``.
+    (the plant returned a non-finite state), ``terminated`` (the plant
+    raised :class:`Terminated`; ``termination_reason`` says why),
+    ``interrupted`` (SIGINT or SIGTERM: went silent) or ``controller_gone``.
     """
 
     outcome: str
@@ -142,6 +159,7 @@ class RunSummary:
     final_norm: float = 0.0
     settled_rms_norm: Optional[float] = None
     final_state: List[float] = field(default_factory=list)
+    termination_reason: Optional[str] = None
 
     @property
     def finished(self) -> bool:
@@ -389,10 +407,20 @@ def run(
             ports.telemetry_pub.loan_uninit().write_payload(t).send()
         resolved.clear()
 
+    def ended(t: Terminated, last: np.ndarray, at: int) -> "tuple[np.ndarray, int]":
+        summary.outcome = "terminated"
+        summary.termination_reason = t.reason
+        log(f"the plant terminated the run at step {at}: {t.reason}")
+        xs = last if t.state is None else np.asarray(t.state, dtype=float).reshape(-1)
+        if xs.shape != (p,) or not np.all(np.isfinite(xs)):
+            xs = np.where(np.isfinite(last), last, 0.0) if last.shape == (p,) else np.zeros(p)
+        return xs, wire.terminated_flags(t.code)
+
     log(f"ticking at {rate_hz:g} Hz, session {session:x}")
     t0 = time.monotonic_ns() + 2 * max(period, 1_000_000)
     step = 0
     stop_with_state = True
+    stop_flags = wire.STATE_FLAG_STOP
     while True:
         tick = t0 + step * period
         now = time.monotonic_ns()
@@ -403,9 +431,13 @@ def run(
             # and keep the grid (overrun policy `skip`, counted).
             if miss_policy == "zero":
                 u[:] = 0.0
-            for _ in range(passed):
-                x = _state_vector(plant.step(u.copy()), p, step)
-                step += 1
+            try:
+                for _ in range(passed):
+                    x = _state_vector(plant.step(u.copy()), p, step)
+                    step += 1
+            except Terminated as t:
+                x, stop_flags = ended(t, x, step)
+                break
             summary.skipped_ticks += passed
             applied_gain_id = 0
             missed_prev = True
@@ -482,7 +514,12 @@ def run(
             applied_gain_id = 0
             missed_prev = True
         publish_telemetry()
-        x = _state_vector(plant.step(u.copy()), p, step)
+        try:
+            x = _state_vector(plant.step(u.copy()), p, step)
+        except Terminated as t:
+            x, stop_flags = ended(t, x, step)
+            step += 1
+            break
         step += 1
         n = float(np.linalg.norm(x))
         if math.isfinite(n):
@@ -508,7 +545,7 @@ def run(
     steps.finish(resolved)
     publish_telemetry()
     if stop_with_state:
-        publish_state(step, wire.STATE_FLAG_STOP, x)
+        publish_state(step, stop_flags, x)
         # Stay until the controller has read it and left (at most linger_s):
         # ending at once could take the last samples with it.
         until = time.monotonic() + linger_s

@@ -27,6 +27,18 @@ MAX_INPUTS = 16
 STATE_FLAG_STOP = 1
 #: StateMsg flag: the input of the previous step missed its deadline.
 STATE_FLAG_MISSED_INPUT = 2
+#: StateMsg flag, with STOP: the plant ended the run itself (it fell, it
+#: left its limits); the reason code sits in bits 16..32 of the flags.
+STATE_FLAG_TERMINATED = 4
+TERMINATION_CODE_SHIFT = 16
+
+
+def terminated_flags(code: int) -> int:
+    """The flags of a STOP state ending the run for reason ``code``: 0 the
+    plant's own reason, ``j + 1`` state coordinate ``j`` crossed its limit."""
+    if not 0 <= code <= 0xFFFF:
+        raise ValueError(f"termination code {code} must be 0..65535")
+    return STATE_FLAG_STOP | STATE_FLAG_TERMINATED | (code << TERMINATION_CODE_SHIFT)
 #: InputMsg flag: the run is complete (apply it, publish a STOP state, end).
 INPUT_FLAG_FINAL = 1
 #: InputMsg flag: the controller had no gain yet and sent u = 0.

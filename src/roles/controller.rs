@@ -693,6 +693,19 @@ impl ControllerLoop<'_> {
             }
             StateDecision::Finished => {
                 self.report.outcome = Outcome::Finished;
+                if let Some(code) = crate::protocol::termination_code(state.header.flags) {
+                    let reason = crate::protocol::termination_reason(code);
+                    log(
+                        "controller",
+                        &format!(
+                            "the plant terminated the run at step {}: {reason}",
+                            state.header.step
+                        ),
+                    );
+                    self.report.outcome = Outcome::PlantTerminated;
+                    self.report.stop_reason =
+                        Some(format!("the plant terminated the run: {reason}"));
+                }
                 Ok(Turn::End)
             }
             StateDecision::Diverge { reason, reply } => {

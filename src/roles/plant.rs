@@ -297,6 +297,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         PlantOutcome::Finished | PlantOutcome::MaxSteps => Outcome::Finished,
         PlantOutcome::Diverged => Outcome::Diverged,
         PlantOutcome::Interrupted | PlantOutcome::ControllerGone => Outcome::Stopped,
+        PlantOutcome::Terminated { .. } => Outcome::PlantTerminated,
     };
     let settings = PlantReport {
         pid: std::process::id(),

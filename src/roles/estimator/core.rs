@@ -161,6 +161,13 @@ pub struct EstimatorReport {
     /// It was below the margin (false: committed at the budget).
     #[serde(default)]
     pub confident: Option<bool>,
+    /// The plant ended the run itself: why (`plant_terminated`).
+    #[serde(default)]
+    pub terminated: Option<String>,
+    /// RMS of ||x|| over the states before the first exploration gain
+    /// applied: the plant's own level, the settle verdict's reference.
+    #[serde(default)]
+    pub pre_exploration_rms_norm: Option<f64>,
     /// Did the state settle at the steady-state level the fit predicts
     /// (the Lyapunov equation of the learned closed loop and the fit's
     /// residual noise)? `None` before the switch.
@@ -271,5 +278,6 @@ impl EstimatorReport {
         self.learned_published_ns = c.learned_published_ns;
         self.fit_ns = c.fit_ns;
         self.peak_norm = (c.peak > 0.0).then_some(c.peak);
+        self.terminated = c.terminated.clone();
     }
 }

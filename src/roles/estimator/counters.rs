@@ -27,4 +27,26 @@ pub struct Counters {
     pub fit_ns: Option<u64>,
     /// Largest state norm seen under exploration and recovery gains.
     pub peak: f64,
+    /// The plant ended the run itself: why (its terminated STOP state).
+    #[serde(default)]
+    pub terminated: Option<String>,
+    /// States seen before the first exploration gain applied, and the sum
+    /// of their squared norms: the plant's own level before anyone
+    /// explored, the verdict's reference ([`crate::settle::verdict`]).
+    #[serde(default)]
+    pub pre_exploration_states: u64,
+    /// A state produced under an exploration gain was seen (the
+    /// pre-exploration tally is closed).
+    #[serde(default)]
+    pub explored: bool,
+    #[serde(default)]
+    pub pre_exploration_sum_sq: f64,
+}
+
+impl Counters {
+    /// The RMS of `||x||` before exploration, if any state was seen then.
+    pub fn pre_exploration_rms(&self) -> Option<f64> {
+        (self.pre_exploration_states > 0)
+            .then(|| (self.pre_exploration_sum_sq / self.pre_exploration_states as f64).sqrt())
+    }
 }

@@ -16,8 +16,9 @@ use crate::transport::{Subscriber, Transport};
 pub(crate) enum Incoming {
     /// A valid state of the plant's dimensions.
     State(StateMsg),
-    /// The plant's final state: the run is over (drain the rest).
-    Stop,
+    /// The plant's final state: the run is over (drain the rest);
+    /// `terminated`: the plant ended it itself, with this reason code.
+    Stop { terminated: Option<u16> },
 }
 
 /// Receives the plant's states for the estimator.
@@ -73,7 +74,9 @@ impl Intake {
             }
             telemetry.saw_state(&msg);
             if msg.header.flags & STATE_FLAG_STOP != 0 {
-                return Ok(Some(Incoming::Stop));
+                return Ok(Some(Incoming::Stop {
+                    terminated: crate::protocol::termination_code(msg.header.flags),
+                }));
             }
             return Ok(Some(Incoming::State(msg)));
         }

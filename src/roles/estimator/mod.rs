@@ -244,6 +244,12 @@ fn drive<C: EstimatorCore>(
     };
     let resumed = load_checkpoint::<C>(opts, &id, report);
     report.resumed_from_checkpoint = resumed.is_some();
+    if resumed.is_none() {
+        // The plant's first state: before any exploration.
+        let x0 = norm(&first.x[..p]);
+        ls.counters.pre_exploration_states += 1;
+        ls.counters.pre_exploration_sum_sq += x0 * x0;
+    }
     let (mut core, send) = C::start(start, resumed, &mut ls.counters)?;
     if report.resumed_from_checkpoint {
         report.resumed_rows = core.fitted_rows();
@@ -281,12 +287,12 @@ fn drive<C: EstimatorCore>(
     report.take_counters(&ls.counters);
     report.rejections = ls.rejects.counts();
     let predicted = core.fill_report(report);
-    record_settle(report, &ls.decay, predicted);
+    record_settle(report, &ls.decay, predicted, &ls.counters);
     if let Some(path) = &opts.state_file {
         // The run is over: nothing to resume.
         if matches!(
             outcome,
-            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed
+            Outcome::Finished | Outcome::Diverged | Outcome::FitFailed | Outcome::PlantTerminated
         ) {
             let _ = std::fs::remove_file(path);
         }
@@ -311,8 +317,23 @@ fn take_states<C: EstimatorCore>(
         &mut ls.rejects,
     )? {
         let msg = match incoming {
-            Incoming::Stop => {
+            Incoming::Stop { terminated: None } => {
                 stop = Some(None);
+                continue;
+            }
+            Incoming::Stop {
+                terminated: Some(code),
+            } => {
+                let reason = crate::protocol::termination_reason(code);
+                log(
+                    "estimator",
+                    &format!(
+                        "the plant terminated the run at step {}: {reason}",
+                        ls.latest.1
+                    ),
+                );
+                ls.counters.terminated = Some(reason);
+                stop = Some(Some(Outcome::PlantTerminated));
                 continue;
             }
             Incoming::State(m) => m,
@@ -339,8 +360,14 @@ fn take_states<C: EstimatorCore>(
             Regime::Exploration => {
                 ls.decay.exploring(xnorm);
                 ls.counters.peak = ls.counters.peak.max(xnorm);
+                ls.counters.explored = true;
             }
-            Regime::Other => {}
+            Regime::Other => {
+                if !ls.counters.explored && ls.counters.switch_step.is_none() {
+                    ls.counters.pre_exploration_states += 1;
+                    ls.counters.pre_exploration_sum_sq += xnorm * xnorm;
+                }
+            }
         }
         if reaction.checkpoint {
             save_checkpoint(io.opts, id, core, ls);
@@ -391,19 +418,24 @@ fn save_checkpoint<C: EstimatorCore>(
 }
 
 /// The settle metrics of `decay` and the verdict against the steady state
-/// `predicted` by the fit, into the report.
+/// `predicted` by the fit and the plant's level before exploration, into
+/// the report (a run the plant terminated: never settled).
 fn record_settle(
     report: &mut EstimatorReport,
     decay: &crate::settle::Decay,
     predicted: Option<f64>,
+    counters: &Counters,
 ) {
     let m = decay.metrics();
     report.norm_at_switch = m.norm_at_switch;
     report.exploration_rms_norm = m.exploration_rms_norm;
     report.settled_rms_norm = m.settled_rms_norm;
     report.steps_to_settle = m.steps_to_settle;
-    if m.norm_at_switch.is_some() {
-        let v = crate::settle::verdict(decay.after(), predicted);
+    report.pre_exploration_rms_norm = counters.pre_exploration_rms();
+    if let Some(reason) = &counters.terminated {
+        report.settle = Some(crate::settle::terminated(decay.after(), reason));
+    } else if m.norm_at_switch.is_some() {
+        let v = crate::settle::verdict(decay.after(), predicted, counters.pre_exploration_rms());
         log(
             "estimator",
             &format!(
@@ -411,6 +443,7 @@ fn record_settle(
                 match v.verdict.as_str() {
                     "settled" => "settled",
                     "not_yet_settled" => "not yet settled",
+                    "not_settled" => "not settled",
                     _ => "settling unknown",
                 },
                 v.reason
