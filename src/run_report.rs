@@ -82,7 +82,7 @@ fn stabilized_verdict(
     let Some(rho) = rep.estimated_rho else {
         return ("unknown", "no gain was learned".into());
     };
-    if !(rho < 1.0) {
+    if rho.is_nan() || rho >= 1.0 {
         return (
             "not_stabilized",
             format!("the fit's own closed loop has rho {rho:.3} >= 1"),
