@@ -106,6 +106,7 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
             plant_timeout: Duration::from_secs_f64(cfg.plant_timeout_s),
             safety_bound: cfg.safety_bound,
             input_bound: cfg.input_bound,
+            input_limits: cfg.limits.input.clone(),
             inject_delay: (cfg.faults.controller_delay_us > 0).then_some((
                 cfg.faults.controller_delay_us * 1000,
                 cfg.faults.controller_delay_every,
@@ -153,7 +154,9 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
             settle_steps: cfg.settle_steps,
             lead_steps: cfg.estimator.lead_steps,
             switch_delay_steps: cfg.estimator.switch_delay_steps,
-            noise_floor: system.noise_std,
+            // Unset for an external plant: learned from its own states.
+            noise_floor: cfg.estimator.noise_std,
+            limits: cfg.limits.limits(),
             cost: (system.q.clone(), system.r.clone()),
             explicit_cost: cfg.has_explicit_system(),
             silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),

@@ -479,7 +479,7 @@ fn replay(file: PathBuf, common: LoopArgs, compare: Option<PathBuf>, json: bool)
     let rec = stabilizer::replay::Record::load(&file)?;
     let mut out = stabilizer::replay::replay(
         &rec,
-        cfg.learner_config(system.noise_std),
+        cfg.learner_config(cfg.estimator.noise_std.unwrap_or(system.noise_std)),
         cfg.estimator.strategy(),
         (&system.q, &system.r),
         cfg.seed,
@@ -487,6 +487,7 @@ fn replay(file: PathBuf, common: LoopArgs, compare: Option<PathBuf>, json: bool)
             cfg.estimator.lead_steps,
             (1e9 / cfg.rate_hz.max(1e-3)) as u64,
         ),
+        &cfg.limits.limits(),
     )?;
     let same = match &compare {
         Some(path) => {

@@ -39,6 +39,7 @@ struct Args {
     silent_ms: u64,
     max_steps: u64,
     protocol: u32,
+    domain: Option<String>,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -52,12 +53,14 @@ fn parse_args() -> Result<Args, String> {
         silent_ms: 500,
         max_steps: 1_000_000,
         protocol: PROTOCOL_VERSION,
+        domain: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().ok_or(format!("{flag} needs a value"));
         match flag.as_str() {
             "--loop" => a.loop_name = value()?,
+            "--domain" => a.domain = Some(value()?),
             "--rate-hz" => a.rate_hz = value()?.parse().map_err(|e| format!("--rate-hz: {e}"))?,
             "--noise" => a.noise = value()?.parse().map_err(|e| format!("--noise: {e}"))?,
             "--seed" => a.seed = value()?.parse().map_err(|e| format!("--seed: {e}"))?,
@@ -77,7 +80,7 @@ fn parse_args() -> Result<Args, String> {
             }
             "--help" | "-h" => {
                 println!(
-                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N] [--protocol 1|2]"
+                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N] [--protocol 1|2] [--domain NAME]"
                 );
                 std::process::exit(0);
             }
@@ -182,6 +185,10 @@ fn main() {
             std::process::exit(2);
         }
     };
+    if let Err(e) = stabilizer::transport::set_domain(args.domain.as_deref()) {
+        eprintln!("[external_plant] error: {e}");
+        std::process::exit(2);
+    }
     let mut cfg = PlantConfig::new(&args.loop_name, args.rate_hz);
     cfg.protocol = args.protocol;
     cfg.max_steps = Some(args.max_steps);

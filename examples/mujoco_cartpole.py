@@ -50,6 +50,7 @@ ap.add_argument("--max-steps", type=int, default=20_000, help="stop after this m
 ap.add_argument("--connect-timeout", type=float, default=30.0, help="seconds to wait for the service")
 ap.add_argument("--fall", action="store_true", help="do not terminate when the pole falls: let it lie on its stop")
 ap.add_argument("--report", help="write a JSON summary here at the end")
+ap.add_argument("--trace", help="write every step (state, input) to this CSV")
 args = ap.parse_args()
 
 
@@ -66,6 +67,9 @@ class CartPole:
         self.steps = 0
         self.steps_upright = 0
         self.fell_at = None
+        self.trace = open(args.trace, "w") if args.trace else None
+        if self.trace:
+            self.trace.write("step,cart,angle,cart_vel,angle_vel,u\n")
 
     def reset(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=args.seed)
@@ -76,6 +80,9 @@ class CartPole:
         data.qfrc_applied[:] = self.rng.normal(0.0, args.force_std, size=data.qfrc_applied.shape)
         obs, _, terminated, _, _ = self.env.step(np.clip(u, -3.0, 3.0).astype(np.float32))
         self.steps += 1
+        if self.trace:
+            self.trace.write(f"{self.steps},{','.join(f'{v:.6g}' for v in obs)},{float(u[0]):.6g}\n")
+            self.trace.flush()
         angle = abs(float(obs[1]))
         self.max_abs_angle = max(self.max_abs_angle, angle)
         if angle < ANGLE_LIMIT and self.fell_at is None:

@@ -9,11 +9,14 @@ cd "$(dirname "$0")/.."
 # release as the Rust crate, and numpy) and pytest, in a local venv. pip is
 # run as `python -m pip` (a copied venv's pip script may point elsewhere);
 # the package is reinstalled only when python/ changed.
-if ! .venv/bin/python -c "import iceoryx2, numpy, pytest" 2>/dev/null; then
-  echo "== creating .venv with iceoryx2, numpy, pytest (PyPI)"
+# The MuJoCo cart-pole tests need gymnasium[mujoco] (PyPI mujoco wheels
+# bundle the engine); they must run, not skip.
+if ! .venv/bin/python -c "import iceoryx2, numpy, pytest, gymnasium, mujoco" 2>/dev/null; then
+  echo "== creating .venv with iceoryx2, numpy, pytest, gymnasium[mujoco] (PyPI)"
   [ -x .venv/bin/python ] || python3 -m venv .venv
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy pytest
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy pytest "gymnasium[mujoco]>=1.0"
 fi
+export STABILIZER_REQUIRE_MUJOCO=1
 stamp=".venv/.stabilizer-plant.stamp"
 hash="$(find python -name '*.py' -o -name '*.toml' -o -name py.typed | LC_ALL=C sort | xargs cat | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$hash" ] || ! .venv/bin/python -c "import stabilizer_plant" 2>/dev/null; then

@@ -127,7 +127,8 @@ pub struct EstimatorSection {
     pub sigma: f64,
     pub horizon: usize,
     /// Steps between the estimator's first sample and the first episode
-    /// (0: automatic, 20 ms worth of steps, at least 10).
+    /// (0: automatic, 10 ms worth of steps, at least 2: an unstable plant
+    /// drifts under the zero input of the lead).
     pub lead_steps: u64,
     /// Steps from the last exploration sample to the learned gain's
     /// scheduled step (0: automatic, 2 ms worth of steps, at least 1).
@@ -137,6 +138,53 @@ pub struct EstimatorSection {
     pub fit: crate::learn::Estimator,
     pub commit: crate::learn::Commit,
     pub peak_bound: f64,
+    /// The plant's noise level (standard deviation of each component) the
+    /// learner's thresholds scale with. Unset: the built-in plant's
+    /// `noise_std`; for an external plant, learned from its states before
+    /// exploration ([`crate::learn::estimate_noise_floor`]).
+    pub noise_std: Option<f64>,
+}
+
+/// `[limits]` section: the plant's limits in its own units, per
+/// coordinate (0 or absent: none). The learner ends an exploration
+/// episode before a state limit is predicted to be crossed, the
+/// controller saturates its input at the input limits, and rows whose
+/// input was saturated are left out of the fit.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsSection {
+    /// `|x_j| <= state[j]`, one per state (or empty).
+    pub state: Vec<f64>,
+    /// `|u_i| <= input[i]`, one per input (or empty).
+    pub input: Vec<f64>,
+}
+
+impl LimitsSection {
+    /// The limits as the learner takes them.
+    pub fn limits(&self) -> crate::learn::Limits {
+        crate::learn::Limits {
+            state: self.state.clone(),
+            input: self.input.clone(),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (name, v) in [("state", &self.state), ("input", &self.input)] {
+            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                return Err(ConfigError::Invalid(format!(
+                    "[limits] {name} has {bad}; each limit must be a finite number >= 0 (0: no limit)"
+                )));
+            }
+            if v.len() > crate::protocol::MAX_STATES {
+                return Err(ConfigError::Invalid(format!(
+                    "[limits] {name} has {} entries; a loop carries at most {}",
+                    v.len(),
+                    crate::protocol::MAX_STATES
+                )));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl EstimatorSection {
@@ -167,6 +215,7 @@ impl Default for EstimatorSection {
             fit: crate::learn::Estimator::Pooled,
             commit: crate::learn::Commit::Confidence,
             peak_bound: crate::learn::DEFAULT_PEAK_BOUND,
+            noise_std: None,
         }
     }
 }
@@ -216,6 +265,7 @@ pub struct LoopConfig {
     pub plant_timeout_s: f64,
     pub system_file: Option<PathBuf>,
     pub estimator: EstimatorSection,
+    pub limits: LimitsSection,
     pub faults: FaultSection,
     /// Inline system (same keys as a system file).
     pub system: Option<toml::Table>,
@@ -241,6 +291,7 @@ impl Default for LoopConfig {
             plant_timeout_s: 30.0,
             system_file: None,
             estimator: EstimatorSection::default(),
+            limits: LimitsSection::default(),
             faults: FaultSection::default(),
             system: None,
         }
@@ -334,6 +385,14 @@ impl LoopConfig {
                 "give either [system] or system_file, not both".into(),
             ));
         }
+        if let Some(v) = self.estimator.noise_std
+            && !(v.is_finite() && v > 0.0)
+        {
+            return Err(ConfigError::Invalid(format!(
+                "[estimator] noise_std = {v} must be a finite number > 0 (leave it out to learn it from the plant's data)"
+            )));
+        }
+        self.limits.validate()?;
         Ok(())
     }
 

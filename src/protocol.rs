@@ -141,6 +141,28 @@ pub struct GainMsg {
     pub session: u64,
     /// `L[i][j]` at `l[i * p + j]`, i < r, j < p.
     pub l: [f64; MAX_STATES * MAX_INPUTS],
+    /// Exploration dither: the controller adds `dither_std[i] *
+    /// dither_normal(gain_id, step, i)` to input `i` (0: none). The
+    /// estimator computes the same numbers, so the fit knows the input.
+    pub dither_std: [f64; MAX_INPUTS],
+}
+
+/// The dither's standard normal number for input `i` at plant step
+/// `step` under gain `gain_id`: the same on every host and in every
+/// language (splitmix64 of the three, two uniforms, Box-Muller's cosine).
+pub fn dither_normal(gain_id: u64, step: u64, i: usize) -> f64 {
+    let mix = |z: u64| {
+        let z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        let z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let a = mix(gain_id ^ mix(step ^ mix(i as u64)));
+    let b = mix(a);
+    // Uniforms in (0, 1] and [0, 1) from the top 53 bits.
+    let u1 = ((a >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
+    let u2 = (b >> 11) as f64 / (1u64 << 53) as f64;
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
 }
 
 /// TelemetryMsg status: the input arrived before the deadline.
@@ -386,6 +408,7 @@ impl GainMsg {
             settle_steps,
             session,
             l: [0.0; MAX_STATES * MAX_INPUTS],
+            dither_std: [0.0; MAX_INPUTS],
         };
         m.l[..l.len()].copy_from_slice(l);
         m
@@ -399,6 +422,18 @@ impl GainMsg {
         }
         let l = &self.l[..p * r];
         check_finite("l", l)?;
+        check_finite("dither_std", &self.dither_std[..r])?;
+        if let Some((index, &value)) = self.dither_std[..r]
+            .iter()
+            .enumerate()
+            .find(|(_, d)| **d < 0.0)
+        {
+            return Err(ProtocolError::NonFinite {
+                what: "dither_std (negative)",
+                index,
+                value,
+            });
+        }
         Ok(l)
     }
 }
@@ -475,6 +510,33 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_dither_is_a_reproducible_standard_normal() {
+        assert_eq!(dither_normal(3, 10, 0), dither_normal(3, 10, 0));
+        assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 11, 0));
+        assert_ne!(dither_normal(3, 10, 0), dither_normal(4, 10, 0));
+        assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 10, 1));
+        let n = 40_000;
+        let v: Vec<f64> = (0..n).map(|s| dither_normal(17, s, 0)).collect();
+        let mean = v.iter().sum::<f64>() / n as f64;
+        let var = v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n as f64;
+        // 4 standard errors: 0.02 for the mean, 0.028 for the variance.
+        assert!(mean.abs() < 0.02, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.03, "variance {var}");
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn a_terminated_state_carries_its_reason_code() {
+        let f = terminated_flags(2);
+        assert_eq!(f & STATE_FLAG_STOP, STATE_FLAG_STOP);
+        assert_eq!(termination_code(f), Some(2));
+        assert_eq!(termination_code(STATE_FLAG_STOP), None);
+        assert_eq!(termination_code(terminated_flags(0)), Some(0));
+        assert!(termination_reason(2).contains("coordinate 1"));
+        assert!(termination_reason(0).contains("itself"));
+    }
+
+    #[test]
     fn layout_is_what_protocol_md_documents() {
         use std::mem::{align_of, size_of};
         assert_eq!(size_of::<Header>(), 32);
@@ -482,7 +544,7 @@ mod tests {
         assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
         assert_eq!(
             size_of::<GainMsg>(),
-            32 + 8 + 4 + 4 + 8 + 8 + 8 * MAX_STATES * MAX_INPUTS
+            32 + 8 + 4 + 4 + 8 + 8 + 8 * MAX_STATES * MAX_INPUTS + 8 * MAX_INPUTS
         );
         assert_eq!(align_of::<StateMsg>(), 8);
         assert_eq!(std::mem::offset_of!(StateMsg, x), 56);

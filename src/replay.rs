@@ -195,7 +195,9 @@ fn check_dims(rec: &Record, (q, r): (&DMatrix<f64>, &DMatrix<f64>)) -> Result<()
 /// Replays `rec` through the learner of `cfg` and `strategy` (bounded:
 /// [`BoundedCore`]; the paper's schedule: [`PaperCore`]) with cost
 /// `(q, r)` and the run's `seed`. `lead` is the paper schedule's lead on a
-/// restarted plant (the run's `lead_steps`, or 20 ms worth of steps).
+/// restarted plant (the run's `lead_steps`, or 10 ms worth of steps).
+/// `limits`: the run's `[limits]` (the bounded learner's episode ends,
+/// saturated rows and dither depend on them).
 pub fn replay(
     rec: &Record,
     cfg: LearnerConfig,
@@ -203,13 +205,17 @@ pub fn replay(
     (q, r): (&DMatrix<f64>, &DMatrix<f64>),
     seed: u64,
     lead: u64,
+    limits: &crate::learn::Limits,
 ) -> Result<ReplayResult, ReplayError> {
     check_dims(rec, (q, r))?;
     if strategy.exploration == Exploration::Paper {
         return replay_paper(rec, cfg, strategy.estimator, (q, r), seed, lead);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let learner = BoundedLearner::new(cfg, strategy, q, r, &mut rng)?;
+    let mut learner = BoundedLearner::new(cfg, strategy, q, r, &mut rng)?;
+    learner.set_limits(limits.clone())?;
+    // As the live estimator: a decision lands after a switch delay of 1.
+    learner.set_lookahead(2);
     // The run's first gain id (the estimator's id base) is the smallest
     // one the plant applied; apply steps only tag the gains sent.
     let base = rec
@@ -584,7 +590,16 @@ mod tests {
             let rec = Record::parse(&csv, Path::new("mem.csv")).unwrap();
             let sys = System::paper();
             let cfg = *live.learner().config();
-            let out = replay(&rec, cfg, Strategy::safe(), (&sys.q, &sys.r), seed, 10).unwrap();
+            let out = replay(
+                &rec,
+                cfg,
+                Strategy::safe(),
+                (&sys.q, &sys.r),
+                seed,
+                10,
+                &Default::default(),
+            )
+            .unwrap();
             let c = live
                 .learner()
                 .commitment()
@@ -647,6 +662,7 @@ mod tests {
             (&sys.q, &sys.r),
             1,
             10,
+            &Default::default(),
         )
         .unwrap_err()
         .to_string();

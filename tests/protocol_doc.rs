@@ -57,7 +57,7 @@ fn the_documented_layouts_are_the_rust_definitions() {
         ("StabilizerHeader", layout!(Header; version: "u32", p: "u32", r: "u32", flags: "u32", step: "u64", timestamp_ns: "u64")),
         ("StabilizerState", layout!(StateMsg; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64", x: states)),
         ("StabilizerInput", layout!(InputMsg; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32", u: inputs)),
-        ("StabilizerGain", layout!(GainMsg; header: "Header", gain_id: "u64", kind: "u32", episode: "u32", settle_steps: "u64", session: "u64", l: gains)),
+        ("StabilizerGain", layout!(GainMsg; header: "Header", gain_id: "u64", kind: "u32", episode: "u32", settle_steps: "u64", session: "u64", l: gains, dither_std: inputs)),
         ("StabilizerTelemetry", layout!(TelemetryMsg; header: "Header", session: "u64", latency_ns: "u64", status: "u32", reserved: "u32", resolved_steps: "u64", skipped_ticks: "u64")),
     ]
     .into_iter()

@@ -106,7 +106,7 @@ class InputMsg(ctypes.Structure):
 
 
 class GainMsg(ctypes.Structure):
-    """``StabilizerGain``: estimator -> controller (2112 bytes)."""
+    """``StabilizerGain``: estimator -> controller (2240 bytes)."""
 
     _fields_ = [
         ("header", Header),
@@ -116,6 +116,7 @@ class GainMsg(ctypes.Structure):
         ("settle_steps", ctypes.c_uint64),
         ("session", ctypes.c_uint64),
         ("l", ctypes.c_double * (MAX_STATES * MAX_INPUTS)),
+        ("dither_std", ctypes.c_double * MAX_INPUTS),
     ]
 
     @staticmethod
@@ -203,5 +204,5 @@ class ServiceNames:
         )
 
 
-for _cls, _size in ((Header, 32), (StateMsg, 184), (InputMsg, 184), (GainMsg, 2112), (TelemetryMsg, 72)):
+for _cls, _size in ((Header, 32), (StateMsg, 184), (InputMsg, 184), (GainMsg, 2240), (TelemetryMsg, 72)):
     assert ctypes.sizeof(_cls) == _size and ctypes.alignment(_cls) == 8, _cls

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from stabilizer_plant import LinearPlant, PlantError, run
+from stabilizer_plant import LinearPlant, PlantError, Terminated, run
 
 from conftest import REPO, python_plant
 
@@ -61,6 +61,33 @@ def test_an_object_plant_in_this_process_reports_what_the_service_saw(service) -
     assert summary.steps_with_learned_gain > 0
     assert summary.final_norm < 0.5
     assert summary.peak_norm > 1e3 * summary.final_norm
+
+
+class FallingPlant(LinearPlant):
+    """Terminates itself at step 120, in the middle of exploration."""
+
+    def __init__(self) -> None:
+        super().__init__(A, B, noise_std=0.01, seed=5)
+        self.steps = 0
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        self.steps += 1
+        x = super().step(u)
+        if self.steps == 120:
+            raise Terminated("x[2] left its range", state=x, code=3)
+        return x
+
+
+def test_a_plant_that_terminates_is_plant_terminated_and_never_stabilized(service) -> None:
+    svc = service()
+    summary = run(FallingPlant(), rate_hz=400, loop=svc.loop, verbose=False)
+    v, err = svc.finish()
+    assert summary.outcome == "terminated" and summary.termination_reason == "x[2] left its range"
+    assert v["outcome"] == "plant_terminated", err
+    assert v["stabilized"] is False and v["verdict"] == "not_stabilized", err
+    assert "state coordinate 2 crossed its limit" in v["verdict_reason"], err
+    assert v["controller"]["outcome"] == "plant_terminated"
+    assert v["estimator"]["terminated"] == "state coordinate 2 crossed its limit"
 
 
 def test_a_protocol_1_plant_is_answered_without_telemetry(service) -> None:

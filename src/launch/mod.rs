@@ -130,6 +130,11 @@ pub fn run_prepared(opts: &RunOptions, prepared: Prepared) -> Result<RunReport, 
     // One config file for all three children: the same loop, system and seed.
     let mut child_cfg = cfg.clone();
     child_cfg.system_file = None;
+    if !opts.external_plant && child_cfg.estimator.noise_std.is_none() {
+        // The built-in plant's noise is its system's; an external plant's
+        // is learned from its own states unless configured.
+        child_cfg.estimator.noise_std = Some(system.noise_std);
+    }
     child_cfg.system = if opts.external_plant && !cfg.has_explicit_system() {
         // The external plant's dimensions decide; the estimator uses Q = I, R = I.
         None

@@ -45,6 +45,29 @@ impl BoundedLearner {
         }
         let (theta, sol) = self.fit().ok()?;
         let q = self.confidence_rho(&theta, &sol.l)?;
-        (q < self.strategy.margin).then(|| self.commit_with(t, theta, sol, Some(q)))
+        self.confident(q, &theta, &sol.l)
+            .then(|| self.commit_with(t, theta, sol, Some(q)))
+    }
+
+    /// The margin the quantile must be below: the strategy's, or for a
+    /// plant whose learned closed loop is itself slow (estimated rho above
+    /// it: a slow mode the cost does not speed up, as a cart-pole's cart),
+    /// three quarters of the way from the estimate to 1: the fit's
+    /// uncertainty may use at most that much of the distance to
+    /// instability, a quarter of it stays as margin.
+    pub fn confidence_margin(&self, estimated_rho: f64) -> f64 {
+        if estimated_rho.is_finite() && estimated_rho < 1.0 {
+            self.strategy
+                .margin
+                .max(estimated_rho + 0.75 * (1.0 - estimated_rho))
+        } else {
+            self.strategy.margin
+        }
+    }
+
+    /// The quantile `q` of the sampled rho is confident for gain `l` of
+    /// the fit `theta`.
+    pub(super) fn confident(&self, q: f64, theta: &DMatrix<f64>, l: &DMatrix<f64>) -> bool {
+        q < self.confidence_margin(self.estimated_rho(theta, l))
     }
 }

@@ -80,6 +80,9 @@ impl BoundedLearner {
             last_confidence: None,
             commitment: None,
             failure: None,
+            limits: Limits::default(),
+            lookahead: 1,
+            noise_learned: false,
         };
         match me.start_episode() {
             Decision::Apply(_) if me.phase != Phase::FitFailed => Ok(me),
@@ -220,8 +223,21 @@ impl BoundedLearner {
         applied: usize,
         x_next: &ScaledVec,
     ) -> Decision {
+        self.observe_dithered(t, x, applied, &[], x_next)
+    }
+
+    /// [`Self::observe`] for a pair whose input was `G x(t) + dither`
+    /// (`dither`: the values added at `t`, empty for none).
+    pub fn observe_dithered(
+        &mut self,
+        t: u64,
+        x: &ScaledVec,
+        applied: usize,
+        dither: &[f64],
+        x_next: &ScaledVec,
+    ) -> Decision {
         let p = self.p;
-        let Some(g) = self.gains.get_mut(applied) else {
+        let Some(g) = self.gains.get(applied) else {
             self.counts.unknown_gain += 1;
             return Decision::Keep;
         };
@@ -232,7 +248,39 @@ impl BoundedLearner {
             self.counts.dropped_nonfinite += 1;
             return Decision::Keep;
         }
-        // Row 2^e [x_m, u_m | y_m] with e = x's exponent.
+        if !self.fit_row(x, applied, dither, x_next) {
+            return Decision::Keep;
+        }
+        if applied != self.current || self.is_done() {
+            return Decision::Keep;
+        }
+        self.seg_rows += 1;
+        // Beyond f64 is far past any limit.
+        let near_limit = !self.limits.state.is_empty()
+            && match (x.to_plain(), x_next.to_plain()) {
+                (Some(a), Some(b)) => self.near_limit(&a, &b),
+                _ => true,
+            };
+        match self.phase {
+            Phase::Exploring { .. } => self.explored_row(t, x_next.log2_norm(), near_limit),
+            Phase::Recovering => self.recovery_row(t, x_next.log2_norm(), near_limit),
+            Phase::Learned | Phase::FitFailed => Decision::Keep,
+        }
+    }
+
+    /// Adds the pair's row `2^e [x_m, u_m | y_m]` (e = x's exponent) to the
+    /// pooled fit and gain `applied`'s own, unless the input was at a limit
+    /// (the plant applied a clipped one, which the row would misstate:
+    /// counted, not fitted). `false`: the row could not be taken (not
+    /// finite), the pair is dropped.
+    fn fit_row(
+        &mut self,
+        x: &ScaledVec,
+        applied: usize,
+        dither: &[f64],
+        x_next: &ScaledVec,
+    ) -> bool {
+        let (p, r) = (self.p, self.r);
         let e = x.exp();
         let shift = x_next.exp() - e;
         let y: Vec<f64> = x_next
@@ -241,74 +289,89 @@ impl BoundedLearner {
             .map(|v| scale_pow2(*v, shift))
             .collect();
         let xm = x.mantissa();
-        let mut z = Vec::with_capacity(p + self.r);
+        let g = &self.gains[applied];
+        let mut z = Vec::with_capacity(p + r);
         z.extend_from_slice(xm);
-        for i in 0..self.r {
-            z.push((0..p).map(|j| g.gain[(i, j)] * xm[j]).sum());
+        for i in 0..r {
+            let d = dither.get(i).map_or(0.0, |d| scale_pow2(*d, -e));
+            z.push((0..p).map(|j| g.gain[(i, j)] * xm[j]).sum::<f64>() + d);
         }
+        let u_true: Vec<f64> = z[p..].iter().map(|v| scale_pow2(*v, e)).collect();
+        if self.limits.saturates(&u_true) {
+            self.counts.saturated += 1;
+            return true;
+        }
+        let g = &mut self.gains[applied];
         if self.pooled.add_row(&z, &y, e).is_err() || g.fit.add_row(xm, &y, e).is_err() {
             self.counts.dropped_nonfinite += 1;
+            return false;
+        }
+        true
+    }
+
+    /// A row under the current exploration gain (`lx` = log2 ||x(t+1)||):
+    /// the episode ends at the peak bound, before a state limit, at its
+    /// row cap or at the deadline.
+    fn explored_row(&mut self, t: u64, lx: f64, near_limit: bool) -> Decision {
+        let end = (self.seg_rows >= self.min_rows() && lx > self.bound_log2())
+            || near_limit
+            || self.seg_rows >= self.episode_cap()
+            || t + 1 >= self.deadline;
+        if !end {
             return Decision::Keep;
         }
-        if applied != self.current || self.is_done() {
-            return Decision::Keep;
+        if near_limit {
+            self.counts.limit_stops += 1;
         }
-        self.seg_rows += 1;
-        let lx = x_next.log2_norm();
-        match self.phase {
-            Phase::Exploring { .. } => {
-                let end = (self.seg_rows >= self.min_rows() && lx > self.bound_log2())
-                    || self.seg_rows >= self.episode_cap()
-                    || t + 1 >= self.deadline;
-                if !end {
-                    return Decision::Keep;
-                }
-                self.counts.episodes += 1;
-                self.after_episode(t)
-            }
-            Phase::Recovering => {
-                if t + 1 >= self.deadline {
-                    return self.commit(t);
-                }
-                if lx <= self.recovery_level().log2() {
-                    // Recovered: the moment to check the confidence (once
-                    // per recovery, so the checks are few and each has the
-                    // recovery's data in).
-                    if self.strategy.commit == Commit::Confidence
-                        && let Some(d) = self.try_confident(t)
-                    {
-                        return d;
-                    }
-                    return self.start_episode();
-                }
-                if self.seg_rows >= 2 && lx > self.rec_min_log2 + 1.0 {
-                    // The state doubled under this recovery gain: refit with
-                    // the recovery data in and retry with the new gain.
-                    self.counts.refits += 1;
-                    if let Ok((_, sol)) = self.fit() {
-                        return self.issue_recovery(sol.l);
-                    }
-                }
-                if self.seg_rows % self.recovery_stall() == 0 {
-                    // The gain holds the state but has not brought it down
-                    // to the recovery level: its rows are in the fit now.
-                    // The confident commit checks again; otherwise refit
-                    // with them and retry (the same gain would hover on).
-                    if self.strategy.commit == Commit::Confidence
-                        && let Some(d) = self.try_confident(t)
-                    {
-                        return d;
-                    }
-                    self.counts.refits += 1;
-                    if let Ok((_, sol)) = self.fit() {
-                        return self.issue_recovery(sol.l);
-                    }
-                }
-                self.rec_min_log2 = self.rec_min_log2.min(lx);
-                Decision::Keep
-            }
-            Phase::Learned | Phase::FitFailed => Decision::Keep,
+        self.counts.episodes += 1;
+        self.after_episode(t)
+    }
+
+    /// A row under the current recovery gain: recovered (then the
+    /// confidence check, or the next episode), a refit when the state
+    /// doubled or heads for a state limit, a re-judged stall.
+    fn recovery_row(&mut self, t: u64, lx: f64, near_limit: bool) -> Decision {
+        if t + 1 >= self.deadline {
+            return self.commit(t);
         }
+        if lx <= self.recovery_level().log2() {
+            // Recovered: the moment to check the confidence (once per
+            // recovery, so the checks are few and each has the recovery's
+            // data in).
+            if self.strategy.commit == Commit::Confidence
+                && let Some(d) = self.try_confident(t)
+            {
+                return d;
+            }
+            return self.start_episode();
+        }
+        let heading_for_a_limit = near_limit && lx > self.rec_min_log2;
+        if (self.seg_rows >= 2 && lx > self.rec_min_log2 + 1.0) || heading_for_a_limit {
+            // The state doubled under this recovery gain (or grows toward a
+            // state limit): refit with the recovery data in and retry with
+            // the new gain.
+            self.counts.refits += 1;
+            if let Ok((_, sol)) = self.fit() {
+                return self.issue_recovery(sol.l);
+            }
+        }
+        if self.seg_rows % self.recovery_stall() == 0 {
+            // The gain holds the state but has not brought it down to the
+            // recovery level: its rows are in the fit now. The confident
+            // commit checks again; otherwise refit with them and retry (the
+            // same gain would hover on).
+            if self.strategy.commit == Commit::Confidence
+                && let Some(d) = self.try_confident(t)
+            {
+                return d;
+            }
+            self.counts.refits += 1;
+            if let Ok((_, sol)) = self.fit() {
+                return self.issue_recovery(sol.l);
+            }
+        }
+        self.rec_min_log2 = self.rec_min_log2.min(lx);
+        Decision::Keep
     }
 
     pub(super) fn after_episode(&mut self, t: u64) -> Decision {
@@ -325,7 +388,7 @@ impl BoundedLearner {
             }
             Commit::Schedule => {}
         }
-        if self.counts.episodes >= min_episodes(self.p, self.r)
+        if self.counts.episodes >= self.episodes_before_recovery()
             && let Ok((_, sol)) = self.fit()
         {
             self.counts.recoveries += 1;
@@ -340,10 +403,16 @@ impl BoundedLearner {
         gain: DMatrix<f64>,
         episode: Option<usize>,
     ) -> Decision {
+        let dither_std = if kind == GainKind::Exploration {
+            self.dither_std()
+        } else {
+            Vec::new()
+        };
         self.gains.push(IssuedGain {
             kind,
             gain,
             episode,
+            dither_std,
             fit: OnlineLs::new(self.p, self.p),
         });
         self.current = self.gains.len() - 1;
@@ -352,6 +421,7 @@ impl BoundedLearner {
     }
 
     pub(super) fn issue_recovery(&mut self, l: DMatrix<f64>) -> Decision {
+        self.adapt_noise_floor();
         self.phase = Phase::Recovering;
         self.rec_min_log2 = f64::INFINITY;
         self.issue(GainKind::Recovery, l, None)
@@ -381,9 +451,10 @@ impl BoundedLearner {
         let grow = self.growth_floor();
         let mut best: Option<(f64, DMatrix<f64>)> = None;
         let mut slow = 0;
+        let scale = self.exploration_scale();
         let gain = loop {
             let gain = match self.cfg.method {
-                Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |_, _| normal()),
+                Method::Sf | Method::Ce => DMatrix::from_fn(r, p, |i, _| scale[i] * normal()),
                 Method::Sp => {
                     let mut found = None;
                     for _ in 0..MAX_REDRAWS {
@@ -437,12 +508,13 @@ impl BoundedLearner {
     ) -> Decision {
         let estimated_rho = self.estimated_rho(&theta, &sol.l);
         let l = sol.l.clone();
+        let margin = self.confidence_margin(estimated_rho);
         self.commitment = Some(Commitment {
             theta_hat: theta,
             lqr: sol,
             estimated_rho,
             confidence_rho: confidence,
-            confident: confidence.is_some_and(|q| q < self.strategy.margin),
+            confident: confidence.is_some_and(|q| q < margin),
             step: t,
             rows: self.pooled.rows(),
         });
@@ -462,7 +534,7 @@ impl BoundedLearner {
                     Estimator::Pooled => self.confidence_rho(&theta, &sol.l),
                     Estimator::TwoStage => None,
                 };
-                let confident = confidence.is_some_and(|q| q < self.strategy.margin);
+                let confident = confidence.is_some_and(|q| self.confident(q, &theta, &sol.l));
                 if self.strategy.commit == Commit::Confidence && !confident && can_extend {
                     return self.extend();
                 }

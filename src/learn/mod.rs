@@ -51,12 +51,17 @@
 
 mod confidence;
 mod explore;
+mod limits;
 mod pooled;
 mod restore;
 mod strategy;
 #[cfg(test)]
 mod tests;
 
+pub use limits::{
+    DITHER_FRACTION, EPISODE_LIMIT_FRACTION, FIRST_EPISODES_LIMIT_FRACTION, Limits,
+    estimate_noise_floor,
+};
 pub use strategy::{Commit, DEFAULT_PEAK_BOUND, Estimator, Exploration, Strategy};
 
 use nalgebra::DMatrix;
@@ -89,6 +94,10 @@ pub struct IssuedGain {
     pub gain: DMatrix<f64>,
     /// Exploration episode number (Exploration only).
     pub episode: Option<usize>,
+    /// Per input: the dither added on top of `gain x` (exploration only;
+    /// empty: none): `dither_std[i] * protocol::dither_normal(..)`.
+    #[serde(default)]
+    pub dither_std: Vec<f64>,
     /// `D = A + B L` of this gain, for the two-stage estimator.
     fit: OnlineLs,
 }
@@ -174,6 +183,13 @@ pub struct Counts {
     pub dropped_nonfinite: usize,
     /// Pairs whose gain id the learner never issued (not fitted).
     pub unknown_gain: usize,
+    /// Pairs whose input was at an input limit (the plant clipped it):
+    /// not fitted.
+    #[serde(default)]
+    pub saturated: usize,
+    /// Exploration episodes ended early because a state limit was near.
+    #[serde(default)]
+    pub limit_stops: usize,
     pub confidence_checks: usize,
 }
 
@@ -204,6 +220,15 @@ pub struct BoundedLearner {
     last_confidence: Option<f64>,
     commitment: Option<Commitment>,
     failure: Option<String>,
+    /// The plant's limits ([`BoundedLearner::set_limits`]).
+    #[serde(default)]
+    limits: Limits,
+    /// Steps the limit check looks ahead ([`BoundedLearner::set_lookahead`]).
+    #[serde(default)]
+    lookahead: u32,
+    /// The noise level was learned (it follows the fit's residuals).
+    #[serde(default)]
+    noise_learned: bool,
 }
 
 /// An `f64` that may be `+inf` in JSON (which has no infinity): written as

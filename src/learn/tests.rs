@@ -336,3 +336,122 @@ fn strategies_parse_and_invalid_combinations_are_refused() {
     assert!(Strategy::safe().validate().is_ok());
     assert!(Strategy::paper().validate().is_ok());
 }
+
+/// A scalar unstable plant `x(t+1) = 1.3 x + u + w` (w ~ N(0, 0.01^2))
+/// under the learner's gains with the dither the controller would add;
+/// returns the learner and the largest |x| seen while exploring.
+fn drive_limited(limits: Limits, steps: u64, seed: u64) -> (BoundedLearner, f64) {
+    let q = DMatrix::from_element(1, 1, 1.0);
+    let r = DMatrix::from_element(1, 1, 1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let c = LearnerConfig {
+        episodes: 2,
+        noise_floor: 0.01,
+        ..cfg(200)
+    };
+    let mut l = BoundedLearner::new(c, Strategy::safe(), &q, &r, &mut rng).unwrap();
+    l.set_limits(limits).unwrap();
+    l.set_lookahead(2);
+    let mut x = 0.01;
+    let mut id = l.current();
+    let mut peak: f64 = 0.0;
+    for t in 0..steps {
+        let g = &l.gains()[id];
+        let d = g
+            .dither_std
+            .first()
+            .map_or(0.0, |s| s * crate::protocol::dither_normal(id as u64, t, 0));
+        let mut u = g.gain[(0, 0)] * x + d;
+        l.limits().clip_input(std::slice::from_mut(&mut u));
+        let w: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+        let next = 1.3 * x + u + 0.01 * w;
+        if g.kind == GainKind::Exploration {
+            peak = peak.max(next.abs());
+        }
+        let dv: Vec<f64> = if d != 0.0 { vec![d] } else { vec![] };
+        let decision = l.observe_dithered(
+            t,
+            &ScaledVec::from_plain(&[x]),
+            id,
+            &dv,
+            &ScaledVec::from_plain(&[next]),
+        );
+        if let Decision::Apply(new) = decision {
+            id = new;
+        }
+        x = next;
+        if l.is_done() {
+            break;
+        }
+    }
+    (l, peak)
+}
+
+#[test]
+fn a_state_limit_ends_exploration_before_it_is_crossed() {
+    // |x| <= 0.1: the peak bound (1000 x 0.01 = 10) alone would let the
+    // state grow a hundredfold past it.
+    let limits = Limits {
+        state: vec![0.1],
+        input: vec![],
+    };
+    for seed in 0..10 {
+        let (l, peak) = drive_limited(limits.clone(), 400, seed);
+        assert!(l.counts().limit_stops > 0, "seed {seed}: {:?}", l.counts());
+        assert!(peak < 0.1, "seed {seed}: exploration reached |x| = {peak}");
+    }
+}
+
+#[test]
+fn rows_with_a_saturated_input_are_not_fitted_and_limits_bring_dither() {
+    let q = DMatrix::from_element(1, 1, 1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let c = LearnerConfig {
+        episodes: 2,
+        noise_floor: 0.01,
+        ..cfg(200)
+    };
+    let mut l = BoundedLearner::new(c, Strategy::safe(), &q, &q, &mut rng).unwrap();
+    l.set_limits(Limits {
+        state: vec![],
+        input: vec![0.05],
+    })
+    .unwrap();
+    // Every exploration gain carries a dither of a tenth of the limit, and
+    // its gain is scaled to the input limit: tiny for a state near the
+    // noise level, past the limit at |x| = 1e4.
+    let g = l.gains()[0].clone();
+    assert_eq!(g.dither_std, vec![DITHER_FRACTION * 0.05]);
+    let k = g.gain[(0, 0)];
+    assert!(k.abs() < 0.05 / 10.0, "{k}");
+    let big = 1e4_f64.max(2.0 * 0.05 / k.abs());
+    let (x, y) = (
+        ScaledVec::from_plain(&[big]),
+        ScaledVec::from_plain(&[0.01]),
+    );
+    let _ = l.observe_dithered(0, &x, 0, &[0.0], &y);
+    assert_eq!(l.counts().saturated, 1, "{:?}", l.counts());
+    assert_eq!(l.rows(), 0, "a saturated row is not fitted");
+    // Within the limit: fitted.
+    let (x, y) = (
+        ScaledVec::from_plain(&[0.01]),
+        ScaledVec::from_plain(&[0.013]),
+    );
+    let _ = l.observe_dithered(1, &x, 0, &[0.001], &y);
+    assert_eq!(l.rows(), 1);
+}
+
+#[test]
+fn the_confidence_margin_leaves_a_quarter_of_the_way_to_instability() {
+    let sys = System::paper();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let l = BoundedLearner::new(cfg(200), Strategy::safe(), &sys.q, &sys.r, &mut rng).unwrap();
+    let m = l.strategy().margin;
+    assert_eq!(
+        l.confidence_margin(0.5),
+        m,
+        "a fast loop keeps the strategy's margin"
+    );
+    assert!((l.confidence_margin(0.96) - 0.99).abs() < 1e-12);
+    assert_eq!(l.confidence_margin(f64::INFINITY), m);
+}

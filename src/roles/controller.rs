@@ -86,6 +86,8 @@ impl GainKernel {
 struct Gain {
     id: u64,
     kind: u32,
+    /// Per input: the exploration dither (empty: none).
+    dither_std: Vec<f64>,
     episode: u32,
     apply_from: u64,
     settle_steps: u64,
@@ -150,6 +152,9 @@ pub struct ControllerOptions {
     pub safety_bound: f64,
     /// Stop ("diverged", sending a final zero input) when ||u|| would exceed this.
     pub input_bound: f64,
+    /// `|u_i| <= input_limits[i]` (0 or absent: none): the input is
+    /// saturated there, as the plant would clip it (`[limits] input`).
+    pub input_limits: Vec<f64>,
     /// Fault injection: delay the input of every `.1`-th state by `.0` ns.
     pub inject_delay: Option<(u64, u64)>,
     /// What `--rt` set up (applied before the loop started).
@@ -256,6 +261,7 @@ impl Reply {
 pub struct ControllerCore {
     safety_bound: f64,
     input_bound: f64,
+    input_limits: Vec<f64>,
     pending: Vec<Gain>,
     current: Option<Gain>,
     dims: Option<(usize, usize)>,
@@ -276,6 +282,7 @@ impl ControllerCore {
         ControllerCore {
             safety_bound,
             input_bound,
+            input_limits: Vec::new(),
             pending: Vec::new(),
             current: None,
             dims: None,
@@ -289,6 +296,11 @@ impl ControllerCore {
             plant_restarts: 0,
             final_step: None,
         }
+    }
+
+    /// Saturates every input at these limits (0: none).
+    pub fn set_input_limits(&mut self, limits: Vec<f64>) {
+        self.input_limits = limits;
     }
 
     /// Gains known and not yet applied.
@@ -325,9 +337,15 @@ impl ControllerCore {
             return Ok(false); // scheduled for another plant session
         }
         let (p, r) = (g.header.p as usize, g.header.r as usize);
+        let dither_std = if g.dither_std[..r].iter().any(|d| *d > 0.0) {
+            g.dither_std[..r].to_vec()
+        } else {
+            Vec::new()
+        };
         self.pending.push(Gain {
             id: g.gain_id,
             kind: g.kind,
+            dither_std,
             episode: g.episode,
             apply_from: g.header.step,
             settle_steps: g.settle_steps,
@@ -498,6 +516,14 @@ impl ControllerCore {
         match &self.current {
             Some(g) => {
                 g.kernel.apply(x, &mut reply.u[..reply.r]);
+                for (i, (u, d)) in reply.u.iter_mut().zip(&g.dither_std).enumerate() {
+                    *u += d * crate::protocol::dither_normal(g.id, reply.step, i);
+                }
+                for (u, l) in reply.u[..reply.r].iter_mut().zip(&self.input_limits) {
+                    if *l > 0.0 {
+                        *u = u.clamp(-l, *l);
+                    }
+                }
                 reply.gain_id = g.id;
                 if g.kind == GAIN_KIND_LEARNED {
                     reply.flags |= INPUT_FLAG_LEARNED;
@@ -768,6 +794,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         ),
     );
     let mut core = ControllerCore::new(opts.safety_bound, opts.input_bound);
+    core.set_input_limits(opts.input_limits.clone());
     let mut rejects = RateLimitedLog::default();
     // A controller (re)started while an estimator runs takes the gain
     // schedule from the gain history before it answers its first state, so
@@ -921,6 +948,27 @@ mod tests {
 
     fn gain(id: u64, kind: u32, from: u64, l: &[f64]) -> GainMsg {
         GainMsg::new(Header::new(2, 1, from, 5, 0), id, kind, 0, 3, SESSION, l)
+    }
+
+    #[test]
+    fn inputs_are_dithered_as_the_gain_says_and_saturated_at_the_limits() {
+        let mut core = ControllerCore::new(f64::INFINITY, f64::INFINITY);
+        core.set_input_limits(vec![0.5]);
+        let mut g = gain(7, GAIN_KIND_EXPLORATION, 0, &[1.0, 0.0]);
+        g.dither_std[0] = 0.1;
+        assert_eq!(core.on_gain(&g, 1), Ok(true));
+        let r = answer(&mut core, &state(0, &[0.2, 0.0], 0));
+        let want = 0.2 + 0.1 * crate::protocol::dither_normal(7, 0, 0);
+        assert!(
+            (r.u[0] - want.clamp(-0.5, 0.5)).abs() < 1e-15,
+            "{} vs {want}",
+            r.u[0]
+        );
+        // Far past the limit: saturated.
+        let r = answer(&mut core, &state(1, &[40.0, 0.0], 0));
+        assert_eq!(r.u[0], 0.5);
+        let r = answer(&mut core, &state(2, &[-40.0, 0.0], 0));
+        assert_eq!(r.u[0], -0.5);
     }
 
     fn answer(core: &mut ControllerCore, s: &StateMsg) -> Reply {

@@ -68,6 +68,15 @@ pub struct BoundedCore {
     lead: u64,
     /// The last state processed (the first half of the next pair).
     last: Option<LastState>,
+    /// The noise level is learned: the states seen so far before the
+    /// first exploration pair (`None` once it is set, or when it was
+    /// configured).
+    #[serde(default)]
+    noise_states: Option<Vec<Vec<f64>>>,
+    /// Where the learner's noise level came from: `configured`,
+    /// `learned`, or `default` (learning found no noise to learn from).
+    #[serde(default)]
+    noise_source: String,
 }
 
 impl BoundedCore {
@@ -95,6 +104,8 @@ impl BoundedCore {
             final_scheduled: None,
             lead: MIN_LEAD_STEPS,
             last: None,
+            noise_states: None,
+            noise_source: "configured".into(),
         };
         let g = core.wire(core.learner.current(), start);
         (core, g)
@@ -107,6 +118,69 @@ impl BoundedCore {
     /// A new plant session's gain applies `lead` steps after its first state.
     pub fn set_lead(&mut self, lead: u64) {
         self.lead = lead;
+    }
+
+    /// Learn the noise level from the states before the first exploration
+    /// pair ([`crate::learn::estimate_noise_floor`]) instead of the
+    /// configured one.
+    pub fn learn_noise(&mut self) {
+        self.noise_states = Some(Vec::new());
+    }
+
+    /// Before exploration: keeps the state for the noise estimate; at the
+    /// first pair under a learner's gain, sets the learner's noise level
+    /// from them and logs the thresholds it implies.
+    fn note_for_noise(&mut self, msg: &StateMsg, p: usize) {
+        if self.noise_states.is_none() {
+            return;
+        }
+        let explored = self.learner_id(msg.applied_gain_id).is_some();
+        let Some(states) = self.noise_states.as_mut() else {
+            return;
+        };
+        if !explored {
+            states.push(msg.x[..p].to_vec());
+            return;
+        }
+        let n = states.len();
+        let learned = crate::learn::estimate_noise_floor(states);
+        self.noise_states = None;
+        self.noise_source = "default".into();
+        match learned.map(|v| self.learner.set_noise_floor(v)) {
+            Some(Ok(())) => {
+                self.noise_source = "learned".into();
+                log("estimator", &self.thresholds(&format!("learned from the {n} states before exploration")));
+            }
+            _ => log(
+                "estimator",
+                &self.thresholds(&format!(
+                    "the {n} states before exploration showed no noise to learn from: the configured level is kept"
+                )),
+            ),
+        }
+    }
+
+    /// The learner's thresholds in the plant's units, in words.
+    pub fn thresholds(&self, source: &str) -> String {
+        let l = &self.learner;
+        let nf = l.config().noise_floor;
+        let lim = l.limits();
+        let limits = if lim.is_empty() {
+            "no state or input limits".to_string()
+        } else {
+            format!(
+                "state limits {:?} (episodes end before {:.0} % of one is predicted), input limits {:?} (saturated rows are not fitted)",
+                lim.state,
+                100.0 * crate::learn::EPISODE_LIMIT_FRACTION,
+                lim.input
+            )
+        };
+        format!(
+            "noise level {nf:.3e} per coordinate ({source}): episodes end past ||x|| = {:.3e} (peak bound {:.0e} x noise), recovered below ||x|| = {:.3e}; {limits}",
+            l.strategy().peak_bound * nf,
+            l.strategy().peak_bound,
+            l.recovery_level()
+        )
     }
 
     /// Wire id of learner gain 0 in this session.
@@ -208,6 +282,7 @@ impl BoundedCore {
             session: self.session,
             settle_steps: if final_gain { self.settle_steps } else { 0 },
             l: row_major(&g.gain),
+            dither_std: g.dither_std.clone(),
         }
     }
 
@@ -258,7 +333,14 @@ impl BoundedCore {
         }
         let xa = ScaledVec::from_plain(x);
         let xb = ScaledVec::from_plain(x_next);
-        match self.learner.observe(t, &xa, id, &xb) {
+        // The dither the controller added to u(step) under this gain.
+        let dither: Vec<f64> = self.learner.gains()[id]
+            .dither_std
+            .iter()
+            .enumerate()
+            .map(|(i, d)| d * crate::protocol::dither_normal(applied, step, i))
+            .collect();
+        match self.learner.observe_dithered(t, &xa, id, &dither, &xb) {
             Decision::Keep => (PairUse::Fitted, None),
             Decision::Apply(new) => {
                 let apply = step + 1 + self.switch_delay;
@@ -395,19 +477,30 @@ impl EstimatorCore for BoundedCore {
             );
             return Ok((core, vec![g]));
         }
-        let cfg = o.learner_config();
+        let mut cfg = o.learner_config();
+        if o.noise_floor.is_none() {
+            // Until the states before exploration tell the noise level
+            // (the first exploration gain is drawn now): the first state's.
+            let x0 = crate::math::norm2(&first.x[..p as usize]) / (p as f64).sqrt();
+            if x0.is_finite() && x0 > 0.0 {
+                cfg.noise_floor = x0;
+            }
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
-        let learner = BoundedLearner::new(cfg, o.strategy, &s.cost.0, &s.cost.1, &mut rng)?;
+        let mut learner = BoundedLearner::new(cfg, o.strategy, &s.cost.0, &s.cost.1, &mut rng)?;
+        learner
+            .set_limits(o.limits.clone())
+            .map_err(|e| RoleError::Invalid(format!("[limits] do not fit the plant: {e}")))?;
         let switch_delay =
             switch_delay_steps(o.switch_delay_steps, period, BOUNDED_SWITCH_DELAY_NS);
+        learner.set_lookahead(1 + switch_delay.min(u64::from(u32::MAX - 1)) as u32);
         let s0 = first.header.step + lead;
         counters.schedule_start = s0;
         log(
             "estimator",
             &format!(
-                "plant has p = {p}, r = {r}; {} learner (peak bound {:.0e} x noise), exploring from step {s0}, budget T = {} steps",
+                "plant has p = {p}, r = {r}; {} learner, exploring from step {s0}, budget T = {} steps",
                 o.strategy.label(),
-                o.strategy.peak_bound,
                 o.horizon
             ),
         );
@@ -420,6 +513,11 @@ impl EstimatorCore for BoundedCore {
             base,
         );
         core.set_lead(lead);
+        if o.noise_floor.is_none() {
+            core.learn_noise();
+        } else {
+            log("estimator", &core.thresholds("configured"));
+        }
         Ok((core, vec![g0]))
     }
 
@@ -446,6 +544,7 @@ impl EstimatorCore for BoundedCore {
             );
             send.push(g);
         }
+        self.note_for_noise(msg, p);
         let mut pair = None;
         match arrival(self.last.as_ref().map(|l| l.step), s) {
             Arrival::First => {}
@@ -557,6 +656,11 @@ impl EstimatorCore for BoundedCore {
         report.exploration_episodes = counts.episodes;
         report.used_rows = vec![l.rows()];
         report.dropped_rows = counts.dropped_nonfinite;
+        report.saturated_rows = counts.saturated;
+        report.limit_stops = counts.limit_stops;
+        report.noise_floor = Some(l.config().noise_floor);
+        report.noise_source = self.noise_source.clone();
+        report.thresholds = Some(self.thresholds(&self.noise_source));
         if let Some(c) = l.commitment() {
             report.theta_hat = Some(matrix_rows(&c.theta_hat));
             report.learned_gain = Some(matrix_rows(&c.lqr.l));
@@ -607,6 +711,46 @@ mod tests {
         )
         .unwrap();
         BoundedCore::new(l, 7, 10, 2, 100, 1)
+    }
+
+    #[test]
+    fn a_learned_noise_level_comes_from_the_states_before_exploration() {
+        let (mut learning, g0) = core(3);
+        learning.learn_noise();
+        let mut rej = RateLimitedLog::default();
+        let mut c = Counters::default();
+        let state = |step: u64, applied: u64, x: [f64; 3]| {
+            StateMsg::new(
+                crate::protocol::Header::new(3, 3, step, 0, 0),
+                1,
+                applied,
+                7,
+                &x,
+            )
+        };
+        // Three quiet states under no gain, then the first under g0.
+        for (s, x) in [[0.02, -0.01, 0.0], [0.01, 0.02, -0.01], [-0.01, 0.0, 0.02]]
+            .into_iter()
+            .enumerate()
+        {
+            learning.on_state(&state(s as u64, 0, x), &mut c, &mut rej);
+            assert_eq!(
+                learning.learner().config().noise_floor,
+                1.0,
+                "not before exploration"
+            );
+        }
+        learning.on_state(&state(3, g0.id, [0.03, 0.0, 0.01]), &mut c, &mut rej);
+        let nf = learning.learner().config().noise_floor;
+        assert!(nf > 0.005 && nf < 0.02, "learned {nf}");
+        assert_eq!(learning.noise_source, "learned");
+        assert!(learning.thresholds("learned").contains("noise level"));
+        // Configured (no learn_noise): kept.
+        let (mut fixed, g0) = core(3);
+        fixed.on_state(&state(0, 0, [0.02, 0.0, 0.0]), &mut c, &mut rej);
+        fixed.on_state(&state(1, g0.id, [0.02, 0.0, 0.0]), &mut c, &mut rej);
+        assert_eq!(fixed.learner().config().noise_floor, 1.0);
+        assert_eq!(fixed.noise_source, "configured");
     }
 
     /// A plant with the controller's rule (a gain applies from its step,

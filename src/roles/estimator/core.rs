@@ -36,7 +36,12 @@ pub struct EstimatorOptions {
     /// gain is scheduled for (0: auto, 2 ms worth of steps, at least 1),
     /// so the fit has time to finish and the switch lands on schedule.
     pub switch_delay_steps: u64,
-    pub noise_floor: f64,
+    /// The plant's noise level per coordinate; `None`: learned from its
+    /// states before exploration (bounded learner; the paper's takes 1).
+    pub noise_floor: Option<f64>,
+    /// The plant's limits (bounded learner: episodes end before a state
+    /// limit, saturated rows are not fitted).
+    pub limits: crate::learn::Limits,
     /// LQR cost `(Q, R)` of the learned gain. `explicit_cost`: it was
     /// configured, and a plant of other dimensions is an error; otherwise a
     /// mismatch falls back to `Q = I, R = I` of the plant's dimensions.
@@ -161,6 +166,21 @@ pub struct EstimatorReport {
     /// It was below the margin (false: committed at the budget).
     #[serde(default)]
     pub confident: Option<bool>,
+    /// The noise level per coordinate the learner's thresholds used, and
+    /// where it came from (`configured`, `learned`).
+    #[serde(default)]
+    pub noise_floor: Option<f64>,
+    #[serde(default)]
+    pub noise_source: String,
+    /// The learner's thresholds in the plant's units, in words.
+    #[serde(default)]
+    pub thresholds: Option<String>,
+    /// Pairs left out of the fit because their input was at a limit.
+    #[serde(default)]
+    pub saturated_rows: usize,
+    /// Exploration episodes ended early because a state limit was near.
+    #[serde(default)]
+    pub limit_stops: usize,
     /// The plant ended the run itself: why (`plant_terminated`).
     #[serde(default)]
     pub terminated: Option<String>,
@@ -183,7 +203,7 @@ impl EstimatorOptions {
             episodes: self.episodes,
             sigma: self.sigma,
             horizon: self.horizon,
-            noise_floor: self.noise_floor,
+            noise_floor: self.noise_floor.unwrap_or(1.0),
         }
     }
 }

@@ -244,12 +244,6 @@ fn drive<C: EstimatorCore>(
     };
     let resumed = load_checkpoint::<C>(opts, &id, report);
     report.resumed_from_checkpoint = resumed.is_some();
-    if resumed.is_none() {
-        // The plant's first state: before any exploration.
-        let x0 = norm(&first.x[..p]);
-        ls.counters.pre_exploration_states += 1;
-        ls.counters.pre_exploration_sum_sq += x0 * x0;
-    }
     let (mut core, send) = C::start(start, resumed, &mut ls.counters)?;
     if report.resumed_from_checkpoint {
         report.resumed_rows = core.fitted_rows();

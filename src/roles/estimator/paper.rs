@@ -327,6 +327,7 @@ impl PaperCore {
             session: self.session.id,
             settle_steps: 0,
             l: self.gains[episode].clone(),
+            dither_std: Vec::new(),
         }
     }
 
@@ -345,6 +346,7 @@ impl PaperCore {
             session: self.session.id,
             settle_steps: self.timing.settle_steps,
             l,
+            dither_std: Vec::new(),
         })
     }
 

@@ -95,11 +95,14 @@ pub struct WireGain {
     pub settle_steps: u64,
     /// r x p, row-major.
     pub l: Vec<f64>,
+    /// Per input: the exploration dither's standard deviation (empty:
+    /// none; [`crate::protocol::dither_normal`]).
+    pub dither_std: Vec<f64>,
 }
 
 impl WireGain {
     pub fn msg(&self, p: usize, r: usize) -> GainMsg {
-        GainMsg::new(
+        let mut m = GainMsg::new(
             Header::new(p, r, self.apply_from, now_ns(), 0),
             self.id,
             self.kind,
@@ -107,7 +110,10 @@ impl WireGain {
             self.settle_steps,
             self.session,
             &self.l,
-        )
+        );
+        let n = self.dither_std.len().min(r);
+        m.dither_std[..n].copy_from_slice(&self.dither_std[..n]);
+        m
     }
 }
 
@@ -118,10 +124,14 @@ pub fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
 
 /// The default lead: exploration starts this long (in plant time) after
 /// the first state seen, so the controller and the plant have the first
-/// gain before it applies.
-pub const LEAD_NS: u64 = 20_000_000;
-/// ... and at least this many steps.
-pub const MIN_LEAD_STEPS: u64 = 10;
+/// gain before it applies (publishing it takes microseconds; the rest is
+/// room for a loaded machine). Short: the plant gets zero input
+/// meanwhile, and an unstable one drifts away.
+pub const LEAD_NS: u64 = 10_000_000;
+/// ... and at least this many steps: the states before exploration are
+/// the plant's own level, which the noise estimate and the verdict's
+/// reference need more than one of.
+pub const MIN_LEAD_STEPS: u64 = 2;
 
 /// The lead in steps: `configured`, or (0) [`LEAD_NS`] worth of steps of a
 /// plant ticking every `period_ns`, at least [`MIN_LEAD_STEPS`].
@@ -208,8 +218,8 @@ mod tests {
 
     #[test]
     fn leads_and_delays_default_to_their_times_in_steps() {
-        assert_eq!(lead_steps(0, 1_000_000), 20);
-        assert_eq!(lead_steps(0, 5_000_000), MIN_LEAD_STEPS);
+        assert_eq!(lead_steps(0, 1_000_000), 10);
+        assert_eq!(lead_steps(0, 10_000_000), MIN_LEAD_STEPS);
         assert_eq!(lead_steps(7, 1_000_000), 7);
         assert_eq!(switch_delay_steps(0, 1_000_000, PAPER_SWITCH_DELAY_NS), 2);
         assert_eq!(switch_delay_steps(0, 2_500_000, PAPER_SWITCH_DELAY_NS), 1);

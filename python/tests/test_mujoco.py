@@ -1,0 +1,98 @@
+"""A real physics plant: Gymnasium's MuJoCo cart-pole (InvertedPendulum-v5,
+examples/mujoco_cartpole.py) against the real service with its defaults
+and the plant's own limits (examples/mujoco_cartpole.toml), over iceoryx2.
+
+What a user relies on here, run after run: the service's verdict agrees
+with the plant's truth (a pole that fell is never "stabilized", and one
+reported stabilized stayed up), a pole made to fall is reported
+not stabilized, and the learner keeps the pole up in most seeds.
+BENCHMARKS.md has the 20-seed figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from typing import Any, Dict, List, Tuple
+
+import pytest
+
+from conftest import REPO, stabilizer_bin
+
+try:
+    import gymnasium  # noqa: F401
+    import mujoco  # noqa: F401
+except ImportError:  # pragma: no cover - the test command installs them
+    if os.environ.get("STABILIZER_REQUIRE_MUJOCO") == "1":
+        raise
+    pytest.skip("mujoco and gymnasium[mujoco] are not installed (scripts/test.sh installs them)", allow_module_level=True)
+
+EXAMPLE = REPO / "examples" / "mujoco_cartpole.py"
+CONFIG = REPO / "examples" / "mujoco_cartpole.toml"
+
+
+def run_pole(tag: str, seed: int, plant_args: List[str] = [], config: bool = True) -> Tuple[Dict[str, Any], Dict[str, Any], str]:  # noqa: B006
+    """One run: the service (defaults, the plant's limits unless `config`
+    is off) and the example plant. Returns the service's report, the
+    plant's summary and the service's stderr."""
+    loop = f"mj{os.getpid()}-{tag}-{seed}"
+    svc_args = [str(stabilizer_bin()), "run", "--plant", "external", "--json", "--loop", loop, "--connect-timeout", "30", "--rate-hz", "100"]
+    if config:
+        svc_args += ["--config", str(CONFIG)]
+    svc = subprocess.Popen(svc_args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        plant = subprocess.run(
+            [sys.executable, str(EXAMPLE), "--loop", loop, "--seed", str(seed)] + plant_args,
+            capture_output=True, text=True, timeout=120,
+        )
+        out, err = svc.communicate(timeout=120)
+    finally:
+        if svc.poll() is None:
+            svc.kill()
+            svc.communicate()
+    assert plant.returncode == 0, plant.stderr
+    report = json.loads(out)
+    summary = json.loads(plant.stdout.strip().splitlines()[-1])
+    return report, summary, err
+
+
+def assert_verdict_is_true(report: Dict[str, Any], pole: Dict[str, Any], err: str) -> None:
+    if not pole["pole_up"]:
+        assert report["verdict"] == "not_stabilized", err
+        assert report["stabilized"] is False
+    if report["stabilized"]:
+        assert pole["pole_up"], err
+        assert pole["max_abs_angle"] < 0.2
+
+
+def test_the_pole_is_kept_up_in_most_seeds_and_the_verdict_never_lies() -> None:
+    runs = [run_pole("up", seed) for seed in range(1, 6)]
+    up = 0
+    for report, pole, err in runs:
+        assert_verdict_is_true(report, pole, err)
+        if pole["pole_up"]:
+            up += 1
+            assert report["outcome"] == "finished", err
+            assert report["verdict"] in ("stabilized", "unknown"), err
+            est = report["estimator"]
+            assert est["noise_source"] == "learned", err
+            assert est["limit_stops"] >= 1, err
+        else:
+            # The environment's own termination reached the service.
+            assert report["outcome"] == "plant_terminated", err
+            assert pole["outcome"] == "terminated"
+    # 8 to 9 in 10 seeds stay up here (BENCHMARKS.md): 2 of 5 is far
+    # below that, so this fails on a real regression, not on chance.
+    assert up >= 2, [(p["pole_up"], r["verdict"]) for r, p, _ in runs]
+
+
+def test_a_pole_made_to_fall_is_never_reported_stabilized() -> None:
+    # No limits for the learner and no termination by the plant: the pole
+    # falls onto its stop and lies there, bounded and quiet.
+    report, pole, err = run_pole("fall", 1, ["--fall", "--max-steps", "1500"], config=False)
+    assert not pole["pole_up"], "the pole was meant to fall"
+    assert report["verdict"] == "not_stabilized", err
+    assert report["stabilized"] is False
+    assert report["verdict_reason"], err

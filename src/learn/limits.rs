@@ -1,0 +1,280 @@
+//! The plant's limits in its own units, and its noise level learned from
+//! the states it showed before anyone explored.
+
+use serde::{Deserialize, Serialize};
+
+use super::*;
+use crate::algorithm::AlgorithmError;
+
+/// Per-coordinate limits: `|x_j| <= state[j]`, `|u_i| <= input[i]`; a 0
+/// entry (or an empty list) is no limit.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Limits {
+    #[serde(default)]
+    pub state: Vec<f64>,
+    #[serde(default)]
+    pub input: Vec<f64>,
+}
+
+/// An exploration episode ends once the state is predicted (one step
+/// ahead at its current growth) to pass this fraction of a state limit...
+pub const EPISODE_LIMIT_FRACTION: f64 = 0.5;
+/// ... and the first episodes, which no recovery separates, at this one.
+pub const FIRST_EPISODES_LIMIT_FRACTION: f64 = 0.25;
+/// Exploration dither: this fraction of each input's limit.
+pub const DITHER_FRACTION: f64 = 0.1;
+
+impl Limits {
+    /// No limit at all.
+    pub fn is_empty(&self) -> bool {
+        self.state.iter().chain(&self.input).all(|v| *v <= 0.0)
+    }
+
+    /// Checks the lengths against the plant (`p` states, `r` inputs) and
+    /// the values (finite, >= 0).
+    pub fn validate(&self, p: usize, r: usize) -> Result<(), AlgorithmError> {
+        for (name, v, n) in [("state", &self.state, p), ("input", &self.input, r)] {
+            if !v.is_empty() && v.len() != n {
+                return Err(AlgorithmError::Dimension(format!(
+                    "{} {name} limits for a plant of {n} {name}s; give one per {name} (0: none) or none at all",
+                    v.len()
+                )));
+            }
+            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                return Err(AlgorithmError::Dimension(format!(
+                    "{name} limit {bad}: each must be a finite number >= 0 (0: none)"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// `max_j |x_j| / state[j]` over the limited coordinates (0 if none).
+    pub fn state_fraction(&self, x: &[f64]) -> f64 {
+        self.state
+            .iter()
+            .zip(x)
+            .filter(|(l, _)| **l > 0.0)
+            .map(|(l, v)| v.abs() / l)
+            .fold(0.0, f64::max)
+    }
+
+    /// Some input coordinate is at or past its limit: the plant applied a
+    /// clipped input, not `u`.
+    pub fn saturates(&self, u: &[f64]) -> bool {
+        self.input
+            .iter()
+            .zip(u)
+            .any(|(l, v)| *l > 0.0 && v.abs() >= *l)
+    }
+
+    /// `u` clipped to the input limits, in place.
+    pub fn clip_input(&self, u: &mut [f64]) {
+        for (v, l) in u.iter_mut().zip(&self.input) {
+            if *l > 0.0 {
+                *v = v.clamp(-l, *l);
+            }
+        }
+    }
+}
+
+/// The plant's noise level per coordinate, learned from the states seen
+/// before exploration (under zero input): the smaller of the RMS of
+/// `||x||` and of `||x(t+1) - x(t)||`, over `sqrt(p)`. An initial offset
+/// raises the first, slow open-loop dynamics barely move the second, and
+/// both are at least the noise. `None` for fewer than two states or a
+/// level that is not a positive finite number.
+pub fn estimate_noise_floor(states: &[Vec<f64>]) -> Option<f64> {
+    let p = states.first()?.len();
+    if states.len() < 2 || p == 0 {
+        return None;
+    }
+    let rms = |v: &mut dyn Iterator<Item = f64>| {
+        let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+        (s / n.max(1) as f64).sqrt()
+    };
+    let level = rms(&mut states.iter().map(|x| crate::math::norm2(x)));
+    let steps = rms(&mut states.windows(2).map(|w| {
+        let d: Vec<f64> = w[1].iter().zip(&w[0]).map(|(a, b)| a - b).collect();
+        crate::math::norm2(&d)
+    }));
+    let floor = level.min(steps) / (p as f64).sqrt();
+    (floor.is_finite() && floor > 0.0).then_some(floor)
+}
+
+impl BoundedLearner {
+    /// Sets the plant's limits (before the first observation); checks
+    /// their lengths.
+    pub fn set_limits(&mut self, limits: Limits) -> Result<(), AlgorithmError> {
+        limits.validate(self.p, self.r)?;
+        self.limits = limits;
+        // Gains issued before (the first one), not yet applied, take the
+        // limits' dither and scale too.
+        let dither = self.dither_std();
+        let scale = self.exploration_scale();
+        let sf = self.cfg.method != crate::algorithm::Method::Sp;
+        for g in self.gains.iter_mut() {
+            if g.kind == GainKind::Exploration && g.rows() == 0 {
+                g.dither_std = dither.clone();
+                if sf {
+                    for (i, s) in scale.iter().enumerate() {
+                        g.gain.row_mut(i).scale_mut(*s);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// Sets the noise level the thresholds scale with (learned from the
+    /// plant's first states, before the first exploration row); from then
+    /// on it also follows the fit's residual noise where that is higher
+    /// ([`Self::adapt_noise_floor`]): a few quiet first states understate
+    /// a plant's process noise.
+    pub fn set_noise_floor(&mut self, noise_floor: f64) -> Result<(), AlgorithmError> {
+        if !(noise_floor.is_finite() && noise_floor > 0.0) {
+            return Err(AlgorithmError::BadNoiseFloor(noise_floor));
+        }
+        self.cfg.noise_floor = noise_floor;
+        self.noise_learned = true;
+        Ok(())
+    }
+
+    /// A learned noise level rises to the fit's residual noise (its
+    /// standard deviation per coordinate) when that is higher, at every
+    /// recovery gain: the recovery target and the peak bound then follow
+    /// the plant's own noise. A configured level stays.
+    pub(super) fn adapt_noise_floor(&mut self) {
+        if !self.noise_learned || self.pooled.rows() < 3 * (self.p + self.r) {
+            return;
+        }
+        if let Some(v) = self.noise_variance()
+            && v.is_finite()
+            && v.sqrt() > self.cfg.noise_floor
+        {
+            self.cfg.noise_floor = v.sqrt();
+        }
+    }
+
+    /// The state limit fraction at which the current exploration episode
+    /// ends: the lower one until a recovery gain exists (the episodes
+    /// before it have nothing to bring the state back with).
+    pub(super) fn limit_fraction(&self) -> f64 {
+        if self.counts.recoveries == 0 {
+            FIRST_EPISODES_LIMIT_FRACTION
+        } else {
+            EPISODE_LIMIT_FRACTION
+        }
+    }
+
+    /// Exploration episodes before the first fit and recovery: the paper's
+    /// `1 + ceil(r / p)`, since `u = L x` under one gain cannot tell `B`
+    /// from `A`; one when the pooled fit's inputs carry a dither, which
+    /// separates them within one episode (a plant near its limits cannot
+    /// wait for a second episode).
+    pub(super) fn episodes_before_recovery(&self) -> usize {
+        let dithered = self
+            .gains
+            .iter()
+            .any(|g| g.kind == GainKind::Exploration && g.dither_std.iter().any(|d| *d > 0.0));
+        if dithered && self.strategy.estimator == Estimator::Pooled {
+            1
+        } else {
+            crate::algorithm::min_episodes(self.p, self.r)
+        }
+    }
+
+    /// The dither of an exploration gain, per input: a tenth of the input
+    /// limit (the plant's own scale of input), none for an input without
+    /// a limit. Excites a quiet plant in every input direction, which
+    /// `u = L x` alone cannot: x follows the unstable mode.
+    pub(super) fn dither_std(&self) -> Vec<f64> {
+        if self.limits.input.iter().all(|l| *l <= 0.0) {
+            return Vec::new();
+        }
+        self.limits
+            .input
+            .iter()
+            .map(|l| if *l > 0.0 { DITHER_FRACTION * l } else { 0.0 })
+            .collect()
+    }
+
+    /// Per input, the factor on an SF exploration gain's row: with an
+    /// input limit `U_i`, the gain's input at the peak bound (`||x|| = P
+    /// noise sqrt(p)`) is a tenth of `U_i` for `sigma = 1`; the dither
+    /// excites, the gain only varies the closed loop (a plant whose
+    /// inputs are limited cannot take the paper's unit-variance gains in
+    /// its own units). 1 without a limit.
+    pub(super) fn exploration_scale(&self) -> Vec<f64> {
+        let state_scale = self.strategy.peak_bound * self.cfg.noise_floor * (self.p as f64).sqrt();
+        (0..self.r)
+            .map(|i| match self.limits.input.get(i) {
+                Some(u) if *u > 0.0 && state_scale > 0.0 => DITHER_FRACTION * u / state_scale,
+                _ => 1.0,
+            })
+            .collect()
+    }
+
+    /// Steps the state runs on under the current gain after a decision
+    /// (1 + the driver's switch delay): the limit check looks this far
+    /// ahead.
+    pub fn set_lookahead(&mut self, steps: u32) {
+        self.lookahead = steps.max(1);
+    }
+
+    /// The state `x_next` (after `x`) is predicted, [`Self::set_lookahead`]
+    /// steps ahead at its current growth, to pass the episode's fraction
+    /// of a state limit.
+    pub(super) fn near_limit(&self, x: &[f64], x_next: &[f64]) -> bool {
+        let now = self.limits.state_fraction(x_next);
+        if now == 0.0 {
+            return false;
+        }
+        let before = self.limits.state_fraction(x);
+        let growth = if before > 0.0 {
+            (now / before).max(1.0)
+        } else {
+            1.0
+        };
+        now * growth.powi(self.lookahead.max(1) as i32) >= self.limit_fraction()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limits_measure_the_nearest_coordinate_and_saturation() {
+        let l = Limits {
+            state: vec![1.0, 0.2, 0.0, 0.0],
+            input: vec![3.0],
+        };
+        l.validate(4, 1).unwrap();
+        assert!(l.validate(3, 1).is_err());
+        assert!((l.state_fraction(&[0.5, 0.15, 100.0, -7.0]) - 0.75).abs() < 1e-12);
+        assert!(l.saturates(&[-3.0]) && !l.saturates(&[2.9]));
+        let mut u = [4.0];
+        l.clip_input(&mut u);
+        assert_eq!(u, [3.0]);
+        assert!(Limits::default().is_empty());
+    }
+
+    #[test]
+    fn the_noise_floor_comes_from_the_quieter_of_level_and_steps() {
+        // Far from zero but barely moving: the steps decide.
+        let states: Vec<Vec<f64>> = (0..4).map(|i| vec![5.0 + 0.01 * i as f64, 5.0]).collect();
+        let f = estimate_noise_floor(&states).unwrap();
+        assert!(f < 0.01 && f > 0.001, "{f}");
+        // Near zero and noisy: the level decides.
+        let states = vec![vec![0.01, -0.01], vec![-0.012, 0.008], vec![0.009, 0.011]];
+        let f = estimate_noise_floor(&states).unwrap();
+        assert!(f > 0.005 && f < 0.015, "{f}");
+        assert!(estimate_noise_floor(&states[..1]).is_none());
+        assert!(estimate_noise_floor(&[vec![0.0], vec![0.0]]).is_none());
+    }
+}
