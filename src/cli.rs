@@ -85,7 +85,7 @@ pub struct LoopArgs {
     #[arg(long)]
     pub peak_bound: Option<f64>,
     /// Steps from the estimator's first sample to the first episode
-    /// (default: 10 ms worth, at least 2): how far ahead gains are sent.
+    /// (default: 10 ms worth, at least 2; the paper's schedule 20 ms, at least 10): how far ahead gains are sent.
     #[arg(long)]
     pub lead_steps: Option<u64>,
     /// Steps from the last exploration sample to the learned gain's

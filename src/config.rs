@@ -127,8 +127,9 @@ pub struct EstimatorSection {
     pub sigma: f64,
     pub horizon: usize,
     /// Steps between the estimator's first sample and the first episode
-    /// (0: automatic, 10 ms worth of steps, at least 2: an unstable plant
-    /// drifts under the zero input of the lead).
+    /// (0: automatic; bounded exploration: 10 ms worth of steps, at least
+    /// 2, since an unstable plant drifts under the zero input of the lead;
+    /// the paper's schedule: 20 ms worth, at least 10).
     pub lead_steps: u64,
     /// Steps from the last exploration sample to the learned gain's
     /// scheduled step (0: automatic, 2 ms worth of steps, at least 1).

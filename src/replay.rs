@@ -195,7 +195,7 @@ fn check_dims(rec: &Record, (q, r): (&DMatrix<f64>, &DMatrix<f64>)) -> Result<()
 /// Replays `rec` through the learner of `cfg` and `strategy` (bounded:
 /// [`BoundedCore`]; the paper's schedule: [`PaperCore`]) with cost
 /// `(q, r)` and the run's `seed`. `lead` is the paper schedule's lead on a
-/// restarted plant (the run's `lead_steps`, or 10 ms worth of steps).
+/// restarted plant (the run's `lead_steps`, or the paper schedule's 20 ms worth of steps).
 /// `limits`: the run's `[limits]` (the bounded learner's episode ends,
 /// saturated rows and dither depend on them).
 pub fn replay(

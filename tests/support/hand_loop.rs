@@ -134,5 +134,5 @@ pub fn assert_settled(plant: &Value) {
         "the learned gain was applied"
     );
     let settled = plant["settled_rms_norm"].as_f64().unwrap();
-    assert!(settled < 10.0, "settled RMS {settled}");
+    assert!(settled < 10.0, "settled RMS {settled}: {plant}");
 }

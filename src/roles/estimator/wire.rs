@@ -133,13 +133,32 @@ pub const LEAD_NS: u64 = 10_000_000;
 /// reference need more than one of.
 pub const MIN_LEAD_STEPS: u64 = 2;
 
-/// The lead in steps: `configured`, or (0) [`LEAD_NS`] worth of steps of a
-/// plant ticking every `period_ns`, at least [`MIN_LEAD_STEPS`].
+/// The lead in steps of the bounded learner: `configured`, or (0)
+/// [`LEAD_NS`] worth of steps of a plant ticking every `period_ns`, at
+/// least [`MIN_LEAD_STEPS`].
 pub fn lead_steps(configured: u64, period_ns: u64) -> u64 {
     if configured > 0 {
         configured
     } else {
         (LEAD_NS / period_ns.max(1)).max(MIN_LEAD_STEPS)
+    }
+}
+
+/// The paper's schedule keeps its lead of [`PAPER_LEAD_NS`], at least
+/// [`PAPER_MIN_LEAD_STEPS`]: its exploration grows the state by up to
+/// 1e12 an episode whatever the lead, so the lead is only room for the
+/// gain to arrive (a resumed schedule among them), and its runs stay as
+/// they were measured.
+pub const PAPER_LEAD_NS: u64 = 20_000_000;
+pub const PAPER_MIN_LEAD_STEPS: u64 = 10;
+
+/// The paper schedule's lead in steps: `configured`, or (0)
+/// [`PAPER_LEAD_NS`] worth of steps, at least [`PAPER_MIN_LEAD_STEPS`].
+pub fn paper_lead_steps(configured: u64, period_ns: u64) -> u64 {
+    if configured > 0 {
+        configured
+    } else {
+        (PAPER_LEAD_NS / period_ns.max(1)).max(PAPER_MIN_LEAD_STEPS)
     }
 }
 
@@ -221,6 +240,9 @@ mod tests {
         assert_eq!(lead_steps(0, 1_000_000), 10);
         assert_eq!(lead_steps(0, 10_000_000), MIN_LEAD_STEPS);
         assert_eq!(lead_steps(7, 1_000_000), 7);
+        assert_eq!(paper_lead_steps(0, 1_000_000), 20);
+        assert_eq!(paper_lead_steps(0, 5_000_000), PAPER_MIN_LEAD_STEPS);
+        assert_eq!(paper_lead_steps(7, 1_000_000), 7);
         assert_eq!(switch_delay_steps(0, 1_000_000, PAPER_SWITCH_DELAY_NS), 2);
         assert_eq!(switch_delay_steps(0, 2_500_000, PAPER_SWITCH_DELAY_NS), 1);
         assert_eq!(switch_delay_steps(0, 400_000, BOUNDED_SWITCH_DELAY_NS), 3);
