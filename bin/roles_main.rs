@@ -156,7 +156,7 @@ pub fn estimator_main(args: EstimatorArgs) -> i32 {
             switch_delay_steps: cfg.estimator.switch_delay_steps,
             // Unset for an external plant: learned from its own states.
             noise_floor: cfg.estimator.noise_std,
-            limits: cfg.limits.limits(),
+            limits: cfg.limits.clone(),
             cost: (system.q.clone(), system.r.clone()),
             explicit_cost: cfg.has_explicit_system(),
             silence: Duration::from_secs_f64(cfg.silence_ms / 1e3),

@@ -483,11 +483,12 @@ fn replay(file: PathBuf, common: LoopArgs, compare: Option<PathBuf>, json: bool)
         cfg.estimator.strategy(),
         (&system.q, &system.r),
         cfg.seed,
-        stabilizer::roles::estimator::wire::paper_lead_steps(
+        stabilizer::roles::estimator::wire::lead_steps(
             cfg.estimator.lead_steps,
             (1e9 / cfg.rate_hz.max(1e-3)) as u64,
+            stabilizer::roles::estimator::wire::PAPER_LEAD,
         ),
-        &cfg.limits.limits(),
+        &cfg.limits,
     )?;
     let same = match &compare {
         Some(path) => {

@@ -146,48 +146,6 @@ pub struct EstimatorSection {
     pub noise_std: Option<f64>,
 }
 
-/// `[limits]` section: the plant's limits in its own units, per
-/// coordinate (0 or absent: none). The learner ends an exploration
-/// episode before a state limit is predicted to be crossed, the
-/// controller saturates its input at the input limits, and rows whose
-/// input was saturated are left out of the fit.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LimitsSection {
-    /// `|x_j| <= state[j]`, one per state (or empty).
-    pub state: Vec<f64>,
-    /// `|u_i| <= input[i]`, one per input (or empty).
-    pub input: Vec<f64>,
-}
-
-impl LimitsSection {
-    /// The limits as the learner takes them.
-    pub fn limits(&self) -> crate::learn::Limits {
-        crate::learn::Limits {
-            state: self.state.clone(),
-            input: self.input.clone(),
-        }
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        for (name, v) in [("state", &self.state), ("input", &self.input)] {
-            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
-                return Err(ConfigError::Invalid(format!(
-                    "[limits] {name} has {bad}; each limit must be a finite number >= 0 (0: no limit)"
-                )));
-            }
-            if v.len() > crate::protocol::MAX_STATES {
-                return Err(ConfigError::Invalid(format!(
-                    "[limits] {name} has {} entries; a loop carries at most {}",
-                    v.len(),
-                    crate::protocol::MAX_STATES
-                )));
-            }
-        }
-        Ok(())
-    }
-}
-
 impl EstimatorSection {
     /// The learner's strategy.
     pub fn strategy(&self) -> crate::learn::Strategy {
@@ -266,7 +224,8 @@ pub struct LoopConfig {
     pub plant_timeout_s: f64,
     pub system_file: Option<PathBuf>,
     pub estimator: EstimatorSection,
-    pub limits: LimitsSection,
+    /// `[limits]`: the plant's limits in its own units ([`crate::learn::Limits`]).
+    pub limits: crate::learn::Limits,
     pub faults: FaultSection,
     /// Inline system (same keys as a system file).
     pub system: Option<toml::Table>,
@@ -292,7 +251,7 @@ impl Default for LoopConfig {
             plant_timeout_s: 30.0,
             system_file: None,
             estimator: EstimatorSection::default(),
-            limits: LimitsSection::default(),
+            limits: crate::learn::Limits::default(),
             faults: FaultSection::default(),
             system: None,
         }
@@ -393,7 +352,9 @@ impl LoopConfig {
                 "[estimator] noise_std = {v} must be a finite number > 0 (leave it out to learn it from the plant's data)"
             )));
         }
-        self.limits.validate()?;
+        self.limits
+            .check_values()
+            .map_err(|e| ConfigError::Invalid(format!("[limits] {e}")))?;
         Ok(())
     }
 

@@ -656,15 +656,8 @@ impl Ticker {
             });
             apply_miss_policy(cfg.miss_policy, &mut self.u);
             for i in 0..passed {
-                plant.observe(&Event::Step {
-                    step: self.step,
-                    time_ns: self.t0 + (self.tick_index + i) * self.period,
-                    x: &self.x,
-                    u: &self.u,
-                    input: StepInput::Skipped,
-                });
-                self.x = checked_state(plant.step(&self.x, &self.u), self.dims.0, self.step)?;
-                self.step += 1;
+                let due = self.t0 + (self.tick_index + i) * self.period;
+                self.act(plant, due, StepInput::Skipped)?;
             }
             self.tick_index += passed;
             acct.run.skipped_ticks += passed;

@@ -147,6 +147,16 @@ pub struct GainMsg {
     pub dither_std: [f64; MAX_INPUTS],
 }
 
+/// The dither of each input at plant step `step` under gain `gain_id`:
+/// `dither_std[i] * dither_normal(gain_id, step, i)`, what the controller
+/// adds and the estimator fits with.
+pub fn dither(dither_std: &[f64], gain_id: u64, step: u64) -> impl Iterator<Item = f64> + '_ {
+    dither_std
+        .iter()
+        .enumerate()
+        .map(move |(i, s)| s * dither_normal(gain_id, step, i))
+}
+
 /// The dither's standard normal number for input `i` at plant step
 /// `step` under gain `gain_id`: the same on every host and in every
 /// language (splitmix64 of the three, two uniforms, Box-Muller's cosine).

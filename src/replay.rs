@@ -214,8 +214,6 @@ pub fn replay(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut learner = BoundedLearner::new(cfg, strategy, q, r, &mut rng)?;
     learner.set_limits(limits.clone())?;
-    // As the live estimator: a decision lands after a switch delay of 1.
-    learner.set_lookahead(2);
     // The run's first gain id (the estimator's id base) is the smallest
     // one the plant applied; apply steps only tag the gains sent.
     let base = rec

@@ -6,13 +6,16 @@ use serde::{Deserialize, Serialize};
 use super::*;
 use crate::algorithm::AlgorithmError;
 
-/// Per-coordinate limits: `|x_j| <= state[j]`, `|u_i| <= input[i]`; a 0
-/// entry (or an empty list) is no limit.
+/// The plant's limits in its own units, per coordinate: `|x_j| <=
+/// state[j]`, `|u_i| <= input[i]`; a 0 entry (or an empty list) is no
+/// limit. The config's `[limits]` section. The learner ends an
+/// exploration episode before a state limit is predicted to be crossed,
+/// the controller saturates its input at the input limits, and rows whose
+/// input was saturated are left out of the fit.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct Limits {
-    #[serde(default)]
     pub state: Vec<f64>,
-    #[serde(default)]
     pub input: Vec<f64>,
 }
 
@@ -30,19 +33,35 @@ impl Limits {
         self.state.iter().chain(&self.input).all(|v| *v <= 0.0)
     }
 
-    /// Checks the lengths against the plant (`p` states, `r` inputs) and
-    /// the values (finite, >= 0).
+    /// Checks what holds for any plant: every value finite and >= 0, at
+    /// most as many as a loop carries.
+    pub fn check_values(&self) -> Result<(), String> {
+        for (name, v) in [("state", &self.state), ("input", &self.input)] {
+            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                return Err(format!(
+                    "{name} limit {bad}: each must be a finite number >= 0 (0: no limit)"
+                ));
+            }
+            if v.len() > crate::protocol::MAX_STATES {
+                return Err(format!(
+                    "{} {name} limits; a loop carries at most {}",
+                    v.len(),
+                    crate::protocol::MAX_STATES
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the values ([`Self::check_values`]) and the lengths against
+    /// the plant (`p` states, `r` inputs).
     pub fn validate(&self, p: usize, r: usize) -> Result<(), AlgorithmError> {
+        self.check_values().map_err(AlgorithmError::Dimension)?;
         for (name, v, n) in [("state", &self.state, p), ("input", &self.input, r)] {
             if !v.is_empty() && v.len() != n {
                 return Err(AlgorithmError::Dimension(format!(
                     "{} {name} limits for a plant of {n} {name}s; give one per {name} (0: none) or none at all",
                     v.len()
-                )));
-            }
-            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
-                return Err(AlgorithmError::Dimension(format!(
-                    "{name} limit {bad}: each must be a finite number >= 0 (0: none)"
                 )));
             }
         }
@@ -177,11 +196,7 @@ impl BoundedLearner {
     /// separates them within one episode (a plant near its limits cannot
     /// wait for a second episode).
     pub(super) fn episodes_before_recovery(&self) -> usize {
-        let dithered = self
-            .gains
-            .iter()
-            .any(|g| g.kind == GainKind::Exploration && g.dither_std.iter().any(|d| *d > 0.0));
-        if dithered && self.strategy.estimator == Estimator::Pooled {
+        if !self.dither_std().is_empty() && self.strategy.estimator == Estimator::Pooled {
             1
         } else {
             crate::algorithm::min_episodes(self.p, self.r)

@@ -357,10 +357,9 @@ fn drive_limited(limits: Limits, steps: u64, seed: u64) -> (BoundedLearner, f64)
     let mut peak: f64 = 0.0;
     for t in 0..steps {
         let g = &l.gains()[id];
-        let d = g
-            .dither_std
-            .first()
-            .map_or(0.0, |s| s * crate::protocol::dither_normal(id as u64, t, 0));
+        let d = crate::protocol::dither(&g.dither_std, id as u64, t)
+            .next()
+            .unwrap_or(0.0);
         let mut u = g.gain[(0, 0)] * x + d;
         l.limits().clip_input(std::slice::from_mut(&mut u));
         let w: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);

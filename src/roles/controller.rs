@@ -261,7 +261,8 @@ impl Reply {
 pub struct ControllerCore {
     safety_bound: f64,
     input_bound: f64,
-    input_limits: Vec<f64>,
+    /// The plant's input limits (`state` unused here).
+    limits: crate::learn::Limits,
     pending: Vec<Gain>,
     current: Option<Gain>,
     dims: Option<(usize, usize)>,
@@ -282,7 +283,7 @@ impl ControllerCore {
         ControllerCore {
             safety_bound,
             input_bound,
-            input_limits: Vec::new(),
+            limits: crate::learn::Limits::default(),
             pending: Vec::new(),
             current: None,
             dims: None,
@@ -300,7 +301,7 @@ impl ControllerCore {
 
     /// Saturates every input at these limits (0: none).
     pub fn set_input_limits(&mut self, limits: Vec<f64>) {
-        self.input_limits = limits;
+        self.limits.input = limits;
     }
 
     /// Gains known and not yet applied.
@@ -516,14 +517,15 @@ impl ControllerCore {
         match &self.current {
             Some(g) => {
                 g.kernel.apply(x, &mut reply.u[..reply.r]);
-                for (i, (u, d)) in reply.u.iter_mut().zip(&g.dither_std).enumerate() {
-                    *u += d * crate::protocol::dither_normal(g.id, reply.step, i);
+                for (u, d) in
+                    reply
+                        .u
+                        .iter_mut()
+                        .zip(crate::protocol::dither(&g.dither_std, g.id, reply.step))
+                {
+                    *u += d;
                 }
-                for (u, l) in reply.u[..reply.r].iter_mut().zip(&self.input_limits) {
-                    if *l > 0.0 {
-                        *u = u.clamp(-l, *l);
-                    }
-                }
+                self.limits.clip_input(&mut reply.u[..reply.r]);
                 reply.gain_id = g.id;
                 if g.kind == GAIN_KIND_LEARNED {
                     reply.flags |= INPUT_FLAG_LEARNED;

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state, wall_ns};
 use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
 use super::wire::{
-    self, Arrival, BOUNDED_SWITCH_DELAY_NS, LEARNING_NAP, LastState, MIN_LEAD_STEPS, Regime,
+    self, Arrival, BOUNDED_LEAD, BOUNDED_SWITCH_DELAY_NS, LEARNING_NAP, LastState, Regime,
     WireGain, arrival, lead_steps, row_major, switch_delay_steps,
 };
 use crate::algorithm::{LearnerConfig, RestoreError};
@@ -87,13 +87,17 @@ impl BoundedCore {
     /// never mistaken for the old ones (the controller ignores ids it knows)
     /// and the old ones' pairs are never fitted under the new gains.
     pub fn new(
-        learner: BoundedLearner,
+        mut learner: BoundedLearner,
         session: u64,
         start: u64,
         switch_delay: u64,
         settle_steps: u64,
         first_id: u64,
     ) -> (Self, WireGain) {
+        // A decision lands `switch_delay` steps after the state it follows:
+        // the state runs on under the current gain that long, and the
+        // learner's limit check looks that far ahead.
+        learner.set_lookahead(1 + switch_delay.min(u64::from(u32::MAX - 1)) as u32);
         let core = BoundedCore {
             learner,
             session,
@@ -102,7 +106,7 @@ impl BoundedCore {
             switch_delay,
             settle_steps,
             final_scheduled: None,
-            lead: MIN_LEAD_STEPS,
+            lead: BOUNDED_LEAD.min_steps,
             last: None,
             noise_states: None,
             noise_source: "configured".into(),
@@ -131,9 +135,6 @@ impl BoundedCore {
     /// first pair under a learner's gain, sets the learner's noise level
     /// from them and logs the thresholds it implies.
     fn note_for_noise(&mut self, msg: &StateMsg, p: usize) {
-        if self.noise_states.is_none() {
-            return;
-        }
         let explored = self.learner_id(msg.applied_gain_id).is_some();
         let Some(states) = self.noise_states.as_mut() else {
             return;
@@ -334,12 +335,8 @@ impl BoundedCore {
         let xa = ScaledVec::from_plain(x);
         let xb = ScaledVec::from_plain(x_next);
         // The dither the controller added to u(step) under this gain.
-        let dither: Vec<f64> = self.learner.gains()[id]
-            .dither_std
-            .iter()
-            .enumerate()
-            .map(|(i, d)| d * crate::protocol::dither_normal(applied, step, i))
-            .collect();
+        let dither: Vec<f64> =
+            crate::protocol::dither(&self.learner.gains()[id].dither_std, applied, step).collect();
         match self.learner.observe_dithered(t, &xa, id, &dither, &xb) {
             Decision::Keep => (PairUse::Fitted, None),
             Decision::Apply(new) => {
@@ -438,7 +435,7 @@ impl EstimatorCore for BoundedCore {
         let (o, first) = (s.opts, s.first);
         let (p, r) = (first.header.p, first.header.r);
         let period = first.period_ns.max(1);
-        let lead = lead_steps(o.lead_steps, period);
+        let lead = lead_steps(o.lead_steps, period, BOUNDED_LEAD);
         // Wire ids above every id an earlier incarnation can have sent.
         let base = (wall_ns() / 1000).max(1);
         if let Some(ck) = resumed {
@@ -493,7 +490,6 @@ impl EstimatorCore for BoundedCore {
             .map_err(|e| RoleError::Invalid(format!("[limits] do not fit the plant: {e}")))?;
         let switch_delay =
             switch_delay_steps(o.switch_delay_steps, period, BOUNDED_SWITCH_DELAY_NS);
-        learner.set_lookahead(1 + switch_delay.min(u64::from(u32::MAX - 1)) as u32);
         let s0 = first.header.step + lead;
         counters.schedule_start = s0;
         log(

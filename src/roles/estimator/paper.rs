@@ -22,8 +22,9 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state};
 use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
 use super::wire::{
-    Arrival, FIT_NAP, FIT_WAKE_EARLY_NS, FIT_WINDOW_NS, LastState, PAPER_SWITCH_DELAY_NS, PairUse,
-    Regime, WireGain, arrival, paper_lead_steps, row_major, switch_delay_steps,
+    Arrival, FIT_NAP, FIT_WAKE_EARLY_NS, FIT_WINDOW_NS, LastState, PAPER_LEAD,
+    PAPER_SWITCH_DELAY_NS, PairUse, Regime, WireGain, arrival, lead_steps, row_major,
+    switch_delay_steps,
 };
 use crate::algorithm::{Learner, Observation, RestoreError};
 use crate::clock::now_ns;
@@ -533,10 +534,10 @@ impl PaperCore {
 
 /// The paper schedule's timing for a plant ticking every `period` ns: the
 /// configured lead and switch delay, or their defaults
-/// ([`paper_lead_steps`], [`PAPER_SWITCH_DELAY_NS`]).
+/// ([`lead_steps`] of [`PAPER_LEAD`], [`PAPER_SWITCH_DELAY_NS`]).
 pub fn timing(lead: u64, switch_delay: u64, settle_steps: u64, period: u64) -> Timing {
     Timing {
-        lead: paper_lead_steps(lead, period),
+        lead: lead_steps(lead, period, PAPER_LEAD),
         switch_delay: switch_delay_steps(switch_delay, period, PAPER_SWITCH_DELAY_NS),
         settle_steps,
     }

@@ -122,43 +122,41 @@ pub fn row_major(m: &DMatrix<f64>) -> Vec<f64> {
     m.transpose().as_slice().to_vec()
 }
 
-/// The default lead: exploration starts this long (in plant time) after
-/// the first state seen, so the controller and the plant have the first
-/// gain before it applies (publishing it takes microseconds; the rest is
-/// room for a loaded machine). Short: the plant gets zero input
-/// meanwhile, and an unstable one drifts away.
-pub const LEAD_NS: u64 = 10_000_000;
-/// ... and at least this many steps: the states before exploration are
-/// the plant's own level, which the noise estimate and the verdict's
-/// reference need more than one of.
-pub const MIN_LEAD_STEPS: u64 = 2;
-
-/// The lead in steps of the bounded learner: `configured`, or (0)
-/// [`LEAD_NS`] worth of steps of a plant ticking every `period_ns`, at
-/// least [`MIN_LEAD_STEPS`].
-pub fn lead_steps(configured: u64, period_ns: u64) -> u64 {
-    if configured > 0 {
-        configured
-    } else {
-        (LEAD_NS / period_ns.max(1)).max(MIN_LEAD_STEPS)
-    }
+/// A default lead: exploration starts `ns` (in plant time) after the
+/// first state seen, at least `min_steps` steps, so the controller and the
+/// plant have the first gain before it applies (publishing it takes
+/// microseconds; the rest is room for a loaded machine).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeadDefault {
+    pub ns: u64,
+    pub min_steps: u64,
 }
 
-/// The paper's schedule keeps its lead of [`PAPER_LEAD_NS`], at least
-/// [`PAPER_MIN_LEAD_STEPS`]: its exploration grows the state by up to
-/// 1e12 an episode whatever the lead, so the lead is only room for the
-/// gain to arrive (a resumed schedule among them), and its runs stay as
-/// they were measured.
-pub const PAPER_LEAD_NS: u64 = 20_000_000;
-pub const PAPER_MIN_LEAD_STEPS: u64 = 10;
+/// The bounded learner's: short, since the plant gets zero input
+/// meanwhile and an unstable one drifts away; at least 2 steps, since the
+/// states before exploration are the plant's own level, which the noise
+/// estimate and the verdict's reference need more than one of.
+pub const BOUNDED_LEAD: LeadDefault = LeadDefault {
+    ns: 10_000_000,
+    min_steps: 2,
+};
 
-/// The paper schedule's lead in steps: `configured`, or (0)
-/// [`PAPER_LEAD_NS`] worth of steps, at least [`PAPER_MIN_LEAD_STEPS`].
-pub fn paper_lead_steps(configured: u64, period_ns: u64) -> u64 {
+/// The paper's schedule keeps its longer lead: its exploration grows the
+/// state by up to 1e12 an episode whatever the lead, so the lead is only
+/// room for the gain to arrive (a resumed schedule's among them), and its
+/// runs stay as they were measured.
+pub const PAPER_LEAD: LeadDefault = LeadDefault {
+    ns: 20_000_000,
+    min_steps: 10,
+};
+
+/// The lead in steps: `configured`, or (0) `default.ns` worth of steps of
+/// a plant ticking every `period_ns`, at least `default.min_steps`.
+pub fn lead_steps(configured: u64, period_ns: u64, default: LeadDefault) -> u64 {
     if configured > 0 {
         configured
     } else {
-        (PAPER_LEAD_NS / period_ns.max(1)).max(PAPER_MIN_LEAD_STEPS)
+        (default.ns / period_ns.max(1)).max(default.min_steps)
     }
 }
 
@@ -237,12 +235,12 @@ mod tests {
 
     #[test]
     fn leads_and_delays_default_to_their_times_in_steps() {
-        assert_eq!(lead_steps(0, 1_000_000), 10);
-        assert_eq!(lead_steps(0, 10_000_000), MIN_LEAD_STEPS);
-        assert_eq!(lead_steps(7, 1_000_000), 7);
-        assert_eq!(paper_lead_steps(0, 1_000_000), 20);
-        assert_eq!(paper_lead_steps(0, 5_000_000), PAPER_MIN_LEAD_STEPS);
-        assert_eq!(paper_lead_steps(7, 1_000_000), 7);
+        assert_eq!(lead_steps(0, 1_000_000, BOUNDED_LEAD), 10);
+        assert_eq!(lead_steps(0, 10_000_000, BOUNDED_LEAD), 2);
+        assert_eq!(lead_steps(7, 1_000_000, BOUNDED_LEAD), 7);
+        assert_eq!(lead_steps(0, 1_000_000, PAPER_LEAD), 20);
+        assert_eq!(lead_steps(0, 5_000_000, PAPER_LEAD), 10);
+        assert_eq!(lead_steps(7, 1_000_000, PAPER_LEAD), 7);
         assert_eq!(switch_delay_steps(0, 1_000_000, PAPER_SWITCH_DELAY_NS), 2);
         assert_eq!(switch_delay_steps(0, 2_500_000, PAPER_SWITCH_DELAY_NS), 1);
         assert_eq!(switch_delay_steps(0, 400_000, BOUNDED_SWITCH_DELAY_NS), 3);
