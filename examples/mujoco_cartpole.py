@@ -7,12 +7,16 @@ external plant on the `stabilizer_plant` package.
     python examples/mujoco_cartpole.py --loop pole            # one terminal
     stabilizer run --plant external --loop pole --rate-hz 100 # another
 
-The state is the environment's observation: [cart position (m), pole angle
-(rad), cart velocity (m/s), pole angular velocity (rad/s)], all zero at
-the upright equilibrium, so no state map is needed (a plant whose
-observation is not zero at its equilibrium, or has constant entries, must
-subtract the equilibrium and drop the constants before it publishes: the
-learner fits x(t+1) = A x(t) + B u(t) around x = 0). The input is the
+The state is the environment's observation, [cart position (m), pole
+angle (rad), cart velocity (m/s), pole angular velocity (rad/s)], less
+the upright equilibrium: the learner fits x(t+1) = A x(t) + B u(t) around
+x = 0, so a plant publishes its deviation from the equilibrium (and drops
+constant entries). This model's pole is not quite straight (its capsule
+runs from (0, 0, 0) to (0.001, 0, 0.6)), so it balances at an angle of
+-atan(0.0005 / 0.3) = -1.67 mrad, not at 0; read from the model, that
+angle is subtracted here. Published raw, the learned gain holds the pole
+where u = 0 balances that offset, which parks the cart anywhere from a few
+centimetres to tens of centimetres off centre. The input is the
 cart force, clipped by the environment to [-3, 3]. One `env.step` (0.04 s
 of simulated time) per tick; every step a small random force pushes the
 cart and the pole (`--force-std`), the plant's own noise.
@@ -70,10 +74,16 @@ class CartPole:
         self.trace = open(args.trace, "w") if args.trace else None
         if self.trace:
             self.trace.write("step,cart,angle,cart_vel,angle_vel,u\n")
+        # The state map: the upright equilibrium, from the pole body's
+        # centre of mass in its joint frame (the hinge turns about y).
+        model = self.env.unwrapped.model
+        pole = model.body("pole").id
+        com_x, com_z = float(model.body_ipos[pole][0]), float(model.body_ipos[pole][2])
+        self.equilibrium = np.array([0.0, -math.atan2(com_x, com_z), 0.0, 0.0])
 
     def reset(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=args.seed)
-        return obs
+        return obs - self.equilibrium
 
     def step(self, u: np.ndarray) -> np.ndarray:
         data = self.env.unwrapped.data
@@ -90,8 +100,8 @@ class CartPole:
         elif self.fell_at is None:
             self.fell_at = self.steps
         if terminated and not args.fall:
-            raise Terminated(f"the pole fell: |angle| {angle:.3f} rad > {ANGLE_LIMIT} rad", state=obs, code=2)
-        return obs
+            raise Terminated(f"the pole fell: |angle| {angle:.3f} rad > {ANGLE_LIMIT} rad", state=obs - self.equilibrium, code=2)
+        return obs - self.equilibrium
 
 
 plant = CartPole()

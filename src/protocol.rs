@@ -159,8 +159,19 @@ pub fn dither(dither_std: &[f64], gain_id: u64, step: u64) -> impl Iterator<Item
 
 /// The dither's standard normal number for input `i` at plant step
 /// `step` under gain `gain_id`: the same on every host and in every
-/// language (splitmix64 of the three, two uniforms, Box-Muller's cosine).
+/// language. A doublet: steps `2j` and `2j + 1` take one draw `w_j` with
+/// opposite signs (`w_j`, then `-w_j`), so the dither's push on the plant
+/// cancels over each pair and an open-loop unstable plant is not driven
+/// away by a random walk of its inputs, while every step's input still
+/// differs from `L x` (`w_j`: splitmix64 of gain id, `j` and `i`, two
+/// uniforms, Box-Muller's cosine).
 pub fn dither_normal(gain_id: u64, step: u64, i: usize) -> f64 {
+    let sign = if step % 2 == 0 { 1.0 } else { -1.0 };
+    sign * dither_draw(gain_id, step / 2, i)
+}
+
+/// The standard normal number `w_j` of [`dither_normal`]'s pair `j`.
+fn dither_draw(gain_id: u64, step: u64, i: usize) -> f64 {
     let mix = |z: u64| {
         let z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -522,7 +533,9 @@ mod tests {
     #[test]
     fn the_dither_is_a_reproducible_standard_normal() {
         assert_eq!(dither_normal(3, 10, 0), dither_normal(3, 10, 0));
-        assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 11, 0));
+        assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 12, 0));
+        // A doublet: the pair's two steps cancel.
+        assert_eq!(dither_normal(3, 10, 0), -dither_normal(3, 11, 0));
         assert_ne!(dither_normal(3, 10, 0), dither_normal(4, 10, 0));
         assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 10, 1));
         let n = 40_000;

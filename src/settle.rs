@@ -33,10 +33,12 @@ pub const VERDICT_FACTOR: f64 = 3.0;
 /// before anyone explored (the RMS of the states seen then, the
 /// reference) and still count as settled. The reference is the RMS of a
 /// few states, so it spreads (a chi distribution of few degrees of
-/// freedom); a learned closed loop of spectral radius up to 0.9 holds its
-/// noise at up to 2.3x the open loop's one-step level. A plant that fell
-/// or ran off sits tens of times above where it started.
-pub const REFERENCE_FACTOR: f64 = 5.0;
+/// freedom, 2x either way for three states); a learned closed loop of
+/// spectral radius up to 0.98 (a slow mode the cost does not speed up,
+/// as a cart-pole's cart) holds its noise at up to 5x the open loop's
+/// one-step level. A plant that fell or ran off sits far above where it
+/// started (a pole lying on its stop: 100-300x).
+pub const REFERENCE_FACTOR: f64 = 10.0;
 
 /// Decay metrics of one run (all `None` until there is data for them).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -87,6 +89,9 @@ pub fn settle_metrics(exploration: &[f64], after: &[f64]) -> SettleMetrics {
 pub struct Decay {
     exploration: Vec<f64>,
     after: Vec<f64>,
+    /// Per post-switch state, its fraction of the nearest state limit
+    /// ([`crate::learn::Limits::state_fraction`]); empty without limits.
+    after_fraction: Vec<f64>,
 }
 
 impl Decay {
@@ -94,12 +99,24 @@ impl Decay {
         self.exploration.push(norm);
     }
 
-    pub fn after_switch(&mut self, norm: f64) {
+    /// A post-switch state: its norm and (with state limits; else 0) its
+    /// fraction of the nearest limit.
+    pub fn after_switch(&mut self, norm: f64, limit_fraction: f64) {
         self.after.push(norm);
+        if limit_fraction > 0.0 || !self.after_fraction.is_empty() {
+            self.after_fraction.resize(self.after.len() - 1, 0.0);
+            self.after_fraction.push(limit_fraction);
+        }
     }
 
     pub fn after(&self) -> &[f64] {
         &self.after
+    }
+
+    /// The post-switch states' fractions of their nearest state limit
+    /// (empty: no limit, or none ever approached).
+    pub fn after_fraction(&self) -> &[f64] {
+        &self.after_fraction
     }
 
     pub fn metrics(&self) -> SettleMetrics {
@@ -186,12 +203,24 @@ impl SettleVerdict {
 }
 
 /// Judges the post-switch norms `after` against the level the fit
-/// predicts and against `reference`, the plant's own level before anyone
-/// explored (the RMS of `||x||` over the states seen then): settled only
-/// when the state is back near both, so a bad fit that predicts a huge
-/// level cannot pass a plant lying far from where it started. No
-/// reference: `unknown`.
-pub fn verdict(after: &[f64], predicted_rms: Option<f64>, reference: Option<f64>) -> SettleVerdict {
+/// predicts and against evidence from the plant itself: `reference`, its
+/// own level before anyone explored (the RMS of `||x||` over the states
+/// seen then), or, for a plant that declared state limits, `fractions`
+/// (each post-switch state's fraction of its nearest limit, as long as
+/// `after`; empty: no limits). Settled only when the state is back near
+/// the fit's level and either within [`REFERENCE_FACTOR`] of the
+/// reference or, all through the window, within
+/// [`crate::learn::EPISODE_LIMIT_FRACTION`] of every limit, and no limit
+/// was crossed after the switch: a bad fit that predicts a huge level
+/// cannot pass a plant lying far from where it started, and a plant held
+/// at a small offset (a cart a few centimetres off its centre) is not
+/// failed for it. No evidence: `unknown`.
+pub fn verdict(
+    after: &[f64],
+    predicted_rms: Option<f64>,
+    reference: Option<f64>,
+    fractions: &[f64],
+) -> SettleVerdict {
     let Some(level) = predicted_rms.filter(|l| l.is_finite() && *l > 0.0) else {
         return SettleVerdict {
             verdict: "unknown".into(),
@@ -241,7 +270,33 @@ pub fn verdict(after: &[f64], predicted_rms: Option<f64>, reference: Option<f64>
         );
         return v;
     }
-    let Some(reference) = reference.filter(|r| r.is_finite() && *r > 0.0) else {
+    if let Some(at) = fractions.iter().position(|f| f.is_nan() || *f >= 1.0) {
+        v.verdict = "not_settled".into();
+        v.reason = format!(
+            "post-switch state {at} crossed a state limit the plant declared ({:.2}x of it): the learned gain did not keep the plant inside its limits",
+            fractions[at]
+        );
+        return v;
+    }
+    let half = crate::learn::EPISODE_LIMIT_FRACTION;
+    let window_fractions = fractions.get(after.len() - n..).unwrap_or(&[]);
+    let inside_limits = !window_fractions.is_empty()
+        && window_fractions.len() == n
+        && window_fractions.iter().all(|f| *f <= half);
+    let reference = reference.filter(|r| r.is_finite() && *r > 0.0);
+    if inside_limits
+        && reference.is_none_or(|r| !(med <= REFERENCE_FACTOR * r && end <= REFERENCE_FACTOR * r))
+    {
+        let worst = window_fractions.iter().copied().fold(0.0, f64::max);
+        v.verdict = "settled".into();
+        v.reason = format!(
+            "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the predicted steady-state RMS {level:.3e}, and stayed within {:.0} % of every state limit the plant declared (at most {:.0} %), none crossed after the switch",
+            half * 100.0,
+            worst * 100.0
+        );
+        return v;
+    }
+    let Some(reference) = reference else {
         v.verdict = "unknown".into();
         v.reason = format!(
             "the last {n} states have median norm {med:.3e}, within {VERDICT_FACTOR}x of the level the fit predicts ({level:.3e}), but no state before exploration was seen to tell the plant's own level (a fit alone cannot vouch for itself)"
@@ -252,7 +307,15 @@ pub fn verdict(after: &[f64], predicted_rms: Option<f64>, reference: Option<f64>
     if !(med <= cap && end <= cap) {
         v.verdict = "not_settled".into();
         v.reason = format!(
-            "the last {n} states have median norm {med:.3e} (the last {VERDICT_TAIL_MIN}: {end:.3e}), more than {REFERENCE_FACTOR}x the plant's own level before exploration (RMS {reference:.3e}): the plant did not come back to where it started, whatever the fit predicts"
+            "the last {n} states have median norm {med:.3e} (the last {VERDICT_TAIL_MIN}: {end:.3e}), more than {REFERENCE_FACTOR}x the plant's own level before exploration (RMS {reference:.3e}){}: the plant did not come back to where it started, whatever the fit predicts",
+            if fractions.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " and not within {:.0} % of its state limits all through the window",
+                    half * 100.0
+                )
+            }
         );
         return v;
     }
@@ -321,15 +384,15 @@ mod tests {
     fn a_state_still_far_above_the_noise_level_is_not_settled() {
         // The case: a stop 89 steps after the switch at 7e16.
         let after: Vec<f64> = (0..89).map(|i| 7e16 * 0.99_f64.powi(i)).collect();
-        let v = verdict(&after, Some(1.7), Some(1.0));
+        let v = verdict(&after, Some(1.7), Some(1.0), &[]);
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.reason.contains("noise level"), "{}", v.reason);
         // Too few steps to tell, whatever the level.
-        let v = verdict(&[1.0; 10], Some(1.0), Some(1.0));
+        let v = verdict(&[1.0; 10], Some(1.0), Some(1.0), &[]);
         assert_eq!(v.verdict, "not_yet_settled");
         assert!(v.reason.contains("--settle-steps"), "{}", v.reason);
         // No prediction: unknown, never settled.
-        let v = verdict(&[1.0; 100], None, Some(1.0));
+        let v = verdict(&[1.0; 100], None, Some(1.0), &[]);
         assert_eq!(v.verdict, "unknown");
         assert!(!v.settled());
     }
@@ -346,7 +409,7 @@ mod tests {
             x = 0.5 * x + w;
             after.push(f64::abs(x));
         }
-        let v = verdict(&after, Some(level), Some(1.0));
+        let v = verdict(&after, Some(level), Some(1.0), &[]);
         assert!(v.settled(), "{v:?}");
         assert_eq!(v.window_steps, 50);
     }
@@ -378,19 +441,29 @@ mod tests {
         // 25 steps without input in the last quarter: the state grows
         // ~700x and comes back; the median sees the noise level.
         let after = disturbed(1600, 1450..1475, 0..0);
-        let v = verdict(&after, Some(1.0), Some(1.0));
+        let v = verdict(&after, Some(1.0), Some(1.0), &[]);
         assert!(v.settled(), "{v:?}");
         assert!(v.window_rms_norm.unwrap() > 3.0, "{v:?}");
         assert!(v.reason.contains("transient"), "{}", v.reason);
         // Undisturbed: median and RMS agree, no transient named.
-        let v = verdict(&disturbed(1600, 0..0, 0..0), Some(1.0), Some(1.0));
+        let v = verdict(&disturbed(1600, 0..0, 0..0), Some(1.0), Some(1.0), &[]);
         assert!(v.settled() && !v.reason.contains("transient"), "{v:?}");
         // Held at 10x the level over most of the window: not settled.
-        let v = verdict(&disturbed(1600, 0..0, 1300..1600), Some(1.0), Some(1.0));
+        let v = verdict(
+            &disturbed(1600, 0..0, 1300..1600),
+            Some(1.0),
+            Some(1.0),
+            &[],
+        );
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.window_median_norm.unwrap() >= 10.0, "{v:?}");
         // A stall at the very end: the state has not come back down.
-        let v = verdict(&disturbed(1600, 1570..1590, 0..0), Some(1.0), Some(1.0));
+        let v = verdict(
+            &disturbed(1600, 1570..1590, 0..0),
+            Some(1.0),
+            Some(1.0),
+            &[],
+        );
         assert_eq!(v.verdict, "not_yet_settled", "{v:?}");
         assert!(v.reason.contains("at the end"), "{}", v.reason);
     }
@@ -400,17 +473,36 @@ mod tests {
         // The cart-pole: it started near 0.01 and lies on its stop
         // at 1.67 rad; a bad fit predicts a level of 100, which it passes.
         let lying: Vec<f64> = (0..400).map(|i| 1.67 + 1e-3 * (i % 3) as f64).collect();
-        let v = verdict(&lying, Some(100.0), Some(0.012));
+        let v = verdict(&lying, Some(100.0), Some(0.012), &[]);
         assert_eq!(v.verdict, "not_settled", "{v:?}");
         assert!(v.reason.contains("where it started"), "{}", v.reason);
         assert!(!v.settled());
         // The same states without a reference: unknown, never settled.
-        let v = verdict(&lying, Some(100.0), None);
+        let v = verdict(&lying, Some(100.0), None, &[]);
         assert_eq!(v.verdict, "unknown", "{v:?}");
         // Held up at its starting level: settled.
         let up = disturbed(400, 0..0, 0..0);
-        let v = verdict(&up, Some(1.0), Some(0.8));
+        let v = verdict(&up, Some(1.0), Some(0.8), &[]);
         assert!(v.settled(), "{v:?}");
+        // With state limits: held at an offset 30x its starting level
+        // but inside half of every limit, settled; the fallen one, past
+        // its limit, not.
+        let offset = vec![0.3; 400];
+        let v = verdict(&offset, Some(0.2), Some(0.01), &[0.3; 400]);
+        assert!(v.settled(), "{v:?}");
+        assert!(v.reason.contains("state limit"), "{}", v.reason);
+        let v = verdict(&offset, Some(0.2), Some(0.01), &[0.6; 400]);
+        assert_eq!(v.verdict, "not_settled", "{v:?}");
+        let v = verdict(&lying, Some(100.0), Some(0.012), &[8.35; 400]);
+        assert_eq!(v.verdict, "not_settled", "{v:?}");
+        assert!(v.reason.contains("crossed a state limit"), "{}", v.reason);
+        let mut once = vec![0.3; 400];
+        once[10] = 1.2;
+        let v = verdict(&offset, Some(0.2), Some(0.01), &once);
+        assert_eq!(
+            v.verdict, "not_settled",
+            "a limit crossed after the switch: {v:?}"
+        );
         // A run the plant terminated: never settled.
         let v = terminated(&up, "state coordinate 1 crossed its limit");
         assert_eq!(v.verdict, "not_settled");

@@ -5,7 +5,8 @@ and the plant's own limits (examples/mujoco_cartpole.toml), over iceoryx2.
 What a user relies on here, run after run: the service's verdict agrees
 with the plant's truth (a pole that fell is never "stabilized", and one
 reported stabilized stayed up), a pole made to fall is reported
-not stabilized, and the learner keeps the pole up in most seeds.
+not stabilized, and the learner keeps the pole up, and commits its
+learned gain before the budget, in at least 9 of 10 fixed seeds.
 BENCHMARKS.md has the 20-seed figures.
 """
 
@@ -67,9 +68,12 @@ def assert_verdict_is_true(report: Dict[str, Any], pole: Dict[str, Any], err: st
         assert pole["max_abs_angle"] < 0.2
 
 
-def test_the_pole_is_kept_up_in_most_seeds_and_the_verdict_never_lies() -> None:
-    runs = [run_pole("up", seed) for seed in range(1, 6)]
-    up = 0
+def test_the_pole_is_kept_up_and_learned_before_the_budget_and_the_verdict_never_lies() -> None:
+    # The issue's acceptance: no tuning flags, 10 fixed seeds, the pole up
+    # in at least 9, the learned gain committed (confident) before the 2T
+    # budget in those, and a verdict that agrees with the pole in all.
+    runs = [run_pole("up", seed) for seed in range(1, 11)]
+    up, learned_in_time = 0, 0
     for report, pole, err in runs:
         assert_verdict_is_true(report, pole, err)
         if pole["pole_up"]:
@@ -78,14 +82,18 @@ def test_the_pole_is_kept_up_in_most_seeds_and_the_verdict_never_lies() -> None:
             assert report["verdict"] in ("stabilized", "unknown"), err
             est = report["estimator"]
             assert est["noise_source"] == "learned", err
-            assert est["limit_stops"] >= 1, err
+            step = report.get("learned_applied_step")
+            if est.get("confident") and step is not None and step < 2 * est["horizon"]:
+                learned_in_time += 1
         else:
             # The environment's own termination reached the service.
             assert report["outcome"] == "plant_terminated", err
             assert pole["outcome"] == "terminated"
-    # 8 to 9 in 10 seeds stay up here (BENCHMARKS.md): 2 of 5 is far
-    # below that, so this fails on a real regression, not on chance.
-    assert up >= 2, [(p["pole_up"], r["verdict"]) for r, p, _ in runs]
+    summary = [(p["pole_up"], r["verdict"], r.get("learned_applied_step")) for r, p, _ in runs]
+    # 59 of 60 seeds stayed up in BENCHMARKS.md's runs, every one of them
+    # confident before the budget.
+    assert up >= 9, summary
+    assert learned_in_time >= 9, summary
 
 
 def test_a_pole_made_to_fall_is_never_reported_stabilized() -> None:

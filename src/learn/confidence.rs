@@ -17,18 +17,21 @@ impl BoundedLearner {
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix(
             self.seed ^ 0xc0f1_de00_0000_0000 ^ splitmix(self.counts.confidence_checks as u64),
         ));
-        // The noise variance is itself estimated from `dof` residuals: each
-        // draw scales the error by sqrt(dof / chi2_dof), the posterior of
-        // sigma^2 under a flat prior (Student-t tails for few rows).
-        let dof = (self.p * self.pooled.rows().saturating_sub(self.p + self.r)).max(1);
+        // Each output's noise variance is itself estimated from `dof`
+        // residuals: each draw scales that output's error by sqrt(dof /
+        // chi2_dof), the posterior of its sigma^2 under a flat prior
+        // (Student-t tails for few rows).
+        let dof = self.pooled.rows().saturating_sub(self.p + self.r).max(1);
         let chi2 = rand_distr::ChiSquared::new(dof as f64).ok()?;
         let mut rhos = Vec::with_capacity(self.strategy.samples);
         for _ in 0..self.strategy.samples {
             let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
-            let e = self.pooled.error_draw(&mut normal)?;
-            let c: f64 = chi2.sample(&mut rng);
-            let scale = (dof as f64 / c.max(f64::MIN_POSITIVE)).sqrt();
-            rhos.push(self.estimated_rho(&(theta + e * scale), l));
+            let mut e = self.pooled.error_draw(&mut normal)?;
+            for mut row in e.row_iter_mut() {
+                let c: f64 = chi2.sample(&mut rng);
+                row *= (dof as f64 / c.max(f64::MIN_POSITIVE)).sqrt();
+            }
+            rhos.push(self.estimated_rho(&(theta + e), l));
         }
         rhos.sort_by(f64::total_cmp);
         let idx =

@@ -313,18 +313,35 @@ impl BoundedLearner {
     /// the episode ends at the peak bound, before a state limit, at its
     /// row cap or at the deadline.
     fn explored_row(&mut self, t: u64, lx: f64, near_limit: bool) -> Decision {
-        let end = (self.seg_rows >= self.min_rows() && lx > self.bound_log2())
-            || near_limit
-            || self.seg_rows >= self.episode_cap()
-            || t + 1 >= self.deadline;
+        let anchored = self.anchored();
+        let cap = if anchored {
+            self.recovery_stall()
+        } else {
+            self.episode_cap()
+        };
+        let past_bound = self.seg_rows >= self.min_rows() && lx > self.bound_log2();
+        let end = past_bound || near_limit || self.seg_rows >= cap || t + 1 >= self.deadline;
         if !end {
+            // Under an anchored gain the state stays near its level and
+            // every row adds excitation: the confidence is checked as the
+            // rows come, not only at the episode's end.
+            if anchored
+                && self.strategy.commit == Commit::Confidence
+                && self.seg_rows % (self.p + self.r) == 0
+                && let Some(d) = self.try_confident(t)
+            {
+                return d;
+            }
             return Decision::Keep;
         }
         if near_limit {
             self.counts.limit_stops += 1;
         }
         self.counts.episodes += 1;
-        self.after_episode(t)
+        // An anchored episode that kept the state in bounds goes straight
+        // on to the next one, anchored on the refreshed fit: no recovery
+        // is needed.
+        self.after_episode(t, !(anchored && !past_bound && !near_limit))
     }
 
     /// A row under the current recovery gain: recovered (then the
@@ -351,7 +368,7 @@ impl BoundedLearner {
             // state limit): refit with the recovery data in and retry with
             // the new gain.
             self.counts.refits += 1;
-            if let Ok((_, sol)) = self.fit() {
+            if let Ok((_, sol)) = self.recovery_fit() {
                 return self.issue_recovery(sol.l);
             }
         }
@@ -365,8 +382,14 @@ impl BoundedLearner {
             {
                 return d;
             }
+            if self.anchored() && !near_limit {
+                // Held, at a level above the recovery target (the noise
+                // through a slow closed loop): explore under the refreshed
+                // fit's gain instead of hovering without excitation.
+                return self.start_episode();
+            }
             self.counts.refits += 1;
-            if let Ok((_, sol)) = self.fit() {
+            if let Ok((_, sol)) = self.recovery_fit() {
                 return self.issue_recovery(sol.l);
             }
         }
@@ -374,7 +397,11 @@ impl BoundedLearner {
         Decision::Keep
     }
 
-    pub(super) fn after_episode(&mut self, t: u64) -> Decision {
+    /// After an exploration episode: the commit (schedule, confidence or
+    /// the deadline), else a recovery from the refreshed fit (`recover`;
+    /// from the first `episodes_before_recovery` on), else the next
+    /// episode.
+    pub(super) fn after_episode(&mut self, t: u64, recover: bool) -> Decision {
         let at_deadline = t + 1 >= self.deadline;
         match self.strategy.commit {
             Commit::Schedule if self.counts.episodes >= self.cfg.episodes || at_deadline => {
@@ -388,8 +415,9 @@ impl BoundedLearner {
             }
             Commit::Schedule => {}
         }
-        if self.counts.episodes >= self.episodes_before_recovery()
-            && let Ok((_, sol)) = self.fit()
+        if recover
+            && self.counts.episodes >= self.episodes_before_recovery()
+            && let Ok((_, sol)) = self.recovery_fit()
         {
             self.counts.recoveries += 1;
             return self.issue_recovery(sol.l);
@@ -435,6 +463,15 @@ impl BoundedLearner {
             .iter()
             .filter(|g| g.kind == GainKind::Exploration)
             .count();
+        if self.anchored() {
+            // Anchored on the current fit: its LQR gain, the dither
+            // excites (see `anchored`).
+            if let Ok((_, sol)) = self.recovery_fit() {
+                self.adapt_noise_floor();
+                self.phase = Phase::Exploring { episode };
+                return self.issue(GainKind::Exploration, sol.l, Some(episode));
+            }
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix(self.seed ^ splitmix(episode as u64)));
         let sigma = self.cfg.sigma;
         let (p, r) = (self.p, self.r);
@@ -552,7 +589,7 @@ impl BoundedLearner {
             // Recover first; exploration resumes once the state is back.
             return Decision::Keep;
         }
-        match self.fit() {
+        match self.recovery_fit() {
             Ok((_, sol)) => {
                 self.counts.recoveries += 1;
                 self.issue_recovery(sol.l)

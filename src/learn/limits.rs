@@ -196,11 +196,33 @@ impl BoundedLearner {
     /// separates them within one episode (a plant near its limits cannot
     /// wait for a second episode).
     pub(super) fn episodes_before_recovery(&self) -> usize {
-        if !self.dither_std().is_empty() && self.strategy.estimator == Estimator::Pooled {
+        if self.dithered_pooled() {
             1
         } else {
             crate::algorithm::min_episodes(self.p, self.r)
         }
+    }
+
+    /// Exploration is anchored on the fit: once a recovery gain exists and
+    /// the pooled fit's inputs carry a dither, an exploration episode
+    /// applies the LQR gain of the current (prior-held) fit with the
+    /// dither on top instead of a random gain. The dither alone separates
+    /// `B` from `A` (a random gain is needed only for `u = L x` without
+    /// one), and under a gain that holds the plant the state stays near
+    /// its noise level, far from its limits, while every row excites. The
+    /// episode is twice `p + r` rows, the confidence is checked every `p +
+    /// r` of them, and an episode that kept the state in bounds is
+    /// followed by the next one, anchored on the refreshed fit, with no
+    /// recovery between them. An anchor that does not hold ends its
+    /// episode at the limit or the peak bound like any other, and a
+    /// recovery follows.
+    pub(super) fn anchored(&self) -> bool {
+        self.counts.recoveries > 0 && self.dithered_pooled()
+    }
+
+    /// The exploration carries a dither and the fit is pooled.
+    fn dithered_pooled(&self) -> bool {
+        !self.dither_std().is_empty() && self.strategy.estimator == Estimator::Pooled
     }
 
     /// The dither of an exploration gain, per input: a tenth of the input

@@ -168,7 +168,7 @@ fn a_failed_fit_never_leaves_a_random_gain_applied() {
 }
 
 #[test]
-fn data_that_cannot_identify_theta_ends_in_zero_input_not_a_random_gain() {
+fn data_that_cannot_identify_theta_fails_the_commit_and_never_leaves_a_random_gain() {
     // A state that never moves spans one direction: no fit can succeed.
     let sys = System::paper();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
@@ -185,10 +185,18 @@ fn data_that_cannot_identify_theta_ends_in_zero_input_not_a_random_gain() {
     assert!(l.counts().extensions > 0);
     let g = &l.gains()[l.current()];
     assert_eq!(g.kind, GainKind::Safe);
-    assert!(
-        g.gain.iter().all(|v| *v == 0.0),
-        "no recovery gain existed: zero input"
-    );
+    // The safe gain is the last recovery gain (the LQR gain of the
+    // prior-held fit the recoveries used), or zero without one; never an
+    // exploration gain.
+    let last_recovery = l
+        .gains()
+        .iter()
+        .rev()
+        .find(|g| g.kind == GainKind::Recovery);
+    match last_recovery {
+        Some(r) => assert_eq!(g.gain, r.gain),
+        None => assert!(g.gain.iter().all(|v| *v == 0.0)),
+    }
     assert!(l.failure().unwrap().contains("rows") || l.failure().unwrap().contains("span"));
 }
 

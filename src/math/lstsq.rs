@@ -30,7 +30,8 @@ pub enum LsError {
 }
 
 /// An online QR factorisation of `[X | Y]`: `R` (n x n upper triangular) and
-/// `Z = Q' Y` (n x m), both row-major, plus the residual sum of squares.
+/// `Z = Q' Y` (n x m), both row-major, plus the residual sum of squares,
+/// in all and per output.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct OnlineLs {
     n: usize,
@@ -38,6 +39,10 @@ pub struct OnlineLs {
     r: Vec<f64>,
     z: Vec<f64>,
     rss: f64,
+    /// Per output (empty in a checkpoint written before it was kept:
+    /// then every output takes the pooled figure).
+    #[serde(default)]
+    rss_out: Vec<f64>,
     scale_exp: i32,
     rows: usize,
     work: Vec<f64>,
@@ -56,6 +61,7 @@ impl OnlineLs {
             r: vec![0.0; n * n],
             z: vec![0.0; n * m],
             rss: 0.0,
+            rss_out: vec![0.0; m],
             scale_exp: i32::MIN,
             rows: 0,
             work: vec![0.0; n + m],
@@ -94,6 +100,9 @@ impl OnlineLs {
                     *v = scale_pow2(*v, shift);
                 }
                 self.rss = scale_pow2(self.rss, 2 * shift);
+                for v in self.rss_out.iter_mut() {
+                    *v = scale_pow2(*v, 2 * shift);
+                }
             }
             self.scale_exp = exp;
         }
@@ -127,6 +136,9 @@ impl OnlineLs {
             }
         }
         self.rss += w[n..width].iter().map(|v| v * v).sum::<f64>();
+        for (acc, v) in self.rss_out.iter_mut().zip(&w[n..width]) {
+            *acc += v * v;
+        }
         self.rows += 1;
         Ok(())
     }
@@ -167,11 +179,38 @@ impl OnlineLs {
         Ok(wmat.transpose())
     }
 
+    /// The estimate under a Gaussian prior `D_ij ~ N(0, s^2 / lambda)`
+    /// (`s^2` the noise variance): ridge regression, `min ||Y - D X||^2 +
+    /// lambda ||D||^2`, solved as the least squares of the rows plus `n`
+    /// prior rows `sqrt(lambda) e_j` with target 0 (on a copy; the
+    /// normal equations are still never formed). With few rows, or
+    /// directions the data did not excite, the prior keeps the estimate
+    /// finite and small there instead of fitting the noise; with many
+    /// rows it vanishes against the data. `lambda = 0` is [`Self::solve`].
+    pub fn solve_with_prior(&self, lambda: f64) -> Result<DMatrix<f64>, LsError> {
+        if !(lambda.is_finite() && lambda > 0.0) {
+            return self.solve();
+        }
+        let mut with_prior = self.clone();
+        let (x, y) = (vec![0.0; self.n], vec![0.0; self.m]);
+        let w = lambda.sqrt();
+        for j in 0..self.n {
+            let mut e = x.clone();
+            e[j] = w;
+            with_prior.add_row(&e, &y, 0)?;
+        }
+        with_prior.solve()
+    }
+
     /// One draw of the estimate's error, `E` (m x n) with rows
-    /// `s R^-1 g_j`, `g_j ~ N(0, I)` from `normal`, `s^2 = rss / (m (rows - n))`:
-    /// the sampling distribution of the least-squares estimate under
-    /// isotropic Gaussian noise (`cov(row_j) = s^2 (X'X)^-1`, with
-    /// `X'X = R'R`). The power-of-two scale of the rows cancels, so this
+    /// `s_j R^-1 g_j`, `g_j ~ N(0, I)` from `normal`, `s_j^2 = rss_j /
+    /// (rows - n)` the residual variance of output `j`: the sampling
+    /// distribution of the least-squares estimate under Gaussian noise
+    /// independent across outputs (`cov(row_j) = s_j^2 (X'X)^-1`, with
+    /// `X'X = R'R`). Each output has its own level: a plant's kinematic
+    /// rows (a position that integrates its velocity) are near exact
+    /// while its force rows are noisy, and one pooled level would draw
+    /// errors in the exact rows as large as in the noisy ones. The power-of-two scale of the rows cancels, so this
     /// is exact whatever the magnitude of the data. `None` without degrees
     /// of freedom or with a singular `R`.
     // Back substitution, index by index.
@@ -181,8 +220,12 @@ impl OnlineLs {
         if self.rows <= n {
             return None;
         }
-        let s = (self.rss / (m * (self.rows - n)) as f64).sqrt();
-        if !s.is_finite() || (0..n).any(|i| self.r[i * n + i] == 0.0) {
+        let dof = (self.rows - n) as f64;
+        let pooled = self.rss / (m as f64 * dof);
+        let s: Vec<f64> = (0..m)
+            .map(|j| self.rss_out.get(j).map_or(pooled, |v| v / dof).sqrt())
+            .collect();
+        if !s.iter().all(|v| v.is_finite()) || (0..n).any(|i| self.r[i * n + i] == 0.0) {
             return None;
         }
         let mut e = DMatrix::zeros(m, n);
@@ -197,7 +240,7 @@ impl OnlineLs {
                 w[i] = acc / self.r[i * n + i];
             }
             for i in 0..n {
-                e[(j, i)] = s * w[i];
+                e[(j, i)] = s[j] * w[i];
             }
         }
         e.iter().all(|v| v.is_finite()).then_some(e)
@@ -228,8 +271,14 @@ impl OnlineLs {
         if self.rows > 0 && self.scale_exp.unsigned_abs() > 1 << 24 {
             return Err(format!("scale exponent {} out of range", self.scale_exp));
         }
-        if self.rss < 0.0 {
+        if self.rss < 0.0 || self.rss_out.iter().any(|v| *v < 0.0) {
             return Err(format!("negative residual sum of squares {}", self.rss));
+        }
+        if !(self.rss_out.is_empty() || self.rss_out.len() == m) {
+            return Err(format!(
+                "{} per-output residual sums, expected {m}",
+                self.rss_out.len()
+            ));
         }
         Ok(())
     }
@@ -241,6 +290,7 @@ impl OnlineLs {
             .chain(&self.z)
             .chain(&self.work)
             .chain(std::iter::once(&self.rss))
+            .chain(&self.rss_out)
             .all(|v| v.is_finite())
     }
 
@@ -259,6 +309,31 @@ impl OnlineLs {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_prior_shrinks_an_unexcited_direction_and_fades_with_data() {
+        // y = 2 x0 + 3 x1, but only x0 excited: plain least squares is
+        // rank deficient, the prior fits x0 and leaves x1's coefficient 0.
+        let mut ls = OnlineLs::new(2, 1);
+        for i in 0..5 {
+            let x0 = 1.0 + i as f64;
+            ls.add_row(&[x0, 0.0], &[2.0 * x0], 0).unwrap();
+        }
+        assert!(ls.solve().is_err());
+        let d = ls.solve_with_prior(1.0).unwrap();
+        assert!((d[(0, 0)] - 2.0).abs() < 0.05 && d[(0, 1)] == 0.0, "{d}");
+        // Excited in both, with many rows: the prior no longer matters.
+        for i in 0..200 {
+            let (x0, x1) = ((i as f64).sin(), (i as f64 * 0.7).cos());
+            ls.add_row(&[x0, x1], &[2.0 * x0 + 3.0 * x1], 0).unwrap();
+        }
+        let d = ls.solve_with_prior(1.0).unwrap();
+        assert!(
+            (d[(0, 0)] - 2.0).abs() < 0.05 && (d[(0, 1)] - 3.0).abs() < 0.05,
+            "{d}"
+        );
+        assert_eq!(ls.solve_with_prior(0.0).unwrap(), ls.solve().unwrap());
+    }
 
     #[test]
     fn exact_data_is_recovered() {

@@ -349,7 +349,8 @@ fn take_states<C: EstimatorCore>(
         match reaction.regime {
             Regime::AfterSwitch => {
                 ls.counters.switch_step.get_or_insert(s.saturating_sub(1));
-                ls.decay.after_switch(xnorm);
+                ls.decay
+                    .after_switch(xnorm, io.opts.limits.state_fraction(&msg.x[..p]));
             }
             Regime::Exploration => {
                 ls.decay.exploring(xnorm);
@@ -429,7 +430,12 @@ fn record_settle(
     if let Some(reason) = &counters.terminated {
         report.settle = Some(crate::settle::terminated(decay.after(), reason));
     } else if m.norm_at_switch.is_some() {
-        let v = crate::settle::verdict(decay.after(), predicted, counters.pre_exploration_rms());
+        let v = crate::settle::verdict(
+            decay.after(),
+            predicted,
+            counters.pre_exploration_rms(),
+            decay.after_fraction(),
+        );
         log(
             "estimator",
             &format!(
