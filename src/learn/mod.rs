@@ -23,6 +23,10 @@
 //!   gain, or after `max(m, floor(T / k))` rows. The first `1 + ceil(r/p)`
 //!   episodes, which follow each other with no recovery in between (there
 //!   is no estimate yet), end at the lower bound `P^(1/(1 + ceil(r/p)))`.
+//!   With a dither (a plant with input limits) and the pooled fit, once a
+//!   recovery gain exists, an episode is *anchored*: it applies the LQR
+//!   gain of the current fit plus the dither, `2 (p + r)` rows, checked
+//!   for confidence every `p + r` rows (see `BoundedLearner::anchored`).
 //! * **Recovering** applies the LQR gain of the current estimate until the
 //!   state is back near the noise level (`||x|| <= 3 sqrt(p) noise_floor`).
 //!   If the state doubles past its smallest value in the recovery, the fit
@@ -39,6 +43,12 @@
 //!   steps; past that the phase is **FitFailed** and the learner applies
 //!   its *safe gain*: the last recovery gain (the LQR gain of a fitted
 //!   estimate) if there was one, otherwise zero input.
+//!
+//! The gains applied on the way (recoveries, anchors) are the LQR gains of
+//! the pooled fit under a weak prior (theta entries ~ N(0, 1) in the
+//! plant's units, [`BoundedLearner::recovery_fit`]): a few rows near a
+//! plant's limits would otherwise be fitted to their noise. The commit and
+//! its confidence use the data alone ([`BoundedLearner::fit`]).
 //!
 //! Numerics: every fit is the Givens-QR least squares of
 //! [`crate::math::lstsq`] on rows kept at a common power-of-two scale; the
