@@ -462,3 +462,47 @@ fn the_confidence_margin_leaves_a_quarter_of_the_way_to_instability() {
     assert!((l.confidence_margin(0.96) - 0.99).abs() < 1e-12);
     assert_eq!(l.confidence_margin(f64::INFINITY), m);
 }
+
+#[test]
+fn with_a_dither_exploration_after_the_first_recovery_is_anchored_on_the_fit() {
+    // The first episode's gain is the input-scaled random one (|g| ~
+    // 0.01: the plant 1.3 + g runs away). Every exploration gain after
+    // the first recovery is the fit's LQR gain, which holds the plant,
+    // with the dither on top; the commit comes confidently.
+    let limits = Limits {
+        state: vec![0.5],
+        input: vec![1.0],
+    };
+    let mut seeds_anchored = 0;
+    for seed in 0..20 {
+        let (l, _) = drive_limited(limits.clone(), 400, seed);
+        let gains = l.gains();
+        assert_eq!(gains[0].kind, GainKind::Exploration);
+        assert!((1.3 + gains[0].gain[(0, 0)]).abs() > 1.0, "seed {seed}");
+        let first = gains
+            .iter()
+            .position(|g| g.kind == GainKind::Recovery)
+            .expect("a recovery");
+        let anchored: Vec<&IssuedGain> = gains[first..]
+            .iter()
+            .filter(|g| g.kind == GainKind::Exploration)
+            .collect();
+        // A scalar plant often commits in its first recovery already.
+        seeds_anchored += usize::from(!anchored.is_empty());
+        for g in anchored {
+            assert_eq!(g.dither_std, vec![0.1], "seed {seed}");
+            let a = 1.3 + g.gain[(0, 0)];
+            assert!(
+                a.abs() < 1.0,
+                "seed {seed}: anchor 1.3 + {} = {a}",
+                g.gain[(0, 0)]
+            );
+        }
+        let c = l.commitment().expect("committed");
+        assert!(c.confident, "seed {seed}: {c:?}");
+    }
+    assert!(
+        seeds_anchored >= 3,
+        "anchored in {seeds_anchored} of 20 seeds"
+    );
+}
