@@ -397,6 +397,13 @@ impl LoopConfig {
         }
 
         let system = self.system()?;
+        if dims_known {
+            crate::protocol::check_dims(system.p(), system.r_dim()).map_err(|e| {
+                ConfigError::Invalid(format!(
+                    "the system does not fit the wire: {e}; reduce the model, or split it into loops"
+                ))
+            })?;
+        }
         let dims = dims_known.then(|| (system.p(), system.r_dim()));
         self.learner_config(system.noise_std).validate(dims)?;
         Ok(system)

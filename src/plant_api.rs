@@ -38,19 +38,19 @@ use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns, spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
 use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MAX_INPUTS, MAX_STATES,
-    MIN_PROTOCOL_VERSION, PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg,
-    TelemetryMsg,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MIN_PROTOCOL_VERSION,
+    PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
 use crate::transport::{
-    Listener, Notifier, Publisher, Role, Subscriber, Transport, TransportError,
+    InputReader, Listener, Notifier, Publisher, Role, StateWriter, Transport, TransportError,
 };
 use crate::wait::{InputAction, InputWaiter};
 
 /// A plant: its dimensions, its initial state, and one step.
 pub trait Plant {
-    /// `(p, r)`: states and inputs, 1..=16 each.
+    /// `(p, r)`: states and inputs, 1..=4096 and 1..=512 (protocol 3;
+    /// 1..=16 each for protocols 1 and 2).
     fn dims(&self) -> (usize, usize);
     /// `x(0)`.
     fn initial_state(&mut self) -> Vec<f64>;
@@ -159,7 +159,8 @@ pub enum BeforeTick {
 pub struct PlantConfig {
     pub loop_name: String,
     pub rate_hz: f64,
-    /// The protocol version spoken: 2 (telemetry) or 1 (none; old plants).
+    /// The protocol version spoken: 3 (payloads sized by the plant), 2
+    /// (16 slots, telemetry) or 1 (16 slots, no telemetry; old plants).
     pub protocol: u32,
     pub miss_policy: MissPolicy,
     /// After a stall past whole ticks: publish the owed ticks back to back
@@ -282,9 +283,12 @@ pub enum PlantApiError {
         needed: usize,
     },
     #[error(
-        "dimensions p = {p}, r = {r} are out of range: the protocol carries 1..={MAX_STATES} states and 1..={MAX_INPUTS} inputs"
+        "dimensions p = {p}, r = {r} are out of range: protocol {protocol} carries 1..={} states and 1..={} inputs{}",
+        max_dims(*protocol).0,
+        max_dims(*protocol).1,
+        if *protocol < 3 { " (protocol 3 carries up to 4096 and 512)" } else { "" }
     )]
-    Dimensions { p: usize, r: usize },
+    Dimensions { p: usize, r: usize, protocol: u32 },
     #[error(
         "the plant returned {got} state values at step {step}; it must return p = {p}: check its step function"
     )]
@@ -496,7 +500,7 @@ impl StepInputs {
         }
         match classify_input(self.step, self.deadline, msg.header.step, recv) {
             InputVerdict::OnTime => {
-                self.on_time = Some((recv, *msg));
+                self.on_time = Some((recv, msg.clone()));
                 Received::OnTime
             }
             InputVerdict::LateForCurrent => {
@@ -532,24 +536,24 @@ impl StepInputs {
 /// The loop's ports on the transport.
 struct Ports {
     transport: Transport,
-    state: Publisher<StateMsg>,
+    state: StateWriter,
     telemetry: Option<Publisher<TelemetryMsg>>,
-    input: Subscriber<InputMsg>,
+    input: InputReader,
     notifier: Notifier,
     listener: Listener,
 }
 
 impl Ports {
-    fn open(cfg: &PlantConfig) -> Result<Self, PlantApiError> {
+    fn open(cfg: &PlantConfig, p: usize) -> Result<Self, PlantApiError> {
         let transport = Transport::open(&cfg.loop_name, Role::Plant)?;
         Ok(Ports {
-            state: transport.state_publisher()?,
+            state: transport.state_publisher(cfg.protocol, p)?,
             telemetry: if cfg.protocol >= 2 {
                 Some(transport.telemetry_publisher()?)
             } else {
                 None
             },
-            input: transport.input_subscriber()?,
+            input: transport.input_subscriber(Some(cfg.protocol))?,
             notifier: transport.state_notifier()?,
             listener: transport.input_listener()?,
             transport,
@@ -561,13 +565,14 @@ impl Ports {
     fn wait_for_peers(&self, cfg: &PlantConfig) -> Result<bool, PlantApiError> {
         let t = &self.transport;
         let give_up = Instant::now() + cfg.connect_timeout;
-        while t.input_publishers() < 1 || t.state_subscribers() < cfg.min_subscribers {
+        let v = cfg.protocol;
+        while t.input_publishers_of(v) < 1 || t.state_subscribers_of(v) < cfg.min_subscribers {
             if Instant::now() > give_up {
                 return Err(PlantApiError::NoPeers {
                     loop_name: cfg.loop_name.clone(),
                     secs: cfg.connect_timeout.as_secs_f64(),
-                    publishers: t.input_publishers(),
-                    subscribers: t.state_subscribers(),
+                    publishers: t.input_publishers_of(v),
+                    subscribers: t.state_subscribers_of(v),
                     needed: cfg.min_subscribers,
                 });
             }
@@ -719,7 +724,7 @@ impl Ticker {
     /// True once no controller has published for `controller_timeout`
     /// and none answered this step.
     fn controller_gone(&mut self, inputs: &StepInputs, ports: &Ports, cfg: &PlantConfig) -> bool {
-        if inputs.on_time().is_none() && ports.transport.input_publishers() == 0 {
+        if inputs.on_time().is_none() && ports.transport.input_publishers_of(cfg.protocol) == 0 {
             self.controller_gone_since
                 .get_or_insert_with(Instant::now)
                 .elapsed()
@@ -796,16 +801,21 @@ impl Ticker {
 /// miss policy's), step the plant, report (telemetry, [`Plant::observe`]).
 pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantApiError> {
     let (p, r) = plant.dims();
-    if !(1..=MAX_STATES).contains(&p) || !(1..=MAX_INPUTS).contains(&r) {
-        return Err(PlantApiError::Dimensions { p, r });
-    }
     if !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&cfg.protocol) {
         return Err(PlantApiError::Protocol(cfg.protocol));
+    }
+    let (max_p, max_r) = max_dims(cfg.protocol);
+    if !(1..=max_p).contains(&p) || !(1..=max_r).contains(&r) {
+        return Err(PlantApiError::Dimensions {
+            p,
+            r,
+            protocol: cfg.protocol,
+        });
     }
     if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
         return Err(PlantApiError::Rate(cfg.rate_hz));
     }
-    let ports = Ports::open(cfg)?;
+    let ports = Ports::open(cfg, p)?;
     set_timer_slack_ns(1); // precise wake-ups
     let mut acct = Accounts::new(cfg, ports.transport.cleaned_dead_nodes());
     if !ports.wait_for_peers(cfg)? {
@@ -907,7 +917,7 @@ fn finish(
         ports.notifier.notify()?;
         // Stay until the controller has read it and left (at most linger).
         let until = Instant::now() + cfg.linger;
-        while ports.transport.input_publishers() > 0
+        while ports.transport.input_publishers_of(cfg.protocol) > 0
             && Instant::now() < until
             && ports.transport.sleep(Duration::from_millis(10))
         {}
@@ -939,12 +949,11 @@ fn receive(
     acct: &mut Accounts,
 ) -> Result<StepInputs, PlantApiError> {
     let mut inputs = StepInputs::new(step, deadline, dims);
+    let mut msg = InputMsg::default();
     let mut wait = waiter.begin(pub_ts, deadline);
     loop {
-        while let Some(sample) = ports.input.receive()? {
+        while ports.input.receive_into(&mut msg)? {
             let recv = now_ns();
-            let msg: InputMsg = *sample;
-            drop(sample);
             match inputs.offer(&msg, recv) {
                 Received::OnTime | Received::LateForCurrent => return Ok(inputs),
                 Received::Past(s) => {
@@ -1063,7 +1072,7 @@ mod tests {
         assert!(s.final_seen(), "FINAL on a late input still ends the run");
         assert_eq!(s.offer(&input(10, 0, 0.25), 900), Received::OnTime);
         assert!(s.decided());
-        let (recv, m) = s.on_time().copied().unwrap();
+        let (recv, m) = s.on_time().cloned().unwrap();
         assert_eq!((recv, m.u[0], m.gain_id), (900, 0.25, 7));
         assert_eq!(s.late_arrival(), None);
     }
@@ -1143,15 +1152,19 @@ mod tests {
         let mut cfg = PlantConfig::new("unit-bad", 400.0);
         let f = |x: &[f64], _: &[f64]| x.to_vec();
         assert!(matches!(
-            run_plant(17, 1, vec![0.0; 17], f, &cfg),
-            Err(PlantApiError::Dimensions { p: 17, r: 1 })
-        ));
-        cfg.protocol = 3;
-        assert!(matches!(
-            run_plant(1, 1, vec![0.0], f, &cfg),
-            Err(PlantApiError::Protocol(3))
+            run_plant(4097, 1, vec![0.0; 4097], f, &cfg),
+            Err(PlantApiError::Dimensions { p: 4097, r: 1, .. })
         ));
         cfg.protocol = 2;
+        let e = run_plant(17, 1, vec![0.0; 17], f, &cfg).unwrap_err();
+        assert!(matches!(e, PlantApiError::Dimensions { p: 17, .. }));
+        assert!(e.to_string().contains("protocol 3 carries"), "{e}");
+        cfg.protocol = 4;
+        assert!(matches!(
+            run_plant(1, 1, vec![0.0], f, &cfg),
+            Err(PlantApiError::Protocol(4))
+        ));
+        cfg.protocol = 3;
         cfg.rate_hz = 0.0;
         assert!(matches!(
             run_plant(1, 1, vec![0.0], f, &cfg),

@@ -1,24 +1,67 @@
-//! The wire protocol: `#[repr(C)]` payloads with explicit iceoryx2 type
-//! names, service names, and validation at the edge. docs/PROTOCOL.md is the
-//! normative description for other languages; this module is its Rust form.
+//! The wire protocol: `#[repr(C)]` headers with explicit iceoryx2 type
+//! names, the values as `f64` slices sized by the plant, service names, and
+//! validation at the edge. docs/PROTOCOL.md is the normative description
+//! for other languages; this module is its Rust form.
 //!
-//! Knows nothing of iceoryx2 ports or nalgebra: plain arrays in, typed
+//! Version 3 carries each sample as an iceoryx2 *user header* (the fixed
+//! fields: [`StateHead`], [`InputHead`], [`GainHead`]) with a payload of
+//! `f64` values whose length is the plant's own: `p` states, `r` inputs,
+//! `r p + r` gain values, up to [`MAX_STATES`] and [`MAX_INPUTS`]. Versions
+//! 1 and 2 carried fixed 16-slot structs ([`LegacyStateMsg`],
+//! [`LegacyInputMsg`]) on services of their own; a plant of those versions
+//! is still accepted where its dimensions fit.
+//!
+//! In the process, a sample is an owned [`StateMsg`], [`InputMsg`] or
+//! [`GainMsg`] (the header fields and a `Vec` of values, reused from
+//! sample to sample), whatever the version it came in.
+//!
+//! Knows nothing of iceoryx2 ports or nalgebra: plain values in, typed
 //! errors out.
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Version of this protocol. Version 2 adds the telemetry service (the
-/// plant reports the latency of every step it resolved); the state, input
-/// and gain layouts are those of version 1.
-pub const PROTOCOL_VERSION: u32 = 2;
+/// Version of this protocol. Version 3 sizes the state, input and gain
+/// payloads by the plant (iceoryx2 slices after a user header, services
+/// under `stabilizer/<loop>/v3/`); version 2 added the telemetry service;
+/// version 1 is the fixed 16-slot layout without telemetry.
+pub const PROTOCOL_VERSION: u32 = 3;
 /// The oldest version still accepted: a version 1 plant publishes no
 /// telemetry, so the service cannot report its per-step latency (and says so).
 pub const MIN_PROTOCOL_VERSION: u32 = 1;
+/// The first version with payloads sized by the plant.
+pub const SIZED_VERSION: u32 = 3;
 
-/// Largest state dimension p a loop carries.
-pub const MAX_STATES: usize = 16;
-/// Largest input dimension r a loop carries.
-pub const MAX_INPUTS: usize = 16;
+/// Largest state dimension p a loop carries (version 3).
+pub const MAX_STATES: usize = 4096;
+/// Largest input dimension r a loop carries (version 3).
+pub const MAX_INPUTS: usize = 512;
+/// Largest state dimension of a version 1 or 2 plant (its fixed payload).
+pub const LEGACY_MAX_STATES: usize = 16;
+/// Largest input dimension of a version 1 or 2 plant.
+pub const LEGACY_MAX_INPUTS: usize = 16;
+
+/// The dimensions a plant of protocol `version` may have.
+pub fn max_dims(version: u32) -> (usize, usize) {
+    if version >= SIZED_VERSION {
+        (MAX_STATES, MAX_INPUTS)
+    } else {
+        (LEGACY_MAX_STATES, LEGACY_MAX_INPUTS)
+    }
+}
+
+/// Checks that a plant of `p` states and `r` inputs fits the wire (this
+/// version's), with a message that says what to do when it does not.
+pub fn check_dims(p: usize, r: usize) -> Result<(), ProtocolError> {
+    if (1..=MAX_STATES).contains(&p) && (1..=MAX_INPUTS).contains(&r) {
+        Ok(())
+    } else {
+        Err(ProtocolError::DimensionRange {
+            version: PROTOCOL_VERSION,
+            p: p as u32,
+            r: r as u32,
+        })
+    }
+}
 
 /// StateMsg flag: the plant's last sample; everyone stops after it.
 pub const STATE_FLAG_STOP: u32 = 1;
@@ -73,9 +116,9 @@ pub const GAIN_KIND_LEARNED: u32 = 1;
 pub struct Header {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
-    /// State dimension p (1..=MAX_STATES).
+    /// State dimension p (1..=[`MAX_STATES`]; 16 before version 3).
     pub p: u32,
-    /// Input dimension r (1..=MAX_INPUTS).
+    /// Input dimension r (1..=[`MAX_INPUTS`]; 16 before version 3).
     pub r: u32,
     /// Message-specific flags.
     pub flags: u32,
@@ -85,11 +128,12 @@ pub struct Header {
     pub timestamp_ns: u64,
 }
 
-/// Plant -> controller, estimator: the state `x(step)`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+/// Version 3, plant -> controller, estimator: the fixed fields of a state
+/// sample (its iceoryx2 user header; the payload is `x[0..p]`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("StabilizerState")]
-pub struct StateMsg {
+#[type_name("StabilizerStateHeader")]
+pub struct StateHead {
     pub header: Header,
     /// The plant's tick period in nanoseconds (lets receivers predict the next sample).
     pub period_ns: u64,
@@ -100,15 +144,14 @@ pub struct StateMsg {
     /// Random nonzero id of this plant process run: a new value means the
     /// plant restarted (its steps start over).
     pub session: u64,
-    /// `x[0..p]`; the rest is zero.
-    pub x: [f64; MAX_STATES],
 }
 
-/// Controller -> plant: the input `u(step)`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+/// Version 3, controller -> plant: the fixed fields of an input sample
+/// (the payload is `u[0..r]`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("StabilizerInput")]
-pub struct InputMsg {
+#[type_name("StabilizerInputHeader")]
+pub struct InputHead {
     pub header: Header,
     /// `timestamp_ns` of the state this input answers.
     pub state_timestamp_ns: u64,
@@ -118,16 +161,14 @@ pub struct InputMsg {
     pub episode: u32,
     /// Zero.
     pub reserved: u32,
-    /// `u[0..r]`; the rest is zero.
-    pub u: [f64; MAX_INPUTS],
 }
 
-/// Estimator -> controller: a gain `L` (r x p, row-major) to apply from
-/// `header.step` on.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+/// Version 3, estimator -> controller: the fixed fields of a gain sample
+/// (the payload is `L` (r x p, row-major) then `dither_std[0..r]`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("StabilizerGain")]
-pub struct GainMsg {
+#[type_name("StabilizerGainHeader")]
+pub struct GainHead {
     pub header: Header,
     /// Unique, increasing id of this gain within the run (>= 1).
     pub gain_id: u64,
@@ -139,12 +180,73 @@ pub struct GainMsg {
     pub settle_steps: u64,
     /// The plant session whose step numbers `header.step` refers to.
     pub session: u64,
+}
+
+/// Versions 1 and 2, plant -> controller, estimator: [`StateHead`]'s
+/// fields, then `x` in 16 slots (the rest zero).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerState")]
+pub struct LegacyStateMsg {
+    pub header: Header,
+    pub period_ns: u64,
+    pub applied_gain_id: u64,
+    pub session: u64,
+    pub x: [f64; LEGACY_MAX_STATES],
+}
+
+/// Versions 1 and 2, controller -> plant: [`InputHead`]'s fields, then `u`
+/// in 16 slots.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerInput")]
+pub struct LegacyInputMsg {
+    pub header: Header,
+    pub state_timestamp_ns: u64,
+    pub gain_id: u64,
+    pub episode: u32,
+    pub reserved: u32,
+    pub u: [f64; LEGACY_MAX_INPUTS],
+}
+
+/// The state `x(step)`, owned: the fields of [`StateHead`] and `x[0..p]`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct StateMsg {
+    pub header: Header,
+    pub period_ns: u64,
+    pub applied_gain_id: u64,
+    pub session: u64,
+    /// `x[0..p]` (after [`StateMsg::validate`]: exactly `p` values).
+    pub x: Vec<f64>,
+}
+
+/// The input `u(step)`, owned: the fields of [`InputHead`] and `u[0..r]`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct InputMsg {
+    pub header: Header,
+    pub state_timestamp_ns: u64,
+    pub gain_id: u64,
+    pub episode: u32,
+    pub reserved: u32,
+    /// `u[0..r]`.
+    pub u: Vec<f64>,
+}
+
+/// A gain `L` (r x p, row-major) to apply from `header.step` on, owned.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GainMsg {
+    pub header: Header,
+    pub gain_id: u64,
+    pub kind: u32,
+    pub episode: u32,
+    pub settle_steps: u64,
+    pub session: u64,
     /// `L[i][j]` at `l[i * p + j]`, i < r, j < p.
-    pub l: [f64; MAX_STATES * MAX_INPUTS],
+    pub l: Vec<f64>,
     /// Exploration dither: the controller adds `dither_std[i] *
     /// dither_normal(gain_id, step, i)` to input `i` (0: none). The
     /// estimator computes the same numbers, so the fit knows the input.
-    pub dither_std: [f64; MAX_INPUTS],
+    pub dither_std: Vec<f64>,
 }
 
 /// The dither of each input at plant step `step` under gain `gain_id`:
@@ -220,9 +322,16 @@ pub struct TelemetryMsg {
 /// Service names of one loop, all under `stabilizer/<loop>/`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
+    /// Version 3 states (`v3/state`).
     pub state: String,
+    /// Version 3 inputs (`v3/input`).
     pub input: String,
+    /// Gains (`v3/gain`).
     pub gain: String,
+    /// Versions 1 and 2: states in [`LegacyStateMsg`] (`state`).
+    pub legacy_state: String,
+    /// Versions 1 and 2: inputs in [`LegacyInputMsg`] (`input`).
+    pub legacy_input: String,
     pub telemetry: String,
     pub state_event: String,
     pub input_event: String,
@@ -238,9 +347,12 @@ pub enum ProtocolError {
     #[error("telemetry status {0} is unknown (0 = on time, 1 = late, 2 = censored)")]
     TelemetryStatus(u32),
     #[error(
-        "dimensions p = {p}, r = {r} are out of range (1..={MAX_STATES} states, 1..={MAX_INPUTS} inputs)"
+        "dimensions p = {p}, r = {r} do not fit protocol version {version} (1..={} states, 1..={} inputs){}",
+        max_dims(*version).0,
+        max_dims(*version).1,
+        if *version < SIZED_VERSION { "; a larger plant needs version 3" } else { "" }
     )]
-    DimensionRange { p: u32, r: u32 },
+    DimensionRange { version: u32, p: u32, r: u32 },
     #[error(
         "dimensions changed: the loop runs with p = {want_p}, r = {want_r}, the sample says p = {p}, r = {r}"
     )]
@@ -249,6 +361,14 @@ pub enum ProtocolError {
         want_r: u32,
         p: u32,
         r: u32,
+    },
+    #[error(
+        "the {what} payload carries {got} values, its header's dimensions need {want}; the sender writes a payload of the wrong length"
+    )]
+    PayloadLength {
+        what: &'static str,
+        got: usize,
+        want: usize,
     },
     #[error("{what}[{index}] is {value}, not a finite number")]
     NonFinite {
@@ -268,9 +388,11 @@ impl ServiceNames {
         validate_loop_name(name)?;
         let base = format!("stabilizer/{name}");
         Ok(ServiceNames {
-            state: format!("{base}/state"),
-            input: format!("{base}/input"),
-            gain: format!("{base}/gain"),
+            state: format!("{base}/v3/state"),
+            input: format!("{base}/v3/input"),
+            gain: format!("{base}/v3/gain"),
+            legacy_state: format!("{base}/state"),
+            legacy_input: format!("{base}/input"),
             telemetry: format!("{base}/telemetry"),
             state_event: format!("{base}/state.event"),
             input_event: format!("{base}/input.event"),
@@ -317,7 +439,13 @@ impl Header {
         }
     }
 
-    /// Version and dimension range; with `expect = Some((p, r))` also equality.
+    /// The sample travels on the version 1/2 services.
+    pub fn is_legacy(&self) -> bool {
+        self.version < SIZED_VERSION
+    }
+
+    /// Version and dimension range (that of the sample's version); with
+    /// `expect = Some((p, r))` also equality.
     pub fn validate(
         &self,
         expect: Option<(usize, usize)>,
@@ -326,8 +454,10 @@ impl Header {
             return Err(ProtocolError::Version { got: self.version });
         }
         let (p, r) = (self.p as usize, self.r as usize);
-        if !(1..=MAX_STATES).contains(&p) || !(1..=MAX_INPUTS).contains(&r) {
+        let (max_p, max_r) = max_dims(self.version);
+        if !(1..=max_p).contains(&p) || !(1..=max_r).contains(&r) {
             return Err(ProtocolError::DimensionRange {
+                version: self.version,
                 p: self.p,
                 r: self.r,
             });
@@ -353,6 +483,26 @@ fn check_finite(what: &'static str, v: &[f64]) -> Result<(), ProtocolError> {
     }
 }
 
+fn check_len(what: &'static str, got: usize, want: usize) -> Result<(), ProtocolError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(ProtocolError::PayloadLength { what, got, want })
+    }
+}
+
+/// `v` replaced by `from`, keeping its allocation.
+fn refill(v: &mut Vec<f64>, from: &[f64]) {
+    v.clear();
+    v.extend_from_slice(from);
+}
+
+/// The first `n` values of a legacy payload's slots (all of them when the
+/// header claims more: validation then refuses the sample).
+fn legacy_values(slots: &[f64], n: u32) -> &[f64] {
+    &slots[..(n as usize).min(slots.len())]
+}
+
 impl StateMsg {
     pub fn new(
         header: Header,
@@ -361,23 +511,76 @@ impl StateMsg {
         session: u64,
         x: &[f64],
     ) -> Self {
-        let mut m = StateMsg {
+        StateMsg {
             header,
             period_ns,
             applied_gain_id,
             session,
-            x: [0.0; MAX_STATES],
+            x: x.to_vec(),
+        }
+    }
+
+    /// The fixed fields, as the version 3 user header.
+    pub fn head(&self) -> StateHead {
+        StateHead {
+            header: self.header,
+            period_ns: self.period_ns,
+            applied_gain_id: self.applied_gain_id,
+            session: self.session,
+        }
+    }
+
+    /// This message becomes the version 3 sample `(head, x)` (no
+    /// allocation once `x` has room).
+    pub fn fill(&mut self, head: &StateHead, x: &[f64]) {
+        self.header = head.header;
+        self.period_ns = head.period_ns;
+        self.applied_gain_id = head.applied_gain_id;
+        self.session = head.session;
+        refill(&mut self.x, x);
+    }
+
+    /// This message becomes the version 1/2 sample `m`.
+    pub fn fill_legacy(&mut self, m: &LegacyStateMsg) {
+        self.header = m.header;
+        self.period_ns = m.period_ns;
+        self.applied_gain_id = m.applied_gain_id;
+        self.session = m.session;
+        refill(&mut self.x, legacy_values(&m.x, m.header.p));
+    }
+
+    /// The version 1/2 payload of this state (at most 16 values are kept).
+    pub fn to_legacy(&self) -> LegacyStateMsg {
+        let mut m = LegacyStateMsg {
+            header: self.header,
+            period_ns: self.period_ns,
+            applied_gain_id: self.applied_gain_id,
+            session: self.session,
+            x: [0.0; LEGACY_MAX_STATES],
         };
-        m.x[..x.len()].copy_from_slice(x);
+        let n = self.x.len().min(LEGACY_MAX_STATES);
+        m.x[..n].copy_from_slice(&self.x[..n]);
         m
     }
 
-    /// Validates the header and the state values; returns `x[0..p]`.
+    /// Validates the header, the payload's length and the state values;
+    /// returns `x[0..p]`.
     pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<&[f64], ProtocolError> {
         let (p, _) = self.header.validate(expect)?;
-        let x = &self.x[..p];
-        check_finite("x", x)?;
-        Ok(x)
+        check_len("state", self.x.len(), p)?;
+        check_finite("x", &self.x)?;
+        Ok(&self.x)
+    }
+
+    /// The bytes of this state on a byte transport (the bridge): the
+    /// [`StateHead`] then `x` as native `f64`, or the [`LegacyStateMsg`]
+    /// of a version 1/2 state.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        if self.header.is_legacy() {
+            pod_bytes(&self.to_legacy()).to_vec()
+        } else {
+            head_and_values(&self.head(), &[&self.x])
+        }
     }
 }
 
@@ -389,29 +592,83 @@ impl InputMsg {
         episode: u32,
         u: &[f64],
     ) -> Self {
-        let mut m = InputMsg {
+        InputMsg {
             header,
             state_timestamp_ns,
             gain_id,
             episode,
             reserved: 0,
-            u: [0.0; MAX_INPUTS],
-        };
-        m.u[..u.len()].copy_from_slice(u);
-        m
+            u: u.to_vec(),
+        }
     }
 
-    /// Validates the header and the input values; returns `u[0..r]`.
+    /// The fixed fields, as the version 3 user header.
+    pub fn head(&self) -> InputHead {
+        InputHead {
+            header: self.header,
+            state_timestamp_ns: self.state_timestamp_ns,
+            gain_id: self.gain_id,
+            episode: self.episode,
+            reserved: self.reserved,
+        }
+    }
+
+    /// This message becomes the version 3 sample `(head, u)`.
+    pub fn fill(&mut self, head: &InputHead, u: &[f64]) {
+        self.header = head.header;
+        self.state_timestamp_ns = head.state_timestamp_ns;
+        self.gain_id = head.gain_id;
+        self.episode = head.episode;
+        self.reserved = head.reserved;
+        refill(&mut self.u, u);
+    }
+
+    /// This message becomes the version 1/2 sample `m`.
+    pub fn fill_legacy(&mut self, m: &LegacyInputMsg) {
+        self.header = m.header;
+        self.state_timestamp_ns = m.state_timestamp_ns;
+        self.gain_id = m.gain_id;
+        self.episode = m.episode;
+        self.reserved = m.reserved;
+        refill(&mut self.u, legacy_values(&m.u, m.header.r));
+    }
+
+    /// Validates the header, the payload's length and the input values;
+    /// returns `u[0..r]`.
     pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<&[f64], ProtocolError> {
         let (_, r) = self.header.validate(expect)?;
-        let u = &self.u[..r];
-        check_finite("u", u)?;
-        Ok(u)
+        check_len("input", self.u.len(), r)?;
+        check_finite("u", &self.u)?;
+        Ok(&self.u)
+    }
+
+    /// The bytes of this input on a byte transport (see [`StateMsg::to_bytes`]).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        if self.header.is_legacy() {
+            pod_bytes(&legacy_input(&self.head(), &self.u)).to_vec()
+        } else {
+            head_and_values(&self.head(), &[&self.u])
+        }
     }
 }
 
+/// The version 1/2 payload of input `(head, u)` (at most 16 values kept).
+pub fn legacy_input(head: &InputHead, u: &[f64]) -> LegacyInputMsg {
+    let mut m = LegacyInputMsg {
+        header: head.header,
+        state_timestamp_ns: head.state_timestamp_ns,
+        gain_id: head.gain_id,
+        episode: head.episode,
+        reserved: head.reserved,
+        u: [0.0; LEGACY_MAX_INPUTS],
+    };
+    let n = u.len().min(LEGACY_MAX_INPUTS);
+    m.u[..n].copy_from_slice(&u[..n]);
+    m
+}
+
 impl GainMsg {
-    /// `l` is r x p row-major.
+    /// `l` is r x p row-major; no dither.
     pub fn new(
         header: Header,
         gain_id: u64,
@@ -421,18 +678,44 @@ impl GainMsg {
         session: u64,
         l: &[f64],
     ) -> Self {
-        let mut m = GainMsg {
+        GainMsg {
             header,
             gain_id,
             kind,
             episode,
             settle_steps,
             session,
-            l: [0.0; MAX_STATES * MAX_INPUTS],
-            dither_std: [0.0; MAX_INPUTS],
-        };
-        m.l[..l.len()].copy_from_slice(l);
-        m
+            l: l.to_vec(),
+            dither_std: vec![0.0; header.r as usize],
+        }
+    }
+
+    /// The fixed fields, as the version 3 user header.
+    pub fn head(&self) -> GainHead {
+        GainHead {
+            header: self.header,
+            gain_id: self.gain_id,
+            kind: self.kind,
+            episode: self.episode,
+            settle_steps: self.settle_steps,
+            session: self.session,
+        }
+    }
+
+    /// This message becomes the sample `(head, values)`: `L` is the first
+    /// `r p` values, the dither the rest.
+    pub fn fill(&mut self, head: &GainHead, values: &[f64]) {
+        self.header = head.header;
+        self.gain_id = head.gain_id;
+        self.kind = head.kind;
+        self.episode = head.episode;
+        self.settle_steps = head.settle_steps;
+        self.session = head.session;
+        let n = (head.header.p as usize)
+            .saturating_mul(head.header.r as usize)
+            .min(values.len());
+        refill(&mut self.l, &values[..n]);
+        refill(&mut self.dither_std, &values[n..]);
     }
 
     /// Validates; returns the r x p gain, row-major.
@@ -441,10 +724,15 @@ impl GainMsg {
         if self.kind != GAIN_KIND_EXPLORATION && self.kind != GAIN_KIND_LEARNED {
             return Err(ProtocolError::GainKind(self.kind));
         }
-        let l = &self.l[..p * r];
-        check_finite("l", l)?;
-        check_finite("dither_std", &self.dither_std[..r])?;
-        if let Some((index, &value)) = self.dither_std[..r]
+        check_len(
+            "gain",
+            self.l.len() + self.dither_std.len(),
+            r * p + r,
+        )?;
+        check_finite("l", &self.l)?;
+        check_finite("dither_std", &self.dither_std)?;
+        if let Some((index, &value)) = self
+            .dither_std
             .iter()
             .enumerate()
             .find(|(_, d)| **d < 0.0)
@@ -455,7 +743,13 @@ impl GainMsg {
                 value,
             });
         }
-        Ok(l)
+        Ok(&self.l)
+    }
+
+    /// The bytes of this gain on a byte transport: the [`GainHead`], `L`,
+    /// the dither.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        head_and_values(&self.head(), &[&self.l, &self.dither_std])
     }
 }
 
@@ -495,25 +789,90 @@ impl TelemetryMsg {
     }
 }
 
-/// Decodes raw bytes as a payload (for fuzzing and foreign senders): `None`
-/// if the length is wrong. The result still has to be validated.
+/// The bytes of a plain `repr(C)` value.
+fn pod_bytes<T: Copy>(v: &T) -> &[u8] {
+    // SAFETY: T is a repr(C) struct of integers and f64 only, without
+    // padding (the layout test checks the sizes); reading its bytes is sound.
+    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+/// A version 3 sample as bytes: the header, then the values as native f64.
+fn head_and_values<H: Copy>(head: &H, parts: &[&[f64]]) -> Vec<u8> {
+    let n: usize = parts.iter().map(|p| p.len()).sum();
+    let mut out = Vec::with_capacity(std::mem::size_of::<H>() + 8 * n);
+    out.extend_from_slice(pod_bytes(head));
+    for v in parts.iter().flat_map(|p| p.iter()) {
+        out.extend_from_slice(&v.to_ne_bytes());
+    }
+    out
+}
+
+/// The header and the values of a version 3 sample's bytes (`None`: too
+/// short, or a tail that is not whole f64 values).
+fn split_sample<H: Copy>(bytes: &[u8]) -> Option<(H, Vec<f64>)> {
+    let hs = std::mem::size_of::<H>();
+    if bytes.len() < hs || (bytes.len() - hs) % 8 != 0 {
+        return None;
+    }
+    let head = from_bytes::<H>(&bytes[..hs])?;
+    let values = bytes[hs..]
+        .chunks_exact(8)
+        .map(|c| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(c);
+            f64::from_ne_bytes(b)
+        })
+        .collect();
+    Some((head, values))
+}
+
+/// Decodes the bytes of [`StateMsg::to_bytes`] (or a foreign sender's):
+/// `None` if they cannot be a state. The result still has to be validated.
 pub fn state_from_bytes(bytes: &[u8]) -> Option<StateMsg> {
-    from_bytes(bytes)
+    let mut m = StateMsg::default();
+    if bytes.len() == std::mem::size_of::<LegacyStateMsg>() {
+        let legacy = from_bytes::<LegacyStateMsg>(bytes)?;
+        if legacy.header.is_legacy() {
+            m.fill_legacy(&legacy);
+            return Some(m);
+        }
+    }
+    let (head, x) = split_sample::<StateHead>(bytes)?;
+    m.fill(&head, &x);
+    Some(m)
 }
 
 /// See [`state_from_bytes`].
 pub fn input_from_bytes(bytes: &[u8]) -> Option<InputMsg> {
-    from_bytes(bytes)
-}
-
-/// See [`state_from_bytes`].
-pub fn telemetry_from_bytes(bytes: &[u8]) -> Option<TelemetryMsg> {
-    from_bytes(bytes)
+    let mut m = InputMsg::default();
+    if bytes.len() == std::mem::size_of::<LegacyInputMsg>() {
+        let legacy = from_bytes::<LegacyInputMsg>(bytes)?;
+        if legacy.header.is_legacy() {
+            m.fill_legacy(&legacy);
+            return Some(m);
+        }
+    }
+    let (head, u) = split_sample::<InputHead>(bytes)?;
+    m.fill(&head, &u);
+    Some(m)
 }
 
 /// See [`state_from_bytes`].
 pub fn gain_from_bytes(bytes: &[u8]) -> Option<GainMsg> {
+    let (head, values) = split_sample::<GainHead>(bytes)?;
+    let mut m = GainMsg::default();
+    m.fill(&head, &values);
+    Some(m)
+}
+
+/// See [`state_from_bytes`]: exactly one [`TelemetryMsg`].
+pub fn telemetry_from_bytes(bytes: &[u8]) -> Option<TelemetryMsg> {
     from_bytes(bytes)
+}
+
+/// The bytes of a telemetry sample.
+pub fn telemetry_bytes(t: &TelemetryMsg) -> Vec<u8> {
+    pod_bytes(t).to_vec()
 }
 
 fn from_bytes<T: Copy>(bytes: &[u8]) -> Option<T> {
@@ -563,18 +922,16 @@ mod tests {
     fn layout_is_what_protocol_md_documents() {
         use std::mem::{align_of, size_of};
         assert_eq!(size_of::<Header>(), 32);
-        assert_eq!(size_of::<StateMsg>(), 32 + 24 + 8 * MAX_STATES);
-        assert_eq!(size_of::<InputMsg>(), 32 + 24 + 8 * MAX_INPUTS);
-        assert_eq!(
-            size_of::<GainMsg>(),
-            32 + 8 + 4 + 4 + 8 + 8 + 8 * MAX_STATES * MAX_INPUTS + 8 * MAX_INPUTS
-        );
-        assert_eq!(align_of::<StateMsg>(), 8);
-        assert_eq!(std::mem::offset_of!(StateMsg, x), 56);
-        assert_eq!(std::mem::offset_of!(InputMsg, u), 56);
-        assert_eq!(std::mem::offset_of!(GainMsg, l), 64);
-        assert_eq!(std::mem::offset_of!(StateMsg, session), 48);
-        assert_eq!(std::mem::offset_of!(GainMsg, session), 56);
+        assert_eq!(size_of::<StateHead>(), 56);
+        assert_eq!(size_of::<InputHead>(), 56);
+        assert_eq!(size_of::<GainHead>(), 64);
+        assert_eq!(size_of::<LegacyStateMsg>(), 56 + 8 * LEGACY_MAX_STATES);
+        assert_eq!(size_of::<LegacyInputMsg>(), 56 + 8 * LEGACY_MAX_INPUTS);
+        assert_eq!(align_of::<StateHead>(), 8);
+        assert_eq!(std::mem::offset_of!(LegacyStateMsg, x), 56);
+        assert_eq!(std::mem::offset_of!(LegacyInputMsg, u), 56);
+        assert_eq!(std::mem::offset_of!(StateHead, session), 48);
+        assert_eq!(std::mem::offset_of!(GainHead, session), 56);
         assert_eq!(size_of::<TelemetryMsg>(), 32 + 8 + 8 + 4 + 4 + 8 + 8);
         assert_eq!(std::mem::offset_of!(TelemetryMsg, latency_ns), 40);
         assert_eq!(std::mem::offset_of!(TelemetryMsg, status), 48);
@@ -591,12 +948,48 @@ mod tests {
         assert_eq!(t.validate(None), Err(ProtocolError::Version { got: 1 }));
         let t = TelemetryMsg::new(Header::new(3, 1, 0, 0, 0), 1, 10, 3, 1, 0);
         assert_eq!(t.validate(None), Err(ProtocolError::TelemetryStatus(3)));
-        h.version = 3;
+        h.version = PROTOCOL_VERSION + 1;
         assert!(
             StateMsg::new(h, 1000, 0, 1, &[0.0; 3])
                 .validate(None)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn only_version_3_carries_more_than_16_states() {
+        let x = vec![0.5; 300];
+        let s = StateMsg::new(Header::new(300, 20, 0, 0, 0), 1000, 0, 1, &x);
+        assert_eq!(s.validate(None).unwrap().len(), 300);
+        let mut old = s.clone();
+        old.header.version = 2;
+        let e = old.validate(None).unwrap_err();
+        assert!(matches!(e, ProtocolError::DimensionRange { version: 2, .. }));
+        assert!(e.to_string().contains("needs version 3"), "{e}");
+        assert!(check_dims(MAX_STATES, MAX_INPUTS).is_ok());
+        let e = check_dims(MAX_STATES + 1, 1).unwrap_err().to_string();
+        assert!(e.contains("4096 states"), "{e}");
+    }
+
+    #[test]
+    fn a_payload_of_the_wrong_length_is_refused() {
+        let mut s = StateMsg::new(Header::new(3, 1, 0, 0, 0), 1000, 0, 1, &[1.0; 3]);
+        s.x.push(2.0);
+        assert_eq!(
+            s.validate(None).unwrap_err(),
+            ProtocolError::PayloadLength {
+                what: "state",
+                got: 4,
+                want: 3
+            }
+        );
+        let mut g = GainMsg::new(Header::new(3, 2, 0, 0, 0), 1, 0, 0, 0, 1, &[0.0; 6]);
+        assert_eq!(g.validate(None).unwrap().len(), 6);
+        g.dither_std.pop();
+        assert!(matches!(
+            g.validate(None),
+            Err(ProtocolError::PayloadLength { what: "gain", .. })
+        ));
     }
 
     #[test]
@@ -638,20 +1031,31 @@ mod tests {
         for bad in ["", "a/b", "with space", &"x".repeat(65)] {
             assert!(ServiceNames::new(bad).is_err(), "{bad}");
         }
-        assert_eq!(ServiceNames::new("x").unwrap().state, "stabilizer/x/state");
+        let n = ServiceNames::new("x").unwrap();
+        assert_eq!(n.state, "stabilizer/x/v3/state");
+        assert_eq!(n.legacy_state, "stabilizer/x/state");
     }
 
     #[test]
-    fn bytes_round_trip() {
+    fn bytes_round_trip_in_both_layouts() {
         let s = StateMsg::new(Header::new(2, 1, 5, 9, 0), 10, 0, 1, &[1.5, -2.0]);
-        let bytes: Vec<u8> = unsafe {
-            std::slice::from_raw_parts(
-                (&s as *const StateMsg).cast::<u8>(),
-                std::mem::size_of::<StateMsg>(),
-            )
-        }
-        .to_vec();
-        assert_eq!(state_from_bytes(&bytes), Some(s));
+        let bytes = s.to_bytes();
+        assert_eq!(bytes.len(), 56 + 16);
+        assert_eq!(state_from_bytes(&bytes), Some(s.clone()));
         assert_eq!(state_from_bytes(&bytes[1..]), None);
+        let mut old = s.clone();
+        old.header.version = 2;
+        let bytes = old.to_bytes();
+        assert_eq!(bytes.len(), std::mem::size_of::<LegacyStateMsg>());
+        assert_eq!(state_from_bytes(&bytes), Some(old));
+        let big = StateMsg::new(Header::new(100, 1, 5, 9, 0), 10, 0, 1, &[0.25; 100]);
+        assert_eq!(state_from_bytes(&big.to_bytes()), Some(big));
+        let mut u = InputMsg::new(Header::new(2, 3, 5, 9, 0), 1, 2, 0, &[1.0, 2.0, 3.0]);
+        assert_eq!(input_from_bytes(&u.to_bytes()), Some(u.clone()));
+        u.header.version = 1;
+        assert_eq!(input_from_bytes(&u.to_bytes()), Some(u));
+        let mut g = GainMsg::new(Header::new(2, 1, 0, 0, 0), 3, 0, 1, 0, 7, &[0.5, -0.5]);
+        g.dither_std[0] = 0.1;
+        assert_eq!(gain_from_bytes(&g.to_bytes()), Some(g));
     }
 }

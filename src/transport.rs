@@ -13,7 +13,10 @@ use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::protocol::{GainMsg, InputMsg, ProtocolError, ServiceNames, StateMsg, TelemetryMsg};
+use crate::protocol::{
+    GainHead, GainMsg, InputHead, InputMsg, LegacyInputMsg, LegacyStateMsg, ProtocolError,
+    SIZED_VERSION, ServiceNames, StateHead, StateMsg, TelemetryMsg,
+};
 
 /// The iceoryx2 service flavour used everywhere (inter-process, ports are
 /// used from the thread that created them).
@@ -21,6 +24,12 @@ pub type Svc = ipc::Service;
 
 /// A received sample, read in place from shared memory (derefs to the payload).
 pub type Sample<T> = iceoryx2::sample::Sample<Svc, T, ()>;
+/// A received version 3 sample: user header `H`, `f64` values.
+pub type SliceSample<H> = iceoryx2::sample::Sample<Svc, [f64], H>;
+
+/// Values a sized publisher's samples hold before its segment first grows
+/// (iceoryx2 doubles it on the first larger loan, once).
+pub const DEFAULT_SLICE_HINT: usize = 64;
 
 /// Subscriber buffer of the state service: the estimator may fall this many
 /// samples behind before the oldest are overwritten (and counted as lost).
@@ -117,6 +126,8 @@ impl Role {
 }
 
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>;
+type SlicePubSub<H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [f64], H>;
 type EventService = iceoryx2::service::port_factory::event::PortFactory<Svc>;
 
 /// One process's view of one loop.
@@ -125,9 +136,11 @@ pub struct Transport {
     loop_name: String,
     role: &'static str,
     names: ServiceNames,
-    state: PubSub<StateMsg>,
-    input: PubSub<InputMsg>,
-    gain: PubSub<GainMsg>,
+    state: SlicePubSub<StateHead>,
+    input: SlicePubSub<InputHead>,
+    gain: SlicePubSub<GainHead>,
+    legacy_state: PubSub<LegacyStateMsg>,
+    legacy_input: PubSub<LegacyInputMsg>,
     telemetry: PubSub<TelemetryMsg>,
     state_event: EventService,
     input_event: EventService,
@@ -414,6 +427,20 @@ fn termination_requested(node: &Node<Svc>) -> bool {
     )
 }
 
+/// A publish-subscribe open cut short by a signal (tried again).
+fn open_interrupted(
+    e: &iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+) -> bool {
+    use iceoryx2::service::builder::publish_subscribe::{
+        PublishSubscribeCreateError as C, PublishSubscribeOpenError as O,
+        PublishSubscribeOpenOrCreateError as E,
+    };
+    matches!(
+        e,
+        E::PublishSubscribeOpenError(O::Interrupt) | E::PublishSubscribeCreateError(C::Interrupt)
+    )
+}
+
 /// How often opening a service is tried again after a signal cut it short.
 const OPEN_RETRIES: usize = 20;
 
@@ -475,9 +502,12 @@ impl Transport {
         // a SIGTERM from here on is a clean termination request.
         let _ = node.wait(Duration::ZERO);
 
-        let state = Self::pubsub::<StateMsg>(&node, &names.state, STATE_BUFFER, 0)?;
-        let input = Self::pubsub::<InputMsg>(&node, &names.input, 64, 0)?;
-        let gain = Self::pubsub::<GainMsg>(&node, &names.gain, 64, GAIN_HISTORY)?;
+        let state = Self::slice_pubsub::<StateHead>(&node, &names.state, STATE_BUFFER, 0)?;
+        let input = Self::slice_pubsub::<InputHead>(&node, &names.input, 64, 0)?;
+        let gain = Self::slice_pubsub::<GainHead>(&node, &names.gain, 64, GAIN_HISTORY)?;
+        let legacy_state =
+            Self::pubsub::<LegacyStateMsg>(&node, &names.legacy_state, STATE_BUFFER, 0)?;
+        let legacy_input = Self::pubsub::<LegacyInputMsg>(&node, &names.legacy_input, 64, 0)?;
         let telemetry = Self::pubsub::<TelemetryMsg>(&node, &names.telemetry, TELEMETRY_BUFFER, 0)?;
         let state_event = Self::event(&node, &names.state_event)?;
         let input_event = Self::event(&node, &names.input_event)?;
@@ -489,6 +519,8 @@ impl Transport {
             state,
             input,
             gain,
+            legacy_state,
+            legacy_input,
             telemetry,
             state_event,
             input_event,
@@ -496,6 +528,7 @@ impl Transport {
         })
     }
 
+    /// A fixed-size service (telemetry, the version 1/2 layouts).
     fn pubsub<T: ZeroCopySend + std::fmt::Debug + 'static>(
         node: &Node<Svc>,
         name: &str,
@@ -514,20 +547,39 @@ impl Transport {
                 .history_size(history)
                 .open_or_create()
         };
-        retry_interrupted(node, open, |e| {
-            use iceoryx2::service::builder::publish_subscribe::{
-                PublishSubscribeCreateError as C, PublishSubscribeOpenError as O,
-                PublishSubscribeOpenOrCreateError as E,
-            };
-            matches!(
-                e,
-                E::PublishSubscribeOpenError(O::Interrupt)
-                    | E::PublishSubscribeCreateError(C::Interrupt)
-            )
+        retry_interrupted(node, open, open_interrupted).map_err(|e| {
+            TransportError::ServiceSettings {
+                service: name.to_string(),
+                source: boxed(e),
+            }
         })
-        .map_err(|e| TransportError::ServiceSettings {
-            service: name.to_string(),
-            source: boxed(e),
+    }
+
+    /// A version 3 service: user header `H`, then `f64` values.
+    fn slice_pubsub<H: ZeroCopySend + std::fmt::Debug + Default + 'static>(
+        node: &Node<Svc>,
+        name: &str,
+        buffer: usize,
+        history: usize,
+    ) -> Result<SlicePubSub<H>, TransportError> {
+        let err = service_err(name);
+        let sname = ServiceName::new(name).map_err(|e| err(boxed(e)))?;
+        let open = || {
+            node.service_builder(&sname)
+                .publish_subscribe::<[f64]>()
+                .user_header::<H>()
+                .max_publishers(1)
+                .max_subscribers(8)
+                .max_nodes(16)
+                .subscriber_max_buffer_size(buffer)
+                .history_size(history)
+                .open_or_create()
+        };
+        retry_interrupted(node, open, open_interrupted).map_err(|e| {
+            TransportError::ServiceSettings {
+                service: name.to_string(),
+                source: boxed(e),
+            }
         })
     }
 
@@ -576,6 +628,33 @@ impl Transport {
         termination_requested(&self.node)
     }
 
+    fn publisher_error(&self, service: &str, e: iceoryx2::port::publisher::PublisherCreateError) -> TransportError {
+        match e {
+            iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                TransportError::AlreadyRunning {
+                    role: self.role,
+                    loop_name: self.loop_name.clone(),
+                    service: service.to_string(),
+                }
+            }
+            e => TransportError::Port {
+                hint: diagnose_port(),
+                what: "publisher",
+                service: service.to_string(),
+                source: boxed(e),
+            },
+        }
+    }
+
+    fn subscriber_error<E: std::error::Error + Send + Sync + 'static>(service: &str, e: E) -> TransportError {
+        TransportError::Port {
+            hint: diagnose_port(),
+            what: "subscriber",
+            service: service.to_string(),
+            source: boxed(e),
+        }
+    }
+
     fn publisher<T: ZeroCopySend + std::fmt::Debug + 'static>(
         &self,
         svc: &PubSub<T>,
@@ -587,19 +666,7 @@ impl Transport {
                 inner: p,
                 service: service.to_string(),
             }),
-            Err(iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers) => {
-                Err(TransportError::AlreadyRunning {
-                    role: self.role,
-                    loop_name: self.loop_name.clone(),
-                    service: service.to_string(),
-                })
-            }
-            Err(e) => Err(TransportError::Port {
-                hint: diagnose_port(),
-                what: "publisher",
-                service: service.to_string(),
-                source: boxed(e),
-            }),
+            Err(e) => Err(self.publisher_error(service, e)),
         }
     }
 
@@ -616,33 +683,115 @@ impl Transport {
                 inner: s,
                 service: service.to_string(),
             })
-            .map_err(|e| TransportError::Port {
-                hint: diagnose_port(),
-                what: "subscriber",
+            .map_err(|e| Self::subscriber_error(service, e))
+    }
+
+    /// A version 3 publisher whose samples hold `hint` values before the
+    /// segment first grows (a larger loan grows it once, by doubling).
+    fn slice_publisher<H: ZeroCopySend + std::fmt::Debug + Copy + Default + 'static>(
+        &self,
+        svc: &SlicePubSub<H>,
+        service: &str,
+        hint: usize,
+    ) -> Result<SlicePublisher<H>, TransportError> {
+        match svc
+            .publisher_builder()
+            .initial_max_slice_len(hint.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+        {
+            Ok(p) => Ok(SlicePublisher {
+                ahead: std::cell::RefCell::new(None),
+                inner: p,
                 service: service.to_string(),
-                source: boxed(e),
+            }),
+            Err(e) => Err(self.publisher_error(service, e)),
+        }
+    }
+
+    fn slice_subscriber<H: ZeroCopySend + std::fmt::Debug + 'static>(
+        &self,
+        svc: &SlicePubSub<H>,
+        service: &str,
+        buffer: usize,
+    ) -> Result<SliceSubscriber<H>, TransportError> {
+        svc.subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map(|s| SliceSubscriber {
+                inner: s,
+                service: service.to_string(),
             })
+            .map_err(|e| Self::subscriber_error(service, e))
     }
 
-    pub fn state_publisher(&self) -> Result<Publisher<StateMsg>, TransportError> {
-        self.publisher(&self.state, &self.names.state)
+    /// The plant's state publisher for protocol `version` (`p` states).
+    pub fn state_publisher(&self, version: u32, p: usize) -> Result<StateWriter, TransportError> {
+        Ok(if version >= SIZED_VERSION {
+            StateWriter {
+                sized: Some(self.slice_publisher(&self.state, &self.names.state, p)?),
+                legacy: None,
+            }
+        } else {
+            StateWriter {
+                sized: None,
+                legacy: Some(self.publisher(&self.legacy_state, &self.names.legacy_state)?),
+            }
+        })
     }
 
-    /// `buffer`: samples kept before the oldest is overwritten.
-    pub fn state_subscriber(&self, buffer: usize) -> Result<Subscriber<StateMsg>, TransportError> {
-        self.subscriber(&self.state, &self.names.state, buffer.min(STATE_BUFFER))
+    /// A state publisher of every version (the bridge publishes what the
+    /// remote plant speaks): the state services of both layouts.
+    pub fn state_publisher_any(&self, hint: usize) -> Result<StateWriter, TransportError> {
+        Ok(StateWriter {
+            sized: Some(self.slice_publisher(&self.state, &self.names.state, hint)?),
+            legacy: Some(self.publisher(&self.legacy_state, &self.names.legacy_state)?),
+        })
     }
 
-    pub fn input_publisher(&self) -> Result<Publisher<InputMsg>, TransportError> {
-        self.publisher(&self.input, &self.names.input)
+    /// The states of a plant of any version. `buffer`: samples kept before
+    /// the oldest is overwritten.
+    pub fn state_subscriber(&self, buffer: usize) -> Result<StateReader, TransportError> {
+        let buffer = buffer.min(STATE_BUFFER);
+        Ok(StateReader {
+            sized: self.slice_subscriber(&self.state, &self.names.state, buffer)?,
+            legacy: self.subscriber(&self.legacy_state, &self.names.legacy_state, buffer)?,
+        })
     }
 
-    pub fn input_subscriber(&self) -> Result<Subscriber<InputMsg>, TransportError> {
-        self.subscriber(&self.input, &self.names.input, 64)
+    /// The controller's input publisher: answers each plant in its own
+    /// version's layout. `hint`: the inputs expected (the segment grows
+    /// once if there are more).
+    pub fn input_publisher(&self, hint: usize) -> Result<InputWriter, TransportError> {
+        Ok(InputWriter {
+            sized: self.slice_publisher(&self.input, &self.names.input, hint)?,
+            legacy: self.publisher(&self.legacy_input, &self.names.legacy_input)?,
+        })
     }
 
-    pub fn gain_publisher(&self) -> Result<Publisher<GainMsg>, TransportError> {
-        self.publisher(&self.gain, &self.names.gain)
+    /// The plant's input subscriber for protocol `version`; `None`: both
+    /// layouts (the bridge, for a remote plant of any version).
+    pub fn input_subscriber(&self, version: Option<u32>) -> Result<InputReader, TransportError> {
+        let sized = version.is_none_or(|v| v >= SIZED_VERSION);
+        let legacy = version.is_none_or(|v| v < SIZED_VERSION);
+        Ok(InputReader {
+            sized: if sized {
+                Some(self.slice_subscriber(&self.input, &self.names.input, 64)?)
+            } else {
+                None
+            },
+            legacy: if legacy {
+                Some(self.subscriber(&self.legacy_input, &self.names.legacy_input, 64)?)
+            } else {
+                None
+            },
+        })
+    }
+
+    /// `hint`: the gain values expected (`r p + r`; the segment grows once
+    /// if there are more).
+    pub fn gain_publisher(&self, hint: usize) -> Result<GainWriter, TransportError> {
+        Ok(GainWriter(self.slice_publisher(&self.gain, &self.names.gain, hint)?))
     }
 
     pub fn telemetry_publisher(&self) -> Result<Publisher<TelemetryMsg>, TransportError> {
@@ -653,8 +802,8 @@ impl Transport {
         self.subscriber(&self.telemetry, &self.names.telemetry, TELEMETRY_BUFFER)
     }
 
-    pub fn gain_subscriber(&self) -> Result<Subscriber<GainMsg>, TransportError> {
-        self.subscriber(&self.gain, &self.names.gain, 64)
+    pub fn gain_subscriber(&self) -> Result<GainReader, TransportError> {
+        Ok(GainReader(self.slice_subscriber(&self.gain, &self.names.gain, 64)?))
     }
 
     pub fn state_notifier(&self) -> Result<Notifier, TransportError> {
@@ -673,19 +822,40 @@ impl Transport {
         Listener::new(&self.input_event, &self.names.input_event)
     }
 
-    /// Publishers currently connected to the state service (0 or 1).
+    /// Publishers currently connected to the state services (0 or 1 per layout).
     pub fn state_publishers(&self) -> usize {
         self.state.dynamic_config().number_of_publishers()
+            + self.legacy_state.dynamic_config().number_of_publishers()
     }
 
-    /// Subscribers currently connected to the state service.
+    /// Subscribers currently connected to the state service of protocol
+    /// `version` (every reader subscribes to both layouts).
+    pub fn state_subscribers_of(&self, version: u32) -> usize {
+        if version >= SIZED_VERSION {
+            self.state.dynamic_config().number_of_subscribers()
+        } else {
+            self.legacy_state.dynamic_config().number_of_subscribers()
+        }
+    }
+
+    /// Subscribers currently connected to the version 3 state service.
     pub fn state_subscribers(&self) -> usize {
-        self.state.dynamic_config().number_of_subscribers()
+        self.state_subscribers_of(SIZED_VERSION)
     }
 
-    /// Publishers currently connected to the input service (0 or 1).
+    /// Publishers currently connected to the input service of protocol
+    /// `version` (0 or 1).
+    pub fn input_publishers_of(&self, version: u32) -> usize {
+        if version >= SIZED_VERSION {
+            self.input.dynamic_config().number_of_publishers()
+        } else {
+            self.legacy_input.dynamic_config().number_of_publishers()
+        }
+    }
+
+    /// Publishers currently connected to the version 3 input service.
     pub fn input_publishers(&self) -> usize {
-        self.input.dynamic_config().number_of_publishers()
+        self.input_publishers_of(SIZED_VERSION)
     }
 
     /// Publishers currently connected to the gain service (0 or 1).
@@ -750,6 +920,213 @@ impl<T: ZeroCopySend + std::fmt::Debug + 'static> Subscriber<T> {
             service: self.service.clone(),
             source: boxed(e),
         })
+    }
+}
+
+type LoanedSlice<H> =
+    iceoryx2::sample_mut_uninit::SampleMutUninit<Svc, [std::mem::MaybeUninit<f64>], H>;
+
+/// A version 3 publisher: user header `H`, then `f64` values written
+/// straight into shared memory. Like [`Publisher`], it loans its next
+/// sample ahead, of the length just sent.
+pub struct SlicePublisher<H: ZeroCopySend + std::fmt::Debug + 'static> {
+    // Declared first: a loaned sample goes back before its publisher.
+    ahead: std::cell::RefCell<Option<LoanedSlice<H>>>,
+    inner: iceoryx2::port::publisher::Publisher<Svc, [f64], H>,
+    service: String,
+}
+
+impl<H: ZeroCopySend + std::fmt::Debug + Copy + Default + 'static> SlicePublisher<H> {
+    /// Sends `head` with the values of `parts`, one after the other;
+    /// returns the number of subscribers reached.
+    pub fn send(&self, head: &H, parts: &[&[f64]]) -> Result<usize, TransportError> {
+        let err = |source: Source| TransportError::Send {
+            service: self.service.clone(),
+            source,
+        };
+        let n: usize = parts.iter().map(|p| p.len()).sum();
+        let loaned = self.ahead.borrow_mut().take();
+        let mut sample = match loaned {
+            Some(s) if s.payload().len() == n => s,
+            _ => self.inner.loan_slice_uninit(n).map_err(|e| err(boxed(e)))?,
+        };
+        *sample.user_header_mut() = *head;
+        let out = sample.payload_mut();
+        let mut at = 0;
+        for part in parts {
+            for (slot, v) in out[at..at + part.len()].iter_mut().zip(part.iter()) {
+                slot.write(*v);
+            }
+            at += part.len();
+        }
+        // SAFETY: every one of the n values was written just above.
+        let sample = unsafe { sample.assume_init() };
+        let reached = sample.send().map_err(|e| err(boxed(e)))?;
+        // A failed loan ahead is not an error: the next send loans again
+        // and reports it then.
+        *self.ahead.borrow_mut() = self.inner.loan_slice_uninit(n).ok();
+        Ok(reached)
+    }
+
+    /// Delivers the history to subscribers that connected since the last send.
+    pub fn update_connections(&self) {
+        let _ = self.inner.update_connections();
+    }
+}
+
+/// A version 3 subscriber.
+pub struct SliceSubscriber<H: ZeroCopySend + std::fmt::Debug + 'static> {
+    inner: iceoryx2::port::subscriber::Subscriber<Svc, [f64], H>,
+    service: String,
+}
+
+impl<H: ZeroCopySend + std::fmt::Debug + 'static> SliceSubscriber<H> {
+    /// The oldest unread sample, if any (non-blocking).
+    pub fn receive(&self) -> Result<Option<SliceSample<H>>, TransportError> {
+        self.inner.receive().map_err(|e| TransportError::Receive {
+            service: self.service.clone(),
+            source: boxed(e),
+        })
+    }
+}
+
+/// Publishes the plant's states in its protocol version's layout.
+pub struct StateWriter {
+    sized: Option<SlicePublisher<StateHead>>,
+    legacy: Option<Publisher<LegacyStateMsg>>,
+}
+
+impl StateWriter {
+    /// Sends `msg` on the services of its header's version; returns the
+    /// number of subscribers reached.
+    pub fn send(&self, msg: &StateMsg) -> Result<usize, TransportError> {
+        match (&self.sized, &self.legacy) {
+            (_, Some(l)) if msg.header.is_legacy() => l.send(&msg.to_legacy()),
+            (Some(s), _) if !msg.header.is_legacy() => s.send(&msg.head(), &[&msg.x]),
+            _ => Err(TransportError::Protocol(ProtocolError::Version {
+                got: msg.header.version,
+            })),
+        }
+    }
+
+    /// Delivers the history to subscribers that connected since the last send.
+    pub fn update_connections(&self) {
+        if let Some(s) = &self.sized {
+            s.update_connections();
+        }
+        if let Some(l) = &self.legacy {
+            l.update_connections();
+        }
+    }
+}
+
+/// Receives the states of a plant of any version (the version 3 service
+/// first, then the version 1/2 one: a loop has one plant).
+pub struct StateReader {
+    sized: SliceSubscriber<StateHead>,
+    legacy: Subscriber<LegacyStateMsg>,
+}
+
+impl StateReader {
+    /// Copies the oldest unread state into `msg` (its buffers are reused);
+    /// `false` when there is none.
+    pub fn receive_into(&self, msg: &mut StateMsg) -> Result<bool, TransportError> {
+        if let Some(s) = self.sized.receive()? {
+            msg.fill(s.user_header(), s.payload());
+            return Ok(true);
+        }
+        if let Some(s) = self.legacy.receive()? {
+            msg.fill_legacy(&s);
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// The oldest unread state, if any.
+    pub fn receive(&self) -> Result<Option<StateMsg>, TransportError> {
+        let mut m = StateMsg::default();
+        Ok(self.receive_into(&mut m)?.then_some(m))
+    }
+}
+
+/// The controller's inputs, in the layout of each plant's version.
+pub struct InputWriter {
+    sized: SlicePublisher<InputHead>,
+    legacy: Publisher<LegacyInputMsg>,
+}
+
+impl InputWriter {
+    /// Sends input `(head, u)` on the services of its header's version.
+    pub fn send_parts(&self, head: &InputHead, u: &[f64]) -> Result<usize, TransportError> {
+        if head.header.is_legacy() {
+            self.legacy
+                .send(&crate::protocol::legacy_input(head, u))
+        } else {
+            self.sized.send(head, &[u])
+        }
+    }
+
+    pub fn send(&self, msg: &InputMsg) -> Result<usize, TransportError> {
+        self.send_parts(&msg.head(), &msg.u)
+    }
+}
+
+/// The plant's inputs (of its version, or of both layouts for the bridge).
+pub struct InputReader {
+    sized: Option<SliceSubscriber<InputHead>>,
+    legacy: Option<Subscriber<LegacyInputMsg>>,
+}
+
+impl InputReader {
+    /// Copies the oldest unread input into `msg`; `false` when there is none.
+    pub fn receive_into(&self, msg: &mut InputMsg) -> Result<bool, TransportError> {
+        if let Some(sub) = &self.sized {
+            if let Some(s) = sub.receive()? {
+                msg.fill(s.user_header(), s.payload());
+                return Ok(true);
+            }
+        }
+        if let Some(sub) = &self.legacy {
+            if let Some(s) = sub.receive()? {
+                msg.fill_legacy(&s);
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// The oldest unread input, if any.
+    pub fn receive(&self) -> Result<Option<InputMsg>, TransportError> {
+        let mut m = InputMsg::default();
+        Ok(self.receive_into(&mut m)?.then_some(m))
+    }
+}
+
+/// The estimator's gains.
+pub struct GainWriter(SlicePublisher<GainHead>);
+
+impl GainWriter {
+    pub fn send(&self, msg: &GainMsg) -> Result<usize, TransportError> {
+        self.0.send(&msg.head(), &[&msg.l, &msg.dither_std])
+    }
+
+    /// Delivers the history to subscribers that connected since the last send.
+    pub fn update_connections(&self) {
+        self.0.update_connections();
+    }
+}
+
+/// The controller's view of the gains.
+pub struct GainReader(SliceSubscriber<GainHead>);
+
+impl GainReader {
+    /// The oldest unread gain, if any.
+    pub fn receive(&self) -> Result<Option<GainMsg>, TransportError> {
+        Ok(self.0.receive()?.map(|s| {
+            let mut m = GainMsg::default();
+            m.fill(s.user_header(), s.payload());
+            m
+        }))
     }
 }
 
@@ -900,7 +1277,7 @@ pub fn live_nodes(loop_name: &str) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::{Header, StateMsg};
+    use crate::protocol::{Header, PROTOCOL_VERSION, StateMsg};
 
     /// No two (domain, user) pairs share a prefix, and none is a prefix of
     /// another's (iceoryx2 lists its files by prefix).
@@ -1002,14 +1379,14 @@ mod tests {
         let plant = Transport::open(&name, Role::Plant).unwrap();
         let controller = Transport::open(&name, Role::Controller).unwrap();
         let sub = controller.state_subscriber(256).unwrap();
-        let publisher = plant.state_publisher().unwrap();
+        let publisher = plant.state_publisher(PROTOCOL_VERSION, 3).unwrap();
         for step in 0..200_u64 {
             let x = [step as f64, -(step as f64), 0.5];
             let msg = StateMsg::new(Header::new(3, 3, step, step + 1, 0), 1_000_000, 0, 7, &x);
             assert_eq!(publisher.send(&msg).unwrap(), 1);
             if step % 50 == 49 {
                 for want in step - 49..=step {
-                    let got: StateMsg = *sub.receive().unwrap().expect("a sample per send");
+                    let got: StateMsg = sub.receive().unwrap().expect("a sample per send");
                     assert_eq!(got.header.step, want);
                     assert_eq!(got.x[0], want as f64);
                     assert_eq!(got.x[1], -(want as f64));

@@ -7,8 +7,9 @@ use proptest::prelude::*;
 
 use stabilizer::config::LoopConfig;
 use stabilizer::protocol::{
-    GainMsg, Header, InputMsg, MAX_INPUTS, MAX_STATES, PROTOCOL_VERSION, ProtocolError, StateMsg,
-    gain_from_bytes, input_from_bytes, state_from_bytes,
+    GainHead, Header, InputHead, LegacyInputMsg, LegacyStateMsg, MIN_PROTOCOL_VERSION,
+    PROTOCOL_VERSION, ProtocolError, StateHead, gain_from_bytes, input_from_bytes, max_dims,
+    state_from_bytes,
 };
 use stabilizer::system::System;
 
@@ -28,12 +29,16 @@ fn assert_refusal_is_true(e: &ProtocolError, h: &Header, values: &[f64]) {
     match *e {
         ProtocolError::Version { got } => {
             assert_eq!(got, h.version);
-            assert_ne!(got, PROTOCOL_VERSION);
+            assert!(!(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&got));
         }
-        ProtocolError::DimensionRange { p, r } => {
-            assert_eq!((p, r), (h.p, h.r));
+        ProtocolError::DimensionRange { version, p, r } => {
+            assert_eq!((version, p, r), (h.version, h.p, h.r));
+            let (max_p, max_r) = max_dims(version);
             let ok = |n: u32, max: usize| (1..=max as u32).contains(&n);
-            assert!(!(ok(p, MAX_STATES) && ok(r, MAX_INPUTS)), "{e}");
+            assert!(!(ok(p, max_p) && ok(r, max_r)), "{e}");
+        }
+        ProtocolError::PayloadLength { got, want, .. } => {
+            assert_ne!(got, want, "{e}");
         }
         ProtocolError::NonFinite { index, value, .. } => {
             assert!(!value.is_finite(), "{e}");
@@ -46,17 +51,22 @@ fn assert_refusal_is_true(e: &ProtocolError, h: &Header, values: &[f64]) {
     }
 }
 
+/// `len` bytes cannot be a header of `head` bytes and whole f64 values.
+fn not_whole(len: usize, head: usize) -> bool {
+    len < head || (len - head) % 8 != 0
+}
+
 proptest! {
     #![proptest_config(support::props::config(CASES))]
 
     #[test]
-    fn arbitrary_state_bytes_never_panic(bytes in payload(std::mem::size_of::<StateMsg>())) {
+    fn arbitrary_state_bytes_never_panic(bytes in payload(std::mem::size_of::<LegacyStateMsg>())) {
         if let Some(m) = state_from_bytes(&bytes) {
             match m.validate(None) {
                 Ok(x) => {
-                    prop_assert_eq!(m.header.version, PROTOCOL_VERSION);
+                    prop_assert!((MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&m.header.version));
                     prop_assert_eq!(x.len(), m.header.p as usize);
-                    prop_assert!(x.iter().all(|v| v.is_finite()) && !x.is_empty() && x.len() <= MAX_STATES);
+                    prop_assert!(x.iter().all(|v| v.is_finite()) && !x.is_empty() && x.len() <= max_dims(m.header.version).0);
                 }
                 Err(e) => assert_refusal_is_true(&e, &m.header, &m.x),
             }
@@ -64,14 +74,14 @@ proptest! {
                 prop_assert!(m.header.p == 3 && m.header.r == 3);
             }
         } else {
-            prop_assert_ne!(bytes.len(), std::mem::size_of::<StateMsg>());
+            prop_assert!(not_whole(bytes.len(), std::mem::size_of::<StateHead>()));
         }
     }
 
     #[test]
     fn arbitrary_input_and_gain_bytes_never_panic(
-        a in payload(std::mem::size_of::<InputMsg>()),
-        b in payload(std::mem::size_of::<GainMsg>()),
+        a in payload(std::mem::size_of::<LegacyInputMsg>()),
+        b in payload(std::mem::size_of::<GainHead>() + 8 * 12),
     ) {
         match input_from_bytes(&a) {
             Some(m) => match m.validate(None) {
@@ -81,7 +91,7 @@ proptest! {
                 }
                 Err(e) => assert_refusal_is_true(&e, &m.header, &m.u),
             },
-            None => prop_assert_ne!(a.len(), std::mem::size_of::<InputMsg>()),
+            None => prop_assert!(not_whole(a.len(), std::mem::size_of::<InputHead>())),
         }
         match gain_from_bytes(&b) {
             Some(m) => match m.validate(None) {
@@ -92,7 +102,7 @@ proptest! {
                 Err(ProtocolError::GainKind(k)) => prop_assert_eq!(k, m.kind),
                 Err(e) => assert_refusal_is_true(&e, &m.header, &m.l),
             },
-            None => prop_assert_ne!(b.len(), std::mem::size_of::<GainMsg>()),
+            None => prop_assert!(not_whole(b.len(), std::mem::size_of::<GainHead>())),
         }
     }
 

@@ -23,6 +23,7 @@ state). Both do everything docs/PROTOCOL.md asks of a plant:
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import sys
@@ -220,12 +221,15 @@ def _termination_requested(node: Any) -> bool:
         return True
 
 
-def _open_pubsub(node: Any, name: str, payload: type, settings: wire.ServiceSettings) -> Any:
+def _open_pubsub(node: Any, name: str, payload: Any, settings: wire.ServiceSettings, header: Optional[type] = None) -> Any:
+    def builder() -> Any:
+        b = node.service_builder(iox2.ServiceName.new(name)).publish_subscribe(payload)
+        return b.user_header(header) if header is not None else b
+
     try:
         return _retry_interrupted(
             node,
-            lambda: node.service_builder(iox2.ServiceName.new(name))
-            .publish_subscribe(payload)
+            lambda: builder()
             .max_publishers(settings.max_publishers)
             .max_subscribers(settings.max_subscribers)
             .max_nodes(settings.max_nodes)
@@ -239,10 +243,31 @@ def _open_pubsub(node: Any, name: str, payload: type, settings: wire.ServiceSett
         ) from e
 
 
+@dataclass
+class _Input:
+    """A received input, copied out of shared memory: its header fields and ``u``."""
+
+    header: Any
+    gain_id: int
+    u: List[float]
+
+    @staticmethod
+    def of(sample: Any, sized: bool) -> "_Input":
+        if sized:
+            head = wire.InputHeader.from_buffer_copy(sample.user_header().contents)
+            values = sample.payload()
+            n = min(values.len(), wire.MAX_INPUTS)
+            u = list(np.frombuffer(values.as_memory_view(), dtype=np.float64, count=n)) if n else []
+            return _Input(head.header, int(head.gain_id), u)
+        m = wire.LegacyInputMsg.from_buffer_copy(sample.payload().contents)
+        r = min(int(m.header.r), wire.LEGACY_MAX_INPUTS)
+        return _Input(m.header, int(m.gain_id), list(m.u[:r]))
+
+
 class _Loop:
     """The ports of one loop (kept together so they are released together)."""
 
-    def __init__(self, loop: str, protocol_version: int, domain: Optional[str] = None) -> None:
+    def __init__(self, loop: str, protocol_version: int, p: int, domain: Optional[str] = None) -> None:
         names = wire.ServiceNames.of(loop)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         # The loop's iceoryx2 place: this user's root path and prefix, as the
@@ -267,14 +292,27 @@ class _Loop:
         except Exception:
             pass  # best effort: only stale resources of crashed processes
         s = wire.SERVICE_SETTINGS
-        self.state_svc = _open_pubsub(self.node, names.state, wire.StateMsg, s["state"])
-        self.input_svc = _open_pubsub(self.node, names.input, wire.InputMsg, s["input"])
+        #: Version 3: a header struct (iceoryx2 user header) and f64 values
+        #: sized by the plant; versions 1 and 2: the 16-slot structs.
+        self.sized = protocol_version >= wire.SIZED_VERSION
+        values = iox2.Slice[ctypes.c_double]
+        if self.sized:
+            state_name = names.state
+            self.state_svc = _open_pubsub(self.node, names.state, values, s["state"], wire.StateHeader)
+            self.input_svc = _open_pubsub(self.node, names.input, values, s["input"], wire.InputHeader)
+        else:
+            state_name = names.legacy_state
+            self.state_svc = _open_pubsub(self.node, names.legacy_state, wire.LegacyStateMsg, s["state"])
+            self.input_svc = _open_pubsub(self.node, names.legacy_input, wire.LegacyInputMsg, s["input"])
         self.telemetry_svc = _open_pubsub(self.node, names.telemetry, wire.TelemetryMsg, s["telemetry"])
         try:
-            self.state_pub = self.state_svc.publisher_builder().create()
+            builder = self.state_svc.publisher_builder()
+            if self.sized:
+                builder = builder.initial_max_slice_len(p)
+            self.state_pub = builder.create()
         except Exception as e:
             raise PlantError(
-                f"another plant is already running on loop `{loop}` (service `{names.state}` allows one publisher): stop it first or use another loop name ({e!r})"
+                f"another plant is already running on loop `{loop}` (service `{state_name}` allows one publisher): stop it first or use another loop name ({e!r})"
             ) from e
         self.input_sub = self.input_svc.subscriber_builder().create()
         self.telemetry_pub = self.telemetry_svc.publisher_builder().create() if protocol_version >= 2 else None
@@ -336,16 +374,20 @@ def run(
     plant cannot start or returns a state of the wrong shape.
     """
     p, r = int(plant.p), int(plant.r)
-    if not (1 <= p <= wire.MAX_STATES and 1 <= r <= wire.MAX_INPUTS):
-        raise PlantError(f"dimensions p = {p}, r = {r} are out of range: the protocol carries 1..16 states and 1..16 inputs")
     if miss_policy not in ("hold", "zero"):
         raise PlantError(f"miss_policy {miss_policy!r} is unknown: use 'hold' or 'zero'")
     if not (wire.MIN_PROTOCOL_VERSION <= protocol_version <= wire.PROTOCOL_VERSION):
         raise PlantError(f"protocol_version {protocol_version} is not spoken: use {wire.MIN_PROTOCOL_VERSION} to {wire.PROTOCOL_VERSION}")
+    max_p, max_r = wire.max_dims(protocol_version)
+    if not (1 <= p <= max_p and 1 <= r <= max_r):
+        more = f" (protocol {wire.SIZED_VERSION} carries up to {wire.MAX_STATES} and {wire.MAX_INPUTS})" if protocol_version < wire.SIZED_VERSION else ""
+        raise PlantError(
+            f"dimensions p = {p}, r = {r} are out of range: protocol {protocol_version} carries 1..{max_p} states and 1..{max_r} inputs{more}"
+        )
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise PlantError(f"rate_hz {rate_hz} must be a positive number of ticks per second")
     log = _log if verbose else (lambda _m: None)
-    ports = _Loop(loop, protocol_version, domain)
+    ports = _Loop(loop, protocol_version, p, domain)
 
     log(f"loop `{loop}` (p = {p}, r = {r}): waiting for a controller and an estimator (start `stabilizer run --plant external --loop {loop}`)")
     give_up = time.monotonic() + connect_timeout
@@ -373,21 +415,31 @@ def run(
     summary = RunSummary("finished", 0, session)
     norms_learned: List[float] = []
     controller_gone_since: Optional[float] = None
-    state = wire.StateMsg()
+    state: Any = wire.StateHeader() if ports.sized else wire.LegacyStateMsg()
     state.period_ns = period
     state.session = session
     state.header.version = protocol_version
     state.header.p, state.header.r = p, r
+    xbuf = np.zeros(p)
 
     def publish_state(step: int, flags: int, xs: np.ndarray) -> int:
         state.header.flags = flags
         state.header.step = step
         state.applied_gain_id = applied_gain_id
-        for i in range(p):
-            state.x[i] = xs[i]
-        ts = time.monotonic_ns()
-        state.header.timestamp_ns = ts
-        ports.state_pub.loan_uninit().write_payload(state).send()
+        if ports.sized:
+            xbuf[:] = xs
+            sample = ports.state_pub.loan_slice_uninit(p)
+            ts = time.monotonic_ns()
+            state.header.timestamp_ns = ts
+            ctypes.memmove(sample.user_header_ptr, ctypes.byref(state), ctypes.sizeof(state))
+            ctypes.memmove(sample.payload_ptr, xbuf.ctypes.data, 8 * p)
+            sample.assume_init().send()
+        else:
+            for i in range(p):
+                state.x[i] = xs[i]
+            ts = time.monotonic_ns()
+            state.header.timestamp_ns = ts
+            ports.state_pub.loan_uninit().write_payload(state).send()
         ports.notifier.notify()
         return ts
 
@@ -451,7 +503,7 @@ def run(
             pass
         pub_ts = publish_state(step, wire.STATE_FLAG_MISSED_INPUT if missed_prev else 0, x)
         deadline = tick + deadline_offset
-        got: Optional[wire.InputMsg] = None
+        got: Optional[_Input] = None
         late_arrival: Optional[int] = None
         final = False
         spin_until = pub_ts + _SPIN_NS
@@ -459,11 +511,11 @@ def run(
             sample = ports.input_sub.receive()
             while sample is not None:
                 recv = time.monotonic_ns()
-                m = wire.InputMsg.from_buffer_copy(sample.payload().contents)
+                m = _Input.of(sample, ports.sized)
                 sample = ports.input_sub.receive()
                 h = m.header
-                if not (wire.MIN_PROTOCOL_VERSION <= h.version <= wire.PROTOCOL_VERSION) or h.p != p or h.r != r or not all(
-                    math.isfinite(v) for v in m.u[:r]
+                if not (wire.MIN_PROTOCOL_VERSION <= h.version <= wire.PROTOCOL_VERSION) or h.p != p or h.r != r or len(m.u) != r or not all(
+                    math.isfinite(v) for v in m.u
                 ):
                     summary.rejected_inputs += 1
                     continue
@@ -498,7 +550,7 @@ def run(
         else:
             controller_gone_since = None
         if got is not None:
-            u = np.array(got.u[:r], dtype=float)
+            u = np.array(got.u, dtype=float)
             applied_gain_id = got.gain_id
             missed_prev = False
             final = final or bool(got.header.flags & wire.INPUT_FLAG_FINAL)

@@ -15,13 +15,26 @@ import re
 from dataclasses import dataclass
 from typing import Dict
 
-#: The version this package speaks. Version 2 adds the telemetry service.
-PROTOCOL_VERSION = 2
+#: The version this package speaks. Version 3 sizes the payloads by the
+#: plant (a header struct as the iceoryx2 user header, then f64 values);
+#: version 2 added the telemetry service.
+PROTOCOL_VERSION = 3
 #: The oldest version the service still accepts (no telemetry).
 MIN_PROTOCOL_VERSION = 1
+#: The first version with payloads sized by the plant.
+SIZED_VERSION = 3
 
-MAX_STATES = 16
-MAX_INPUTS = 16
+#: Largest dimensions of a version 3 plant.
+MAX_STATES = 4096
+MAX_INPUTS = 512
+#: Largest dimensions of a version 1 or 2 plant (its fixed 16 slots).
+LEGACY_MAX_STATES = 16
+LEGACY_MAX_INPUTS = 16
+
+
+def max_dims(version: int) -> "tuple[int, int]":
+    """``(p, r)`` limits of a plant speaking ``version``."""
+    return (MAX_STATES, MAX_INPUTS) if version >= SIZED_VERSION else (LEGACY_MAX_STATES, LEGACY_MAX_INPUTS)
 
 #: StateMsg flag: the plant's last sample; everyone stops after it.
 STATE_FLAG_STOP = 1
@@ -72,24 +85,25 @@ class Header(ctypes.Structure):
         return "StabilizerHeader"
 
 
-class StateMsg(ctypes.Structure):
-    """``StabilizerState``: plant -> controller, estimator (184 bytes)."""
+class StateHeader(ctypes.Structure):
+    """``StabilizerStateHeader`` (version 3): the user header of a state
+    sample, whose payload is ``x[0..p]`` as f64 (56 bytes)."""
 
     _fields_ = [
         ("header", Header),
         ("period_ns", ctypes.c_uint64),
         ("applied_gain_id", ctypes.c_uint64),
         ("session", ctypes.c_uint64),
-        ("x", ctypes.c_double * MAX_STATES),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "StabilizerState"
+        return "StabilizerStateHeader"
 
 
-class InputMsg(ctypes.Structure):
-    """``StabilizerInput``: controller -> plant (184 bytes)."""
+class InputHeader(ctypes.Structure):
+    """``StabilizerInputHeader`` (version 3): the user header of an input
+    sample, whose payload is ``u[0..r]`` as f64 (56 bytes)."""
 
     _fields_ = [
         ("header", Header),
@@ -97,16 +111,16 @@ class InputMsg(ctypes.Structure):
         ("gain_id", ctypes.c_uint64),
         ("episode", ctypes.c_uint32),
         ("reserved", ctypes.c_uint32),
-        ("u", ctypes.c_double * MAX_INPUTS),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "StabilizerInput"
+        return "StabilizerInputHeader"
 
 
-class GainMsg(ctypes.Structure):
-    """``StabilizerGain``: estimator -> controller (2240 bytes)."""
+class GainHeader(ctypes.Structure):
+    """``StabilizerGainHeader`` (version 3): estimator -> controller; the
+    payload is ``L`` (r x p, row-major) then ``dither_std[0..r]`` (64 bytes)."""
 
     _fields_ = [
         ("header", Header),
@@ -115,13 +129,44 @@ class GainMsg(ctypes.Structure):
         ("episode", ctypes.c_uint32),
         ("settle_steps", ctypes.c_uint64),
         ("session", ctypes.c_uint64),
-        ("l", ctypes.c_double * (MAX_STATES * MAX_INPUTS)),
-        ("dither_std", ctypes.c_double * MAX_INPUTS),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "StabilizerGain"
+        return "StabilizerGainHeader"
+
+
+class LegacyStateMsg(ctypes.Structure):
+    """``StabilizerState`` (versions 1 and 2): the state in 16 slots (184 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("period_ns", ctypes.c_uint64),
+        ("applied_gain_id", ctypes.c_uint64),
+        ("session", ctypes.c_uint64),
+        ("x", ctypes.c_double * LEGACY_MAX_STATES),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerState"
+
+
+class LegacyInputMsg(ctypes.Structure):
+    """``StabilizerInput`` (versions 1 and 2): the input in 16 slots (184 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("state_timestamp_ns", ctypes.c_uint64),
+        ("gain_id", ctypes.c_uint64),
+        ("episode", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("u", ctypes.c_double * LEGACY_MAX_INPUTS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerInput"
 
 
 class TelemetryMsg(ctypes.Structure):
@@ -144,7 +189,8 @@ class TelemetryMsg(ctypes.Structure):
 
 #: Every payload, by its iceoryx2 type name.
 PAYLOADS: Dict[str, type] = {
-    cls.type_name(): cls for cls in (Header, StateMsg, InputMsg, GainMsg, TelemetryMsg)
+    cls.type_name(): cls
+    for cls in (Header, StateHeader, InputHeader, GainHeader, LegacyStateMsg, LegacyInputMsg, TelemetryMsg)
 }
 
 
@@ -179,9 +225,13 @@ class ProtocolError(ValueError):
 class ServiceNames:
     """Service names of loop ``loop``, all under ``stabilizer/<loop>/``."""
 
+    #: Version 3 states, inputs and gains (``v3/...``).
     state: str
     input: str
     gain: str
+    #: Versions 1 and 2: the 16-slot states and inputs.
+    legacy_state: str
+    legacy_input: str
     telemetry: str
     state_event: str
     input_event: str
@@ -195,14 +245,24 @@ class ServiceNames:
             )
         base = f"stabilizer/{loop}"
         return ServiceNames(
-            state=f"{base}/state",
-            input=f"{base}/input",
-            gain=f"{base}/gain",
+            state=f"{base}/v3/state",
+            input=f"{base}/v3/input",
+            gain=f"{base}/v3/gain",
+            legacy_state=f"{base}/state",
+            legacy_input=f"{base}/input",
             telemetry=f"{base}/telemetry",
             state_event=f"{base}/state.event",
             input_event=f"{base}/input.event",
         )
 
 
-for _cls, _size in ((Header, 32), (StateMsg, 184), (InputMsg, 184), (GainMsg, 2240), (TelemetryMsg, 72)):
+for _cls, _size in (
+    (Header, 32),
+    (StateHeader, 56),
+    (InputHeader, 56),
+    (GainHeader, 64),
+    (LegacyStateMsg, 184),
+    (LegacyInputMsg, 184),
+    (TelemetryMsg, 72),
+):
     assert ctypes.sizeof(_cls) == _size and ctypes.alignment(_cls) == 8, _cls

@@ -247,13 +247,6 @@ fn put_publisher<'a>(
         .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
 }
 
-fn as_bytes<T: Copy>(v: &T) -> &[u8] {
-    // SAFETY: T is one of the protocol's repr(C) payloads (integers and
-    // f64, no padding bytes left uninitialised: every field is written by
-    // the sender), read as its own size.
-    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
-}
-
 /// Plant side: local state/telemetry -> zenoh (this thread), zenoh input ->
 /// local (a second thread with its own node).
 fn plant_side(
@@ -296,14 +289,17 @@ fn plant_side(
         // all pending telemetry before its STOP state, and so it arrives.
         batch.clear();
         while let Some(s) = states.receive()? {
-            batch.push(*s);
+            batch.push(s);
             if batch.len() >= 1024 {
                 break;
             }
         }
         while let Some(t) = telemetry.receive()? {
             let t: TelemetryMsg = *t;
-            let ok = telemetry_pub.put(as_bytes(&t).to_vec()).wait().is_ok();
+            let ok = telemetry_pub
+                .put(crate::protocol::telemetry_bytes(&t))
+                .wait()
+                .is_ok();
             let mut sh = lock(shared);
             if ok {
                 sh.report.counters.telemetry_forwarded += 1;
@@ -406,7 +402,7 @@ fn put_state(
         at_ns: at,
         deadline_ns: s.header.timestamp_ns + period.saturating_sub(margin),
     };
-    let ok = state_pub.put(as_bytes(s).to_vec()).wait().is_ok();
+    let ok = state_pub.put(s.to_bytes()).wait().is_ok();
     let mut sh = lock(shared);
     if !ok {
         sh.report.counters.dropped += 1;
@@ -428,7 +424,7 @@ fn plant_downlink(
 ) {
     let run = || -> Result<(), BridgeError> {
         let local = Transport::open_as(loop_name, "bridge")?;
-        let inputs = local.input_publisher()?;
+        let inputs = local.input_publisher(crate::transport::DEFAULT_SLICE_HINT)?;
         let notifier = local.input_notifier()?;
         while !stop.load(Ordering::SeqCst) {
             let Ok((bytes, remote, at)) = rx.recv_timeout(Duration::from_millis(50)) else {
@@ -490,7 +486,7 @@ fn service_side(
     let input_pub = put_publisher(session, key(&opts.loop_name, "input"))?;
     let newest = Arc::new(AtomicU64::new(0));
     let (_subscribers, down) = start_state_path(opts, session, shared, stop, &newest)?;
-    let inputs = local.input_subscriber()?;
+    let inputs = local.input_subscriber(None)?;
     let listener = local.input_listener()?;
     let mut ticker = Ticker {
         next: Instant::now(),
@@ -504,7 +500,6 @@ fn service_side(
         let mut any = false;
         while let Some(u) = inputs.receive()? {
             any = true;
-            let u: InputMsg = *u; // the sample goes back before the put
             put_input(&u, &input_pub, shared, &newest);
         }
         if ticker.due() {
@@ -633,7 +628,7 @@ fn put_input(
         let t = (slot.valid && slot.step == u.header.step).then(|| at.saturating_sub(slot.at_ns));
         (t, u.header.step < newest.load(Ordering::SeqCst))
     };
-    let mut put = input_pub.put(as_bytes(u).to_vec());
+    let mut put = input_pub.put(u.to_bytes());
     if let Some(t) = turnaround {
         put = put.attachment(t.to_le_bytes().to_vec());
     }
@@ -662,7 +657,7 @@ fn service_downlink(
 ) {
     let open = || -> Result<_, BridgeError> {
         let local = Transport::open_as(loop_name, "bridge")?;
-        let states = local.state_publisher()?;
+        let states = local.state_publisher_any(crate::transport::DEFAULT_SLICE_HINT)?;
         let telemetry = local.telemetry_publisher()?;
         let notifier = local.state_notifier()?;
         Ok((local, states, telemetry, notifier))

@@ -15,10 +15,12 @@ use crate::config::WaitStrategy;
 use crate::outcome::Outcome;
 use crate::protocol::{
     GAIN_KIND_LEARNED, GainMsg, Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, INPUT_FLAG_NO_GAIN,
-    InputMsg, MAX_INPUTS, STATE_FLAG_STOP, StateMsg,
+    InputHead, InputMsg, STATE_FLAG_STOP, StateMsg,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
-use crate::transport::{Listener, Notifier, Publisher, Role, Subscriber, Transport};
+use crate::transport::{
+    DEFAULT_SLICE_HINT, GainReader, InputWriter, Listener, Notifier, Role, StateReader, Transport,
+};
 use crate::wait::StateWaiter;
 
 /// `u = L x`: a dense row-major loop (the default, fastest here) or glam's
@@ -216,7 +218,7 @@ pub enum StateDecision {
 }
 
 /// An input to publish, before its timestamp is known.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Reply {
     pub version: u32,
     pub p: usize,
@@ -226,7 +228,8 @@ pub struct Reply {
     pub gain_id: u64,
     pub episode: u32,
     pub flags: u32,
-    pub u: [f64; MAX_INPUTS],
+    /// `u[0..r]` (its buffer comes back through [`ControllerCore::recycle`]).
+    pub u: Vec<f64>,
 }
 
 /// Why [`ControllerCore::admit`] lets a state go unanswered.
@@ -238,15 +241,30 @@ enum Unanswered {
 }
 
 impl Reply {
+    /// The wire header, stamped `ts` (the values are `u`).
+    pub fn head(&self, ts: u64) -> InputHead {
+        InputHead {
+            header: Header::with_version(self.version, self.p, self.r, self.step, ts, self.flags),
+            state_timestamp_ns: self.state_timestamp_ns,
+            gain_id: self.gain_id,
+            episode: self.episode,
+            reserved: 0,
+        }
+    }
+
     /// The wire message, stamped `ts`.
     pub fn message(&self, ts: u64) -> InputMsg {
-        InputMsg::new(
-            Header::with_version(self.version, self.p, self.r, self.step, ts, self.flags),
-            self.state_timestamp_ns,
-            self.gain_id,
-            self.episode,
-            &self.u[..self.r],
-        )
+        let mut m = InputMsg::default();
+        m.fill(&self.head(ts), &self.u);
+        m
+    }
+
+    /// This reply becomes the final zero input (no gain).
+    fn make_final(&mut self) {
+        self.u.iter_mut().for_each(|u| *u = 0.0);
+        self.gain_id = 0;
+        self.episode = u32::MAX;
+        self.flags = INPUT_FLAG_FINAL;
     }
 
     pub fn is_final(&self) -> bool {
@@ -276,6 +294,8 @@ pub struct ControllerCore {
     pub rejected_gains: u64,
     pub plant_restarts: u64,
     pub final_step: Option<u64>,
+    /// The buffer of the next reply's input ([`Self::recycle`]).
+    spare_u: Vec<f64>,
 }
 
 impl ControllerCore {
@@ -296,7 +316,14 @@ impl ControllerCore {
             rejected_gains: 0,
             plant_restarts: 0,
             final_step: None,
+            spare_u: Vec::new(),
         }
+    }
+
+    /// Takes back a sent reply's input buffer, so the next reply needs no
+    /// allocation.
+    pub fn recycle(&mut self, reply: Reply) {
+        self.spare_u = reply.u;
     }
 
     /// Saturates every input at these limits (0: none).
@@ -338,8 +365,8 @@ impl ControllerCore {
             return Ok(false); // scheduled for another plant session
         }
         let (p, r) = (g.header.p as usize, g.header.r as usize);
-        let dither_std = if g.dither_std[..r].iter().any(|d| *d > 0.0) {
-            g.dither_std[..r].to_vec()
+        let dither_std = if g.dither_std.iter().any(|d| *d > 0.0) {
+            g.dither_std.clone()
         } else {
             Vec::new()
         };
@@ -406,9 +433,12 @@ impl ControllerCore {
             Err(Unanswered::Stop) => return StateDecision::Finished,
         };
         let (p, r) = self.dims.unwrap_or((0, 0));
-        // The final zero input: the answer to a state that must not be
-        // answered with feedback.
-        let final_reply = Reply {
+        // The final zero input (the answer to a state that must not be
+        // answered with feedback), in a reused buffer.
+        let mut u = std::mem::take(&mut self.spare_u);
+        u.clear();
+        u.resize(r, 0.0);
+        let mut reply = Reply {
             version: state.header.version,
             p,
             r,
@@ -417,7 +447,7 @@ impl ControllerCore {
             gain_id: 0,
             episode: u32::MAX,
             flags: INPUT_FLAG_FINAL,
-            u: [0.0; MAX_INPUTS],
+            u,
         };
         let xnorm = crate::math::norm2(x);
         if xnorm.is_nan() || xnorm > self.safety_bound {
@@ -426,20 +456,20 @@ impl ControllerCore {
                     "state norm {xnorm:.3e} at step {step} exceeds the safety bound {:.1e}",
                     self.safety_bound
                 ),
-                reply: final_reply,
+                reply,
             };
         }
         self.take_due_gains(step, previous_step);
-        let mut reply = final_reply;
         self.feedback(x, &mut reply);
-        let unorm = crate::math::norm2(&reply.u[..r]);
+        let unorm = crate::math::norm2(&reply.u);
         if unorm.is_nan() || unorm > self.input_bound {
+            reply.make_final();
             return StateDecision::Diverge {
                 reason: format!(
                     "input norm {unorm:.3e} at step {step} would exceed the input bound {:.1e}",
                     self.input_bound
                 ),
-                reply: final_reply,
+                reply,
             };
         }
         if self.stop_after.is_some_and(|s| step >= s) {
@@ -561,9 +591,9 @@ impl ControllerCore {
 /// The controller's ports on one loop.
 struct ControllerPorts {
     transport: Transport,
-    gains: Subscriber<GainMsg>,
-    states: Subscriber<StateMsg>,
-    inputs: Publisher<InputMsg>,
+    gains: GainReader,
+    states: StateReader,
+    inputs: InputWriter,
     input_notifier: Notifier,
     state_listener: Listener,
 }
@@ -574,7 +604,7 @@ impl ControllerPorts {
         Ok(ControllerPorts {
             gains: transport.gain_subscriber()?,
             states: transport.state_subscriber(16)?,
-            inputs: transport.input_publisher()?,
+            inputs: transport.input_publisher(DEFAULT_SLICE_HINT)?,
             input_notifier: transport.input_notifier()?,
             state_listener: transport.state_listener()?,
             transport,
@@ -595,9 +625,10 @@ impl ControllerPorts {
         Ok(())
     }
 
-    /// Publishes an input (and wakes a plant that blocks for it).
-    fn send(&self, msg: &InputMsg, wait: WaitStrategy) -> Result<(), RoleError> {
-        self.inputs.send(msg)?;
+    /// Publishes input `reply` stamped `ts` (and wakes a plant that
+    /// blocks for it).
+    fn send(&self, reply: &Reply, ts: u64, wait: WaitStrategy) -> Result<(), RoleError> {
+        self.inputs.send_parts(&reply.head(ts), &reply.u)?;
         if wait != WaitStrategy::Spin {
             self.input_notifier.notify()?;
         }
@@ -621,6 +652,7 @@ struct ControllerLoop<'o> {
     rejects: RateLimitedLog,
     waiter: StateWaiter,
     liveness: Liveness,
+    bufs: StateBuffers,
 }
 
 impl ControllerLoop<'_> {
@@ -631,14 +663,15 @@ impl ControllerLoop<'_> {
         let opts = self.opts;
         let mut idle: u32 = 0;
         loop {
-            let latest = latest_state(
+            let got = latest_state(
                 &self.ports.states,
                 &mut self.core,
                 &mut self.report,
                 &mut self.rejects,
+                &mut self.bufs,
             )?;
-            if latest.is_some() {
-                return Ok(latest);
+            if got {
+                return Ok(Some(std::mem::take(&mut self.bufs.latest)));
             }
             idle = idle.wrapping_add(1);
             if !self.waiter.housekeeping_due(idle) {
@@ -743,7 +776,7 @@ impl ControllerLoop<'_> {
                 );
                 self.report.stop_reason = Some(reason);
                 self.report.outcome = Outcome::Diverged;
-                self.ports.send(&reply.message(now_ns()), self.opts.wait)?;
+                self.ports.send(&reply, now_ns(), self.opts.wait)?;
                 Ok(Turn::End)
             }
             StateDecision::Answer(reply) => Ok(Turn::Answer(reply)),
@@ -820,6 +853,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         rejects,
         waiter: StateWaiter::new(opts.wait, opts.wake_margin_ns, opts.late_budget_ns),
         liveness: Liveness::new(opts.silence, opts.plant_timeout, start),
+        bufs: StateBuffers::default(),
     };
     let mut compute = LatencyHistogram::new();
     // 1. Wait for the next state according to the strategy.
@@ -834,7 +868,10 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         }
         let reply = match c.decide(&state)? {
             Turn::Answer(reply) => reply,
-            Turn::Refused => continue,
+            Turn::Refused => {
+                c.bufs.latest = state; // its buffer, for the next state
+                continue;
+            }
             Turn::End => break,
         };
         c.waiter.on_state(
@@ -859,11 +896,13 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
         }
         let ts = now_ns();
-        c.ports.send(&reply.message(ts), opts.wait)?;
+        c.ports.send(&reply, ts, opts.wait)?;
         compute.record(ts - recv);
+        c.core.recycle(reply);
         c.ports.poll_gains(&mut c.core, &mut c.rejects)?;
         c.core.mark_applied(ts);
         c.report.steps += 1;
+        c.bufs.latest = state;
     }
     let report = c.into_report(&compute, start, cpu0);
     super::write_report(opts.report.as_deref(), &report)?;
@@ -875,15 +914,17 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
 /// answered (same session) or past the states before it is refused here,
 /// whether or not a newer one follows it.
 fn latest_state(
-    sub: &crate::transport::Subscriber<StateMsg>,
+    sub: &StateReader,
     core: &mut ControllerCore,
     report: &mut ControllerReport,
     rejects: &mut RateLimitedLog,
-) -> Result<Option<StateMsg>, RoleError> {
-    let mut latest: Option<StateMsg> = None;
+    bufs: &mut StateBuffers,
+) -> Result<bool, RoleError> {
+    let StateBuffers { latest, scratch } = bufs;
+    let mut have = false;
     let mut newest = core.last();
-    while let Some(s) = sub.receive()? {
-        let s: StateMsg = *s;
+    while sub.receive_into(scratch)? {
+        let s = &*scratch;
         let stop = s.header.flags & STATE_FLAG_STOP != 0;
         if let Some((session, step)) = newest {
             if !stop && s.session == session && s.header.step <= step {
@@ -900,18 +941,27 @@ fn latest_state(
             }
         }
         newest = Some((s.session, s.header.step));
-        if let Some(prev) = latest.replace(s) {
-            if prev.header.flags & STATE_FLAG_STOP != 0 {
-                latest = Some(prev);
-                break;
+        if have {
+            if latest.header.flags & STATE_FLAG_STOP != 0 {
+                break; // the STOP stays the one to answer
             }
-            match core.on_superseded(&prev) {
+            match core.on_superseded(latest) {
                 Some((kind, message)) => rejects.log("controller", kind, &message),
                 None => report.skipped_states += 1,
             }
         }
+        std::mem::swap(latest, scratch);
+        have = true;
     }
-    Ok(latest)
+    Ok(have)
+}
+
+/// The newest state and a buffer to receive into (their values are reused
+/// from state to state: no allocation per step).
+#[derive(Default)]
+struct StateBuffers {
+    latest: StateMsg,
+    scratch: StateMsg,
 }
 
 #[cfg(test)]

@@ -21,7 +21,6 @@ use crate::outcome::Outcome;
 use crate::plant_api::{
     Event, OnSignal, Plant, PlantApiError, PlantConfig, PlantOutcome, Refusal, StepInput,
 };
-use crate::protocol::{MAX_INPUTS, MAX_STATES};
 use crate::report::LatencySummary;
 use crate::sim::SimPlant;
 use crate::system::System;
@@ -269,13 +268,8 @@ impl BuiltinPlant {
 /// divergence, on [`crate::plant_api::run`]; writes its report.
 pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, RoleError> {
     let (p, r) = (system.p(), system.r_dim());
-    if p > crate::protocol::MAX_STATES || r > crate::protocol::MAX_INPUTS {
-        return Err(RoleError::Invalid(format!(
-            "the system has p = {p}, r = {r}; the wire protocol carries at most {} states and {} inputs",
-            crate::protocol::MAX_STATES,
-            crate::protocol::MAX_INPUTS
-        )));
-    }
+    crate::protocol::check_dims(p, r)
+        .map_err(|e| RoleError::Invalid(format!("the system does not fit the wire: {e}")))?;
     let recorder = match &opts.record {
         Some(path) => Some(Recorder::start(path, p, r)?),
         None => None,
@@ -401,8 +395,8 @@ fn finish(report: PlantReport, opts: &PlantOptions) -> Result<PlantReport, RoleE
 struct RecordRow {
     step: u64,
     t: u64,
-    x: [f64; MAX_STATES],
-    u: [f64; MAX_INPUTS],
+    /// `x[0..p]` then `u[0..r]`.
+    values: Vec<f64>,
     gain_id: u64,
     episode: u32,
     lat: u64,
@@ -452,7 +446,7 @@ impl Recorder {
                     use std::fmt::Write as _;
                     line.clear();
                     let _ = write!(line, "{},{}", row.step, row.t);
-                    for v in row.x[..p].iter().chain(&row.u[..r]) {
+                    for v in &row.values {
                         let _ = write!(line, ",{v}");
                     }
                     let _ = write!(line, ",{},", row.gain_id);
@@ -489,18 +483,18 @@ impl Recorder {
         lat: u64,
         missed: u8,
     ) {
-        let mut row = RecordRow {
+        let mut values = Vec::with_capacity(self.p + self.r);
+        values.extend_from_slice(&x[..self.p]);
+        values.extend_from_slice(&u[..self.r]);
+        let row = RecordRow {
             step,
             t,
-            x: [0.0; MAX_STATES],
-            u: [0.0; MAX_INPUTS],
+            values,
             gain_id,
             episode,
             lat,
             missed,
         };
-        row.x[..self.p].copy_from_slice(&x[..self.p]);
-        row.u[..self.r].copy_from_slice(&u[..self.r]);
         if self.tx.try_send(row).is_err() {
             self.dropped += 1;
         }

@@ -10,7 +10,7 @@ use crate::protocol::{STATE_FLAG_STOP, StateMsg};
 use crate::roles::liveness::{Liveness, Silence};
 use crate::roles::telemetry::TelemetryWatch;
 use crate::roles::{RateLimitedLog, RoleError, log};
-use crate::transport::{Subscriber, Transport};
+use crate::transport::{StateReader, Transport};
 
 /// A state taken from the buffer.
 pub(crate) enum Incoming {
@@ -34,8 +34,8 @@ impl Intake {
     pub(crate) fn new(first: StateMsg, opts: &EstimatorOptions) -> Self {
         Intake {
             liveness: Liveness::new(opts.silence, opts.plant_timeout, now_ns()),
-            pending: Some(first),
             dims: (first.header.p as usize, first.header.r as usize),
+            pending: Some(first),
         }
     }
 
@@ -43,7 +43,7 @@ impl Intake {
     /// are counted in `counters.rejected_states`, logged and skipped.
     pub(crate) fn next(
         &mut self,
-        sub: &Subscriber<StateMsg>,
+        sub: &StateReader,
         telemetry: &mut TelemetryWatch,
         report: &mut Counters,
         rejects: &mut RateLimitedLog,
@@ -52,7 +52,7 @@ impl Intake {
             let msg = match self.pending.take() {
                 Some(m) => m,
                 None => match sub.receive()? {
-                    Some(s) => *s,
+                    Some(s) => s,
                     None => return Ok(None),
                 },
             };

@@ -34,10 +34,10 @@ use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::learn::Exploration;
 use crate::math::norm2 as norm;
 use crate::outcome::Outcome;
-use crate::protocol::{GainMsg, STATE_FLAG_STOP, StateMsg};
+use crate::protocol::{STATE_FLAG_STOP, StateMsg};
 use crate::roles::telemetry::TelemetryWatch;
 use crate::roles::{RateLimitedLog, RoleError, log};
-use crate::transport::{Publisher, Role, STATE_BUFFER, Subscriber, Transport};
+use crate::transport::{GainWriter, Role, STATE_BUFFER, StateReader, Transport};
 
 /// Runs until the plant's final state or a signal.
 pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleError> {
@@ -47,7 +47,8 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     // subscriber: a plant starts ticking once it counts its state
     // subscribers, and telemetry sent before the subscriber exists is lost.
     let telemetry = TelemetryWatch::new(transport.telemetry_subscriber()?);
-    let gain_pub = transport.gain_publisher()?;
+    // Room for a 16-state, 16-input gain; a larger one grows the segment once.
+    let gain_pub = transport.gain_publisher(16 * 16 + 16)?;
     let state_sub = transport.state_subscriber(STATE_BUFFER)?;
     let mut report = EstimatorReport {
         pid: std::process::id(),
@@ -86,8 +87,8 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
 struct Io<'a> {
     opts: &'a EstimatorOptions,
     transport: &'a Transport,
-    state_sub: &'a Subscriber<StateMsg>,
-    gain_pub: &'a Publisher<GainMsg>,
+    state_sub: &'a StateReader,
+    gain_pub: &'a GainWriter,
     telemetry: TelemetryWatch,
 }
 
@@ -139,7 +140,7 @@ fn first_state(io: &Io<'_>, counters: &mut Counters) -> Result<Option<StateMsg>,
     loop {
         if let Some(s) = io.state_sub.receive()? {
             match s.validate(None) {
-                Ok(_) if s.header.flags & STATE_FLAG_STOP == 0 => return Ok(Some(*s)),
+                Ok(_) if s.header.flags & STATE_FLAG_STOP == 0 => return Ok(Some(s)),
                 Ok(_) => continue,
                 Err(e) => {
                     counters.rejected_states += 1;
@@ -231,11 +232,11 @@ fn drive<C: EstimatorCore>(
     report: &mut EstimatorReport,
 ) -> Result<(), RoleError> {
     let opts = io.opts;
-    let first = *start.first;
+    let first = start.first;
     let (p, r) = (first.header.p as usize, first.header.r as usize);
     let id = run_identity(opts, (p, r));
     let mut ls = LoopState {
-        intake: Intake::new(first, opts),
+        intake: Intake::new(first.clone(), opts),
         counters,
         rejects: RateLimitedLog::default(),
         decay: crate::settle::Decay::default(),
