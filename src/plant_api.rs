@@ -38,8 +38,8 @@ use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns, spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
 use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MIN_PROTOCOL_VERSION,
-    PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MIN_PROTOCOL_VERSION, PROTOCOL_VERSION,
+    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
 use crate::transport::{

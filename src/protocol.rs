@@ -724,19 +724,10 @@ impl GainMsg {
         if self.kind != GAIN_KIND_EXPLORATION && self.kind != GAIN_KIND_LEARNED {
             return Err(ProtocolError::GainKind(self.kind));
         }
-        check_len(
-            "gain",
-            self.l.len() + self.dither_std.len(),
-            r * p + r,
-        )?;
+        check_len("gain", self.l.len() + self.dither_std.len(), r * p + r)?;
         check_finite("l", &self.l)?;
         check_finite("dither_std", &self.dither_std)?;
-        if let Some((index, &value)) = self
-            .dither_std
-            .iter()
-            .enumerate()
-            .find(|(_, d)| **d < 0.0)
-        {
+        if let Some((index, &value)) = self.dither_std.iter().enumerate().find(|(_, d)| **d < 0.0) {
             return Err(ProtocolError::NonFinite {
                 what: "dither_std (negative)",
                 index,
@@ -964,7 +955,10 @@ mod tests {
         let mut old = s.clone();
         old.header.version = 2;
         let e = old.validate(None).unwrap_err();
-        assert!(matches!(e, ProtocolError::DimensionRange { version: 2, .. }));
+        assert!(matches!(
+            e,
+            ProtocolError::DimensionRange { version: 2, .. }
+        ));
         assert!(e.to_string().contains("needs version 3"), "{e}");
         assert!(check_dims(MAX_STATES, MAX_INPUTS).is_ok());
         let e = check_dims(MAX_STATES + 1, 1).unwrap_err().to_string();

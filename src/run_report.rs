@@ -622,7 +622,7 @@ impl RunReport {
                     );
                 } else {
                     s.push_str(&format!(
-                        "step latency: not reported (the plant speaks protocol version {version}, which has no telemetry; version 2 plants report it); deadline misses from the plant's MISSED_INPUT flags\n"
+                        "step latency: not reported (the plant speaks protocol version {version}, which has no telemetry; version 2 and later plants report it); deadline misses from the plant's MISSED_INPUT flags\n"
                     ));
                 }
             }

@@ -628,7 +628,11 @@ impl Transport {
         termination_requested(&self.node)
     }
 
-    fn publisher_error(&self, service: &str, e: iceoryx2::port::publisher::PublisherCreateError) -> TransportError {
+    fn publisher_error(
+        &self,
+        service: &str,
+        e: iceoryx2::port::publisher::PublisherCreateError,
+    ) -> TransportError {
         match e {
             iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
                 TransportError::AlreadyRunning {
@@ -646,7 +650,10 @@ impl Transport {
         }
     }
 
-    fn subscriber_error<E: std::error::Error + Send + Sync + 'static>(service: &str, e: E) -> TransportError {
+    fn subscriber_error<E: std::error::Error + Send + Sync + 'static>(
+        service: &str,
+        e: E,
+    ) -> TransportError {
         TransportError::Port {
             hint: diagnose_port(),
             what: "subscriber",
@@ -791,7 +798,11 @@ impl Transport {
     /// `hint`: the gain values expected (`r p + r`; the segment grows once
     /// if there are more).
     pub fn gain_publisher(&self, hint: usize) -> Result<GainWriter, TransportError> {
-        Ok(GainWriter(self.slice_publisher(&self.gain, &self.names.gain, hint)?))
+        Ok(GainWriter(self.slice_publisher(
+            &self.gain,
+            &self.names.gain,
+            hint,
+        )?))
     }
 
     pub fn telemetry_publisher(&self) -> Result<Publisher<TelemetryMsg>, TransportError> {
@@ -803,7 +814,11 @@ impl Transport {
     }
 
     pub fn gain_subscriber(&self) -> Result<GainReader, TransportError> {
-        Ok(GainReader(self.slice_subscriber(&self.gain, &self.names.gain, 64)?))
+        Ok(GainReader(self.slice_subscriber(
+            &self.gain,
+            &self.names.gain,
+            64,
+        )?))
     }
 
     pub fn state_notifier(&self) -> Result<Notifier, TransportError> {
@@ -1059,8 +1074,7 @@ impl InputWriter {
     /// Sends input `(head, u)` on the services of its header's version.
     pub fn send_parts(&self, head: &InputHead, u: &[f64]) -> Result<usize, TransportError> {
         if head.header.is_legacy() {
-            self.legacy
-                .send(&crate::protocol::legacy_input(head, u))
+            self.legacy.send(&crate::protocol::legacy_input(head, u))
         } else {
             self.sized.send(head, &[u])
         }

@@ -144,10 +144,10 @@ fn the_rust_service_stabilizes_the_python_plant() {
     );
     let settled = v["settled_rms_norm"].as_f64().unwrap();
     assert!(settled < 0.5, "settled RMS {settled}");
-    // The package speaks protocol 2: every step's latency reaches the
+    // The package speaks protocol 3: every step's latency reaches the
     // report through telemetry (the version 1 case: the Rust plant's
     // `--protocol 1` test below).
-    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 2);
+    assert_eq!(v["estimator"]["plant_timing"]["protocol_version"], 3);
     assert_eq!(v["latency_source"], "telemetry", "{stderr}");
     assert_eq!(v["estimator"]["plant_timing"]["telemetry_lost"], 0);
     assert_eq!(v["latency_ns"]["count"], v["steps"]);
@@ -254,7 +254,7 @@ fn an_external_plants_latency_and_misses_reach_the_report() {
     assert_stabilized(&v, &stderr);
     assert_eq!(v["latency_source"], "telemetry", "{stderr}");
     let t = &v["estimator"]["plant_timing"];
-    assert_eq!(t["protocol_version"], 2);
+    assert_eq!(t["protocol_version"], 3);
     assert_eq!(t["telemetry_lost"], 0, "{t}");
     let c = &v["step_latency"];
     let (on_time, late, censored) = (

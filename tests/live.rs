@@ -210,7 +210,7 @@ fn late_inputs_are_counted_at_their_true_latency() {
     assert!(v["controller_compute_ns"]["max"].as_u64().unwrap() >= 1_400_000);
     // The estimator's view from the telemetry counts the same steps.
     let t = &v["estimator"]["plant_timing"];
-    assert_eq!(t["protocol_version"], 2);
+    assert_eq!(t["protocol_version"], 3);
     assert_eq!(t["telemetry_lost"], 0);
     assert_eq!(t["step_latency"]["late"].as_u64().unwrap(), late, "{t}");
     assert_eq!(

@@ -50,20 +50,44 @@ macro_rules! layout {
 
 #[test]
 fn the_documented_layouts_are_the_rust_definitions() {
-    let states = format!("f64[{MAX_STATES}]");
-    let inputs = format!("f64[{MAX_INPUTS}]");
-    let gains = format!("f64[{}]", MAX_STATES * MAX_INPUTS);
+    let states = format!("f64[{LEGACY_MAX_STATES}]");
+    let inputs = format!("f64[{LEGACY_MAX_INPUTS}]");
     let ours: BTreeMap<String, Layout> = [
         ("StabilizerHeader", layout!(Header; version: "u32", p: "u32", r: "u32", flags: "u32", step: "u64", timestamp_ns: "u64")),
-        ("StabilizerState", layout!(StateMsg; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64", x: states)),
-        ("StabilizerInput", layout!(InputMsg; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32", u: inputs)),
-        ("StabilizerGain", layout!(GainMsg; header: "Header", gain_id: "u64", kind: "u32", episode: "u32", settle_steps: "u64", session: "u64", l: gains, dither_std: inputs)),
+        ("StabilizerStateHeader", layout!(StateHead; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64")),
+        ("StabilizerInputHeader", layout!(InputHead; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32")),
+        ("StabilizerGainHeader", layout!(GainHead; header: "Header", gain_id: "u64", kind: "u32", episode: "u32", settle_steps: "u64", session: "u64")),
+        ("StabilizerState", layout!(LegacyStateMsg; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64", x: states)),
+        ("StabilizerInput", layout!(LegacyInputMsg; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32", u: inputs)),
         ("StabilizerTelemetry", layout!(TelemetryMsg; header: "Header", session: "u64", latency_ns: "u64", status: "u32", reserved: "u32", resolved_steps: "u64", skipped_ticks: "u64")),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     assert_eq!(doc_layouts(), ours);
+}
+
+#[test]
+fn the_documented_dimensions_and_service_names_are_the_rust_ones() {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/PROTOCOL.md")).unwrap();
+    assert!(text.contains(&format!(
+        "1..={MAX_STATES} states and 1..={MAX_INPUTS} inputs"
+    )));
+    let n = ServiceNames::new("LOOP").unwrap();
+    for name in [
+        &n.state,
+        &n.input,
+        &n.gain,
+        &n.legacy_state,
+        &n.legacy_input,
+        &n.telemetry,
+    ] {
+        assert!(
+            text.contains(&format!("| `{name}` |")),
+            "{name} is not in the services table"
+        );
+    }
 }
 
 #[test]

@@ -255,9 +255,10 @@ class _Input:
     def of(sample: Any, sized: bool) -> "_Input":
         if sized:
             head = wire.InputHeader.from_buffer_copy(sample.user_header().contents)
-            values = sample.payload()
-            n = min(values.len(), wire.MAX_INPUTS)
-            u = list(np.frombuffer(values.as_memory_view(), dtype=np.float64, count=n)) if n else []
+            # The sample header's element count: iceoryx2 0.10's Python
+            # Slice of a received sample reports bytes, not elements.
+            n = min(int(sample.header.number_of_elements), wire.MAX_INPUTS)
+            u = list((ctypes.c_double * n).from_address(sample.payload_ptr)) if n else []
             return _Input(head.header, int(head.gain_id), u)
         m = wire.LegacyInputMsg.from_buffer_copy(sample.payload().contents)
         r = min(int(m.header.r), wire.LEGACY_MAX_INPUTS)

@@ -40,7 +40,7 @@ def test_the_minimal_example_is_under_30_lines_and_is_stabilized(service) -> Non
     assert (v["estimator"]["p"], v["estimator"]["r"]) == (3, 2)
     assert v["settled_rms_norm"] < 0.5, v["settled_rms_norm"]
     assert v["latency_source"] == "telemetry", err
-    assert v["estimator"]["plant_timing"]["protocol_version"] == 2
+    assert v["estimator"]["plant_timing"]["protocol_version"] == 3
     assert_every_step_counted(v)
 
 
@@ -152,5 +152,7 @@ def test_no_service_is_a_clear_error_within_the_timeout() -> None:
 def test_bad_arguments_say_what_to_do() -> None:
     with pytest.raises(PlantError, match="miss_policy 'later' is unknown: use 'hold' or 'zero'"):
         run(LinearPlant(A, B), miss_policy="later")
-    with pytest.raises(PlantError, match="out of range"):
-        run(LinearPlant(np.eye(17), np.ones((17, 1))))
+    with pytest.raises(PlantError, match="out of range: protocol 3 carries 1..4096 states"):
+        run(LinearPlant(np.eye(4097), np.ones((4097, 1))))
+    with pytest.raises(PlantError, match="protocol 3 carries up to 4096"):
+        run(LinearPlant(np.eye(17), np.ones((17, 1))), protocol_version=2)
