@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """An external plant in Python for stabilizer: two inverted pendulums coupled
 by a spring, each with its own torque motor (examples/pendulums_model.py):
-4 states, 2 inputs, open-loop unstable. The protocol (version 2, with
-telemetry), deadlines, STOP and restarts are the `stabilizer_plant`
+4 states, 2 inputs, open-loop unstable. The protocol (version 3: payloads
+sized by the plant, telemetry), deadlines, STOP and restarts are the `stabilizer_plant`
 package's (`pip install ./python`).
 
     python examples/external_plant.py --loop lab            # in one terminal
@@ -30,7 +30,7 @@ ap.add_argument("--noise", type=float, default=0.01, help="process noise standar
 ap.add_argument("--seed", type=int, default=7)
 ap.add_argument("--max-steps", type=int, default=100_000, help="stop after this many steps regardless")
 ap.add_argument("--connect-timeout", type=float, default=30.0, help="seconds to wait for the service")
-ap.add_argument("--protocol", type=int, default=2, choices=[1, 2], help="1: an old plant without telemetry")
+ap.add_argument("--protocol", type=int, default=3, choices=[1, 2, 3], help="2: an old 16-slot plant; 1: one without telemetry")
 ap.add_argument("--report", help="write a JSON summary here at the end")
 args = ap.parse_args()
 

@@ -15,9 +15,9 @@
 //! as before), `diverge` (the state is multiplied by 10 every step),
 //! `exit` (the process ends without a word, like a crash).
 //!
-//! It speaks protocol version 2 (the telemetry of every step, by
-//! `plant_api`); `--protocol 1` makes it an old plant that sends no
-//! telemetry.
+//! It speaks protocol version 3 (payloads sized by the plant, the
+//! telemetry of every step, by `plant_api`); `--protocol 2` makes it an
+//! old 16-slot plant, `--protocol 1` one that sends no telemetry.
 
 use std::time::Duration;
 
@@ -80,7 +80,7 @@ fn parse_args() -> Result<Args, String> {
             }
             "--help" | "-h" => {
                 println!(
-                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N] [--protocol 1|2] [--domain NAME]"
+                    "usage: external_plant [--loop NAME] [--rate-hz HZ] [--noise STD] [--seed N] [--misbehave MODE --at STEP] [--silent-ms MS] [--max-steps N] [--protocol 1|2|3] [--domain NAME]"
                 );
                 std::process::exit(0);
             }
