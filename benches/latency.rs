@@ -5,7 +5,7 @@
 //! `cargo bench --bench latency -- --quick` (or STABILIZER_BENCH_QUICK=1;
 //! under a minute). Other flags: `--no-plot`, `--out DIR` (default
 //! target/latency), `--only a,b` (sections: noise, floor, sockets, live,
-//! rates, compute, gain). Results and the targets: BENCHMARKS.md, "## Latency".
+//! sizes, rates, compute, gain). Results and the targets: BENCHMARKS.md, "## Latency".
 //!
 //! Rows (each pinned, two processes on CPUs 0 and 1, and unpinned):
 //! - shm floor: two processes ping-pong a sequence number through one cache
@@ -86,7 +86,7 @@ fn parse_args(args: &[String]) -> Result<Opts, String> {
             }
             "-h" | "--help" => {
                 println!(
-                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,rates,compute,gain]"
+                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,sizes,rates,compute,gain]"
                 );
                 std::process::exit(0);
             }
@@ -129,6 +129,9 @@ fn main() {
 
 /// (wait strategy, pinned, highest rate, every rate tried).
 type RateResult = (&'static str, bool, u64, Vec<(u64, live::Try)>);
+
+/// Plant sizes of the live loop's size rows.
+const LOOP_SIZES: [usize; 3] = [3, 64, 512];
 
 /// Sizes of the scaling rows, and the round trips measured per size.
 const SIZES: [usize; 4] = [3, 64, 1024, 16384];
@@ -301,6 +304,7 @@ fn run(opts: &Opts) -> bool {
     let main_steps: u64 = if quick { 2_000 } else { 100_000 };
     let rate_steps: u64 = if quick { 5_000 } else { 100_000 };
     let main_key = |wait: &'static str, pinned: bool| LiveKey {
+        states: 3,
         wait,
         rate_hz: 1000,
         steps: main_steps,
@@ -350,6 +354,40 @@ fn run(opts: &Opts) -> bool {
         }
     }
 
+    // 3b. The plant's size: the loop at p = 3, 64 and 512 states (3
+    // inputs; u = 0, no estimator), adaptive and pinned, side by side.
+    let mut size_lines: Vec<String> = Vec::new();
+    if opts.wants("sizes") {
+        let mut base: Option<(f64, f64)> = None;
+        for states in LOOP_SIZES {
+            let key = LiveKey {
+                states,
+                ..main_key("adaptive", true)
+            };
+            let name = "iox2 loop adaptive 1kHz (by size)";
+            match live.run(key, true) {
+                Ok(r) => {
+                    let (p50, p99) = (r.lat("p50"), r.lat("p99"));
+                    let (b50, b99) = *base.get_or_insert((p50, p99));
+                    let line = format!(
+                        "  p = {states:>4}: {:>6} steps, {:>4} misses, p50 {:>7.0} ns (x{:.2} of p = 3), p99 {:>7.0} ns (x{:.2}), max {:>8.0} ns",
+                        r.steps(),
+                        r.misses(),
+                        p50,
+                        p50 / b50,
+                        p99,
+                        p99 / b99,
+                        r.lat("max")
+                    );
+                    log(&format!("loop size{line}"));
+                    size_lines.push(line);
+                    live_rows.push(Row::from_summary(name, true, states, r.latency()));
+                }
+                Err(e) => failed(name, true, states, &e, &mut live_rows),
+            }
+        }
+    }
+
     // 4. Highest rate without a miss, and the tick jitter at 1 and 10 kHz.
     let ladder: Vec<u64> = if quick {
         vec![2_000, 10_000, 50_000]
@@ -375,6 +413,7 @@ fn run(opts: &Opts) -> bool {
                         main_key(wait, pinned)
                     } else {
                         LiveKey {
+                            states: 3,
                             wait,
                             rate_hz: rate,
                             steps: rate_steps,
@@ -531,6 +570,15 @@ fn run(opts: &Opts) -> bool {
             "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):"
         );
         for l in &live_lines {
+            println!("{l}");
+        }
+    }
+    if !size_lines.is_empty() {
+        println!();
+        println!(
+            "iox2 loop by plant size (adaptive, pinned, 1 kHz, 3 inputs, u = 0: the state payload is p values):"
+        );
+        for l in &size_lines {
             println!("{l}");
         }
     }

@@ -33,6 +33,37 @@ pub struct LiveKey {
     pub rate_hz: u64,
     pub steps: u64,
     pub pinned: bool,
+    /// The plant's states p (3 inputs; [`stable_system`]).
+    pub states: usize,
+}
+
+/// A stable plant of `p` states and 3 inputs (A = 0.5 I, B = the first 3
+/// columns of I): the size rows of the live loop.
+pub fn stable_system(p: usize) -> String {
+    let mat = |rows: usize, cols: usize, d: f64| -> String {
+        let rs: Vec<String> = (0..rows)
+            .map(|i| {
+                let c: Vec<&str> = (0..cols)
+                    .map(|j| {
+                        if i == j {
+                            if d == 1.0 { "1.0" } else { "0.5" }
+                        } else {
+                            "0.0"
+                        }
+                    })
+                    .collect();
+                format!("[{}]", c.join(", "))
+            })
+            .collect();
+        format!("[{}]", rs.join(", "))
+    };
+    format!(
+        "a = {}\nb = {}\nq = {}\nr = {}\nnoise_std = 1.0\n",
+        mat(p, p, 0.5),
+        mat(p, 3, 1.0),
+        mat(p, p, 1.0),
+        mat(3, 3, 1.0)
+    )
 }
 
 /// What one plant + controller run reported.
@@ -168,6 +199,16 @@ impl Live {
         let csv = self.dir.join(format!("{name}-record.csv"));
         let log_p = self.dir.join(format!("{name}-plant.log"));
         let log_c = self.dir.join(format!("{name}-controller.log"));
+        let system = if key.states == 3 {
+            self.system.clone()
+        } else {
+            let f = self.dir.join(format!("stable_system_{}.toml", key.states));
+            if !f.exists() {
+                std::fs::write(&f, stable_system(key.states))
+                    .map_err(|e| format!("{}: {e}", f.display()))?;
+            }
+            f
+        };
         let common = |report: &Path| -> Vec<String> {
             vec![
                 "--loop".into(),
@@ -177,7 +218,7 @@ impl Live {
                 "--rate-hz".into(),
                 key.rate_hz.to_string(),
                 "--system".into(),
-                self.system.display().to_string(),
+                system.display().to_string(),
                 "--connect-timeout".into(),
                 "20".into(),
                 "--report".into(),
@@ -494,6 +535,7 @@ pub fn highest_rate(
     rates.sort_unstable_by(|a, b| b.cmp(a));
     for rate in rates {
         let key = LiveKey {
+            states: 3,
             wait,
             rate_hz: rate,
             steps,
