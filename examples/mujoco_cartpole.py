@@ -21,6 +21,11 @@ cart force, clipped by the environment to [-3, 3]. One `env.step` (0.04 s
 of simulated time) per tick; every step a small random force pushes the
 cart and the pole (`--force-std`), the plant's own noise.
 
+The plant announces its limits to the service (|cart| <= 1 m, |angle| <=
+0.2 rad, |force| <= 3 N; `--no-limits` keeps them to itself), so no
+configuration is needed: exploration stays inside them and the controller
+saturates at the force limit.
+
 The environment terminates when |angle| > 0.2 rad: the plant then raises
 `Terminated` (reason code 2: state coordinate 1, the angle, crossed its
 limit), the run ends and the service reports `plant_terminated`, never
@@ -53,6 +58,7 @@ ap.add_argument("--force-std", type=float, default=0.05, help="random force on e
 ap.add_argument("--max-steps", type=int, default=20_000, help="stop after this many steps regardless")
 ap.add_argument("--connect-timeout", type=float, default=30.0, help="seconds to wait for the service")
 ap.add_argument("--fall", action="store_true", help="do not terminate when the pole falls: let it lie on its stop")
+ap.add_argument("--no-limits", action="store_true", help="do not announce the plant's limits to the service")
 ap.add_argument("--report", help="write a JSON summary here at the end")
 ap.add_argument("--trace", help="write every step (state, input) to this CSV")
 args = ap.parse_args()
@@ -105,8 +111,12 @@ class CartPole:
 
 
 plant = CartPole()
+# The plant's limits in its own units, announced to the service: |cart| <=
+# 1 m (the rail), |angle| <= 0.2 rad (the environment's termination), no
+# limit on the velocities (0); the environment clips the force to [-3, 3].
+limits = {} if args.no_limits else {"state_limits": [1.0, ANGLE_LIMIT, 0.0, 0.0], "input_limits": [3.0]}
 summary = run(plant, args.rate_hz, args.loop, max_steps=args.max_steps,
-              connect_timeout=args.connect_timeout, domain=args.domain)
+              connect_timeout=args.connect_timeout, domain=args.domain, **limits)
 out = summary.to_dict()
 out["max_abs_angle"] = plant.max_abs_angle if math.isfinite(plant.max_abs_angle) else None
 out["pole_up"] = plant.fell_at is None

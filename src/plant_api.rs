@@ -38,12 +38,13 @@ use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns, spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
 use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
-    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, MIN_PROTOCOL_VERSION, PROTOCOL_VERSION,
-    STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
+    Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, LimitsMsg, MIN_PROTOCOL_VERSION,
+    PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
 use crate::transport::{
-    InputReader, Listener, Notifier, Publisher, Role, StateWriter, Transport, TransportError,
+    InputReader, LimitsWriter, Listener, Notifier, Publisher, Role, StateWriter, Transport,
+    TransportError,
 };
 use crate::wait::{InputAction, InputWaiter};
 
@@ -191,6 +192,12 @@ pub struct PlantConfig {
     /// lock it left pending is finished once the plant's ports are open
     /// and its peers connected; the result is in [`PlantRun::rt`].
     pub rt: Option<crate::clock::RtSetup>,
+    /// The plant's limits in its own units (0 or an empty list: none),
+    /// announced to the controller and the estimator before the first
+    /// state (protocol 3): exploration stays inside the state limits and
+    /// the controller saturates at the input limits, unless the service's
+    /// own `[limits]` say otherwise (they win).
+    pub limits: crate::learn::Limits,
 }
 
 impl PlantConfig {
@@ -213,6 +220,7 @@ impl PlantConfig {
             safety_bound: f64::INFINITY,
             on_signal: OnSignal::GoSilent,
             rt: None,
+            limits: crate::learn::Limits::default(),
         }
     }
 }
@@ -295,6 +303,8 @@ pub enum PlantApiError {
     StateLength { step: u64, got: usize, p: usize },
     #[error("protocol {0} is not spoken: use {MIN_PROTOCOL_VERSION} to {PROTOCOL_VERSION}")]
     Protocol(u32),
+    #[error("the plant's limits: {0}")]
+    Limits(String),
     #[error("rate {0} Hz is not a positive tick rate: use e.g. 400")]
     Rate(f64),
 }
@@ -533,10 +543,50 @@ impl StepInputs {
     }
 }
 
+/// The limits to announce (each list empty or of the plant's length,
+/// padded to it with zeros), or `None` when there are none.
+fn announced_limits(
+    cfg: &PlantConfig,
+    p: usize,
+    r: usize,
+) -> Result<Option<LimitsMsg>, PlantApiError> {
+    let l = &cfg.limits;
+    l.check_values().map_err(PlantApiError::Limits)?;
+    for (what, v, n) in [("state", &l.state, p), ("input", &l.input, r)] {
+        if !(v.is_empty() || v.len() == n) {
+            return Err(PlantApiError::Limits(format!(
+                "{} {what} limits for a plant of {n} {what}s: give one per {what} (0: none), or none",
+                v.len()
+            )));
+        }
+    }
+    if l.is_empty() {
+        return Ok(None);
+    }
+    if cfg.protocol < 3 {
+        return Err(PlantApiError::Limits(format!(
+            "protocol {} cannot announce limits (protocol 3 can); use protocol 3, or give the service `[limits]`",
+            cfg.protocol
+        )));
+    }
+    let pad = |v: &[f64], n: usize| {
+        let mut v = v.to_vec();
+        v.resize(n, 0.0);
+        v
+    };
+    Ok(Some(LimitsMsg {
+        header: Header::default(),
+        session: 0,
+        state: pad(&l.state, p),
+        input: pad(&l.input, r),
+    }))
+}
+
 /// The loop's ports on the transport.
 struct Ports {
     transport: Transport,
     state: StateWriter,
+    limits: Option<LimitsWriter>,
     telemetry: Option<Publisher<TelemetryMsg>>,
     input: InputReader,
     notifier: Notifier,
@@ -544,10 +594,15 @@ struct Ports {
 }
 
 impl Ports {
-    fn open(cfg: &PlantConfig, p: usize) -> Result<Self, PlantApiError> {
+    fn open(cfg: &PlantConfig, (p, r): (usize, usize)) -> Result<Self, PlantApiError> {
         let transport = Transport::open(&cfg.loop_name, Role::Plant)?;
         Ok(Ports {
             state: transport.state_publisher(cfg.protocol, p)?,
+            limits: if cfg.protocol >= 3 && !cfg.limits.is_empty() {
+                Some(transport.limits_publisher(p + r)?)
+            } else {
+                None
+            },
             telemetry: if cfg.protocol >= 2 {
                 Some(transport.telemetry_publisher()?)
             } else {
@@ -815,7 +870,8 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
         return Err(PlantApiError::Rate(cfg.rate_hz));
     }
-    let ports = Ports::open(cfg, p)?;
+    let limits = announced_limits(cfg, p, r)?;
+    let ports = Ports::open(cfg, (p, r))?;
     set_timer_slack_ns(1); // precise wake-ups
     let mut acct = Accounts::new(cfg, ports.transport.cleaned_dead_nodes());
     if !ports.wait_for_peers(cfg)? {
@@ -843,6 +899,11 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
     };
     acct.run.session = s.session;
     acct.run.start_ns = s.t0;
+    if let (Some(w), Some(mut m)) = (&ports.limits, limits) {
+        m.header = Header::with_version(cfg.protocol, p, r, 0, now_ns(), 0);
+        m.session = s.session;
+        w.send(&m)?;
+    }
     plant.observe(&Event::Started {
         session: s.session,
         first_tick_ns: s.t0,

@@ -182,6 +182,72 @@ pub struct GainHead {
     pub session: u64,
 }
 
+/// Version 3, plant -> controller, estimator: the fixed fields of the
+/// plant's limits, published once before its first state (the service
+/// keeps the last one for late subscribers). The payload is the state
+/// limits `|x_j| <= s_j` (p values) then the input limits `|u_i| <= u_i`
+/// (r values), 0 for none.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerLimitsHeader")]
+pub struct LimitsHead {
+    /// `step`: the first step the limits hold for (0); `p`, `r` the plant's.
+    pub header: Header,
+    /// The plant session they belong to.
+    pub session: u64,
+}
+
+/// The limits a plant announced, owned.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LimitsMsg {
+    pub header: Header,
+    pub session: u64,
+    /// Per state coordinate (0: none), p values.
+    pub state: Vec<f64>,
+    /// Per input (0: none), r values.
+    pub input: Vec<f64>,
+}
+
+impl LimitsMsg {
+    pub fn head(&self) -> LimitsHead {
+        LimitsHead {
+            header: self.header,
+            session: self.session,
+        }
+    }
+
+    /// This message becomes the sample `(head, values)`.
+    pub fn fill(&mut self, head: &LimitsHead, values: &[f64]) {
+        self.header = head.header;
+        self.session = head.session;
+        let n = (head.header.p as usize).min(values.len());
+        refill(&mut self.state, &values[..n]);
+        refill(&mut self.input, &values[n..]);
+    }
+
+    /// Validates: version 3, the dimensions, p + r values, each finite
+    /// and >= 0.
+    pub fn validate(&self, expect: Option<(usize, usize)>) -> Result<(), ProtocolError> {
+        let (p, r) = self.header.validate(expect)?;
+        if self.header.is_legacy() {
+            return Err(ProtocolError::Version {
+                got: self.header.version,
+            });
+        }
+        check_len("limits", self.state.len() + self.input.len(), p + r)?;
+        for (what, v) in [("state limit", &self.state), ("input limit", &self.input)] {
+            if let Some((index, &value)) = v
+                .iter()
+                .enumerate()
+                .find(|(_, x)| !(x.is_finite() && **x >= 0.0))
+            {
+                return Err(ProtocolError::NonFinite { what, index, value });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Versions 1 and 2, plant -> controller, estimator: [`StateHead`]'s
 /// fields, then `x` in 16 slots (the rest zero).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -328,6 +394,8 @@ pub struct ServiceNames {
     pub input: String,
     /// Gains (`v3/gain`).
     pub gain: String,
+    /// The plant's limits (`v3/limits`).
+    pub limits: String,
     /// Versions 1 and 2: states in [`LegacyStateMsg`] (`state`).
     pub legacy_state: String,
     /// Versions 1 and 2: inputs in [`LegacyInputMsg`] (`input`).
@@ -391,6 +459,7 @@ impl ServiceNames {
             state: format!("{base}/v3/state"),
             input: format!("{base}/v3/input"),
             gain: format!("{base}/v3/gain"),
+            limits: format!("{base}/v3/limits"),
             legacy_state: format!("{base}/state"),
             legacy_input: format!("{base}/input"),
             telemetry: format!("{base}/telemetry"),
@@ -923,6 +992,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(LegacyInputMsg, u), 56);
         assert_eq!(std::mem::offset_of!(StateHead, session), 48);
         assert_eq!(std::mem::offset_of!(GainHead, session), 56);
+        assert_eq!(size_of::<LimitsHead>(), 40);
         assert_eq!(size_of::<TelemetryMsg>(), 32 + 8 + 8 + 4 + 4 + 8 + 8);
         assert_eq!(std::mem::offset_of!(TelemetryMsg, latency_ns), 40);
         assert_eq!(std::mem::offset_of!(TelemetryMsg, status), 48);
@@ -963,6 +1033,35 @@ mod tests {
         assert!(check_dims(MAX_STATES, MAX_INPUTS).is_ok());
         let e = check_dims(MAX_STATES + 1, 1).unwrap_err().to_string();
         assert!(e.contains("4096 states"), "{e}");
+    }
+
+    #[test]
+    fn announced_limits_are_checked() {
+        let mut m = LimitsMsg::default();
+        m.fill(
+            &LimitsHead {
+                header: Header::new(2, 1, 0, 0, 0),
+                session: 9,
+            },
+            &[0.5, 0.0, 3.0],
+        );
+        assert_eq!(
+            (m.state.clone(), m.input.clone()),
+            (vec![0.5, 0.0], vec![3.0])
+        );
+        assert!(m.validate(Some((2, 1))).is_ok());
+        m.input[0] = -1.0;
+        assert!(
+            m.validate(None)
+                .unwrap_err()
+                .to_string()
+                .contains("input limit")
+        );
+        m.input.clear();
+        assert!(matches!(
+            m.validate(None),
+            Err(ProtocolError::PayloadLength { .. })
+        ));
     }
 
     #[test]

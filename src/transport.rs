@@ -14,8 +14,8 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
 use crate::protocol::{
-    GainHead, GainMsg, InputHead, InputMsg, LegacyInputMsg, LegacyStateMsg, ProtocolError,
-    SIZED_VERSION, ServiceNames, StateHead, StateMsg, TelemetryMsg,
+    GainHead, GainMsg, InputHead, InputMsg, LegacyInputMsg, LegacyStateMsg, LimitsHead, LimitsMsg,
+    ProtocolError, SIZED_VERSION, ServiceNames, StateHead, StateMsg, TelemetryMsg,
 };
 
 /// The iceoryx2 service flavour used everywhere (inter-process, ports are
@@ -139,6 +139,7 @@ pub struct Transport {
     state: SlicePubSub<StateHead>,
     input: SlicePubSub<InputHead>,
     gain: SlicePubSub<GainHead>,
+    limits: SlicePubSub<LimitsHead>,
     legacy_state: PubSub<LegacyStateMsg>,
     legacy_input: PubSub<LegacyInputMsg>,
     telemetry: PubSub<TelemetryMsg>,
@@ -505,6 +506,7 @@ impl Transport {
         let state = Self::slice_pubsub::<StateHead>(&node, &names.state, STATE_BUFFER, 0)?;
         let input = Self::slice_pubsub::<InputHead>(&node, &names.input, 64, 0)?;
         let gain = Self::slice_pubsub::<GainHead>(&node, &names.gain, 64, GAIN_HISTORY)?;
+        let limits = Self::slice_pubsub::<LimitsHead>(&node, &names.limits, 4, 1)?;
         let legacy_state =
             Self::pubsub::<LegacyStateMsg>(&node, &names.legacy_state, STATE_BUFFER, 0)?;
         let legacy_input = Self::pubsub::<LegacyInputMsg>(&node, &names.legacy_input, 64, 0)?;
@@ -519,6 +521,7 @@ impl Transport {
             state,
             input,
             gain,
+            limits,
             legacy_state,
             legacy_input,
             telemetry,
@@ -802,6 +805,23 @@ impl Transport {
             &self.gain,
             &self.names.gain,
             hint,
+        )?))
+    }
+
+    /// The plant's limits publisher (`n` = p + r values).
+    pub fn limits_publisher(&self, n: usize) -> Result<LimitsWriter, TransportError> {
+        Ok(LimitsWriter(self.slice_publisher(
+            &self.limits,
+            &self.names.limits,
+            n,
+        )?))
+    }
+
+    pub fn limits_subscriber(&self) -> Result<LimitsReader, TransportError> {
+        Ok(LimitsReader(self.slice_subscriber(
+            &self.limits,
+            &self.names.limits,
+            4,
         )?))
     }
 
@@ -1127,6 +1147,31 @@ impl GainWriter {
     /// Delivers the history to subscribers that connected since the last send.
     pub fn update_connections(&self) {
         self.0.update_connections();
+    }
+}
+
+/// The plant's limits.
+pub struct LimitsWriter(SlicePublisher<LimitsHead>);
+
+impl LimitsWriter {
+    pub fn send(&self, msg: &LimitsMsg) -> Result<usize, TransportError> {
+        self.0.send(&msg.head(), &[&msg.state, &msg.input])
+    }
+}
+
+/// The limits the plant announced.
+pub struct LimitsReader(SliceSubscriber<LimitsHead>);
+
+impl LimitsReader {
+    /// The newest limits received since the last call, if any.
+    pub fn latest(&self) -> Result<Option<LimitsMsg>, TransportError> {
+        let mut out = None;
+        while let Some(s) = self.0.receive()? {
+            let mut m = LimitsMsg::default();
+            m.fill(s.user_header(), s.payload());
+            out = Some(m);
+        }
+        Ok(out)
     }
 }
 

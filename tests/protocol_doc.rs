@@ -57,6 +57,7 @@ fn the_documented_layouts_are_the_rust_definitions() {
         ("StabilizerStateHeader", layout!(StateHead; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64")),
         ("StabilizerInputHeader", layout!(InputHead; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32")),
         ("StabilizerGainHeader", layout!(GainHead; header: "Header", gain_id: "u64", kind: "u32", episode: "u32", settle_steps: "u64", session: "u64")),
+        ("StabilizerLimitsHeader", layout!(LimitsHead; header: "Header", session: "u64")),
         ("StabilizerState", layout!(LegacyStateMsg; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64", x: states)),
         ("StabilizerInput", layout!(LegacyInputMsg; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32", u: inputs)),
         ("StabilizerTelemetry", layout!(TelemetryMsg; header: "Header", session: "u64", latency_ns: "u64", status: "u32", reserved: "u32", resolved_steps: "u64", skipped_ticks: "u64")),
@@ -79,6 +80,7 @@ fn the_documented_dimensions_and_service_names_are_the_rust_ones() {
         &n.state,
         &n.input,
         &n.gain,
+        &n.limits,
         &n.legacy_state,
         &n.legacy_input,
         &n.telemetry,
@@ -107,13 +109,13 @@ fn the_documented_settings_and_version_are_the_rust_ones() {
             .map(|c| c.trim_matches(|c| c == '|' || c == ' ').parse().unwrap())
             .collect()
     };
-    // state, input, gain, telemetry (src/transport.rs).
+    // state, input, gain, telemetry, limits (src/transport.rs).
     assert_eq!(
         row("subscriber_max_buffer_size"),
-        [STATE_BUFFER, 64, 64, TELEMETRY_BUFFER]
+        [STATE_BUFFER, 64, 64, TELEMETRY_BUFFER, 4]
     );
-    assert_eq!(row("history_size"), [0, 0, GAIN_HISTORY, 0]);
-    assert_eq!(row("max_publishers"), [1, 1, 1, 1]);
-    assert_eq!(row("max_subscribers"), [8, 8, 8, 8]);
-    assert_eq!(row("max_nodes"), [16, 16, 16, 16]);
+    assert_eq!(row("history_size"), [0, 0, GAIN_HISTORY, 0, 1]);
+    assert_eq!(row("max_publishers"), [1, 1, 1, 1, 1]);
+    assert_eq!(row("max_subscribers"), [8, 8, 8, 8, 8]);
+    assert_eq!(row("max_nodes"), [16, 16, 16, 16, 16]);
 }

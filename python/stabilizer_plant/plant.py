@@ -243,6 +243,31 @@ def _open_pubsub(node: Any, name: str, payload: Any, settings: wire.ServiceSetti
         ) from e
 
 
+def _limits(
+    state: Optional[Sequence[float]], inputs: Optional[Sequence[float]], p: int, r: int, version: int
+) -> Optional[np.ndarray]:
+    """The p + r limit values to announce (0: none), or ``None`` for none at all."""
+    if state is None and inputs is None:
+        return None
+    out = np.zeros(p + r)
+    for name, given, n, at in (("state_limits", state, p, 0), ("input_limits", inputs, r, p)):
+        if given is None:
+            continue
+        v = np.asarray(given, dtype=float).reshape(-1)
+        if v.shape != (n,):
+            raise PlantError(f"{name} has {v.size} values for a plant of {n}: give one per coordinate (0: none)")
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise PlantError(f"{name} {list(v)}: each must be a finite number >= 0 (0: none)")
+        out[at : at + n] = v
+    if not np.any(out > 0):
+        return None
+    if version < wire.SIZED_VERSION:
+        raise PlantError(
+            f"protocol_version {version} cannot announce limits (version {wire.SIZED_VERSION} can): use the default, or give the service [limits]"
+        )
+    return out
+
+
 @dataclass
 class _Input:
     """A received input, copied out of shared memory: its header fields and ``u``."""
@@ -268,7 +293,7 @@ class _Input:
 class _Loop:
     """The ports of one loop (kept together so they are released together)."""
 
-    def __init__(self, loop: str, protocol_version: int, p: int, domain: Optional[str] = None) -> None:
+    def __init__(self, loop: str, protocol_version: int, p: int, domain: Optional[str] = None, limit_values: int = 0) -> None:
         names = wire.ServiceNames.of(loop)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         # The loop's iceoryx2 place: this user's root path and prefix, as the
@@ -306,6 +331,10 @@ class _Loop:
             self.state_svc = _open_pubsub(self.node, names.legacy_state, wire.LegacyStateMsg, s["state"])
             self.input_svc = _open_pubsub(self.node, names.legacy_input, wire.LegacyInputMsg, s["input"])
         self.telemetry_svc = _open_pubsub(self.node, names.telemetry, wire.TelemetryMsg, s["telemetry"])
+        self.limits_pub = None
+        if limit_values:
+            self.limits_svc = _open_pubsub(self.node, names.limits, values, s["limits"], wire.LimitsHeader)
+            self.limits_pub = self.limits_svc.publisher_builder().initial_max_slice_len(limit_values).create()
         try:
             builder = self.state_svc.publisher_builder()
             if self.sized:
@@ -361,9 +390,17 @@ def run(
     linger_s: float = 1.0,
     verbose: bool = True,
     domain: Optional[str] = None,
+    state_limits: Optional[Sequence[float]] = None,
+    input_limits: Optional[Sequence[float]] = None,
 ) -> RunSummary:
     """Runs ``plant`` (``p``, ``r``, ``reset()``, ``step(u)``: see :class:`Plant`)
     on loop ``loop`` at ``rate_hz`` until the service ends the run.
+
+    ``state_limits`` (p values) and ``input_limits`` (r values), in the
+    plant's units, 0 for none: announced to the service before the first
+    state (protocol 3), so that exploration stays inside the state limits
+    and the controller saturates at the input limits. The service's own
+    ``[limits]`` win over them.
 
     ``domain``: the iceoryx2 domain of the service's ``--domain`` (``None``:
     the default one); the loop's iceoryx2 files are this user's own
@@ -387,8 +424,9 @@ def run(
         )
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise PlantError(f"rate_hz {rate_hz} must be a positive number of ticks per second")
+    limits = _limits(state_limits, input_limits, p, r, protocol_version)
     log = _log if verbose else (lambda _m: None)
-    ports = _Loop(loop, protocol_version, p, domain)
+    ports = _Loop(loop, protocol_version, p, domain, limit_values=0 if limits is None else p + r)
 
     log(f"loop `{loop}` (p = {p}, r = {r}): waiting for a controller and an estimator (start `stabilizer run --plant external --loop {loop}`)")
     give_up = time.monotonic() + connect_timeout
@@ -416,6 +454,15 @@ def run(
     summary = RunSummary("finished", 0, session)
     norms_learned: List[float] = []
     controller_gone_since: Optional[float] = None
+    if limits is not None and ports.limits_pub is not None:
+        head = wire.LimitsHeader()
+        head.header = wire.Header(protocol_version, p, r, 0, 0, time.monotonic_ns())
+        head.session = session
+        sample = ports.limits_pub.loan_slice_uninit(p + r)
+        ctypes.memmove(sample.user_header_ptr, ctypes.byref(head), ctypes.sizeof(head))
+        ctypes.memmove(sample.payload_ptr, limits.ctypes.data, 8 * (p + r))
+        sample.assume_init().send()
+        log(f"announced limits: state {list(limits[:p])}, input {list(limits[p:])} (0: none)")
     state: Any = wire.StateHeader() if ports.sized else wire.LegacyStateMsg()
     state.period_ns = period
     state.session = session

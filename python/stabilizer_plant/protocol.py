@@ -136,6 +136,22 @@ class GainHeader(ctypes.Structure):
         return "StabilizerGainHeader"
 
 
+class LimitsHeader(ctypes.Structure):
+    """``StabilizerLimitsHeader`` (version 3): the user header of the
+    plant's limits, published once before its first state; the payload is
+    the state limits (p values) then the input limits (r values), 0 for
+    none (40 bytes)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("session", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerLimitsHeader"
+
+
 class LegacyStateMsg(ctypes.Structure):
     """``StabilizerState`` (versions 1 and 2): the state in 16 slots (184 bytes)."""
 
@@ -190,7 +206,7 @@ class TelemetryMsg(ctypes.Structure):
 #: Every payload, by its iceoryx2 type name.
 PAYLOADS: Dict[str, type] = {
     cls.type_name(): cls
-    for cls in (Header, StateHeader, InputHeader, GainHeader, LegacyStateMsg, LegacyInputMsg, TelemetryMsg)
+    for cls in (Header, StateHeader, InputHeader, GainHeader, LimitsHeader, LegacyStateMsg, LegacyInputMsg, TelemetryMsg)
 }
 
 
@@ -212,6 +228,7 @@ SERVICE_SETTINGS: Dict[str, ServiceSettings] = {
     "input": ServiceSettings(64, 0),
     "gain": ServiceSettings(64, 8),
     "telemetry": ServiceSettings(4096, 0),
+    "limits": ServiceSettings(4, 1),
 }
 
 _LOOP_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -229,6 +246,7 @@ class ServiceNames:
     state: str
     input: str
     gain: str
+    limits: str
     #: Versions 1 and 2: the 16-slot states and inputs.
     legacy_state: str
     legacy_input: str
@@ -248,6 +266,7 @@ class ServiceNames:
             state=f"{base}/v3/state",
             input=f"{base}/v3/input",
             gain=f"{base}/v3/gain",
+            limits=f"{base}/v3/limits",
             legacy_state=f"{base}/state",
             legacy_input=f"{base}/input",
             telemetry=f"{base}/telemetry",
@@ -261,6 +280,7 @@ for _cls, _size in (
     (StateHeader, 56),
     (InputHeader, 56),
     (GainHeader, 64),
+    (LimitsHeader, 40),
     (LegacyStateMsg, 184),
     (LegacyInputMsg, 184),
     (TelemetryMsg, 72),

@@ -34,14 +34,15 @@ EXAMPLE = REPO / "examples" / "mujoco_cartpole.py"
 CONFIG = REPO / "examples" / "mujoco_cartpole.toml"
 
 
-def run_pole(tag: str, seed: int, plant_args: List[str] = [], config: bool = True) -> Tuple[Dict[str, Any], Dict[str, Any], str]:  # noqa: B006
-    """One run: the service (defaults, the plant's limits unless `config`
-    is off) and the example plant. Returns the service's report, the
-    plant's summary and the service's stderr."""
+def run_pole(tag: str, seed: int, plant_args: List[str] = [], config: Any = CONFIG) -> Tuple[Dict[str, Any], Dict[str, Any], str]:  # noqa: B006
+    """One run: the service (defaults and the loop file `config`; the
+    example announces its own limits unless told `--no-limits`) and the
+    example plant. Returns the service's report, the plant's summary and
+    the service's stderr."""
     loop = f"mj{os.getpid()}-{tag}-{seed}"
     svc_args = [str(stabilizer_bin()), "run", "--plant", "external", "--json", "--loop", loop, "--connect-timeout", "30", "--rate-hz", "100"]
-    if config:
-        svc_args += ["--config", str(CONFIG)]
+    if config is not None:
+        svc_args += ["--config", str(config)]
     svc = subprocess.Popen(svc_args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         plant = subprocess.run(
@@ -82,6 +83,9 @@ def test_the_pole_is_kept_up_and_learned_before_the_budget_and_the_verdict_never
             assert report["verdict"] in ("stabilized", "unknown"), err
             est = report["estimator"]
             assert est["noise_source"] == "learned", err
+            # Nothing configured them: the plant announced its limits.
+            assert est["limits_source"] == "plant", err
+            assert report["controller"]["limits_source"] == "plant", err
             step = report.get("learned_applied_step")
             if est.get("confident") and step is not None and step < 2 * est["horizon"]:
                 learned_in_time += 1
@@ -99,8 +103,21 @@ def test_the_pole_is_kept_up_and_learned_before_the_budget_and_the_verdict_never
 def test_a_pole_made_to_fall_is_never_reported_stabilized() -> None:
     # No limits for the learner and no termination by the plant: the pole
     # falls onto its stop and lies there, bounded and quiet.
-    report, pole, err = run_pole("fall", 1, ["--fall", "--max-steps", "1500"], config=False)
+    report, pole, err = run_pole("fall", 1, ["--fall", "--no-limits", "--max-steps", "1500"], config=None)
+    assert report["estimator"]["limits_source"] == "none", err
     assert not pole["pole_up"], "the pole was meant to fall"
     assert report["verdict"] == "not_stabilized", err
     assert report["stabilized"] is False
     assert report["verdict_reason"], err
+
+
+def test_the_services_limits_win_over_the_announced_ones(tmp_path: Any) -> None:
+    # The loop file's [limits] (looser on the cart) take precedence over
+    # what the plant announces; both reports say so.
+    cfg = tmp_path / "loop.toml"
+    cfg.write_text("rate_hz = 100.0\n[limits]\nstate = [1.5, 0.2, 0.0, 0.0]\ninput = [3.0]\n")
+    report, pole, err = run_pole("cfg", 2, config=cfg)
+    assert report["estimator"]["limits_source"] == "config", err
+    assert report["controller"]["limits_source"] == "config", err
+    assert "configured [limits] win" in err, err
+    assert_verdict_is_true(report, pole, err)

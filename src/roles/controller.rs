@@ -19,7 +19,8 @@ use crate::protocol::{
 };
 use crate::report::{LatencyHistogram, LatencySummary};
 use crate::transport::{
-    DEFAULT_SLICE_HINT, GainReader, InputWriter, Listener, Notifier, Role, StateReader, Transport,
+    DEFAULT_SLICE_HINT, GainReader, InputWriter, LimitsReader, Listener, Notifier, Role,
+    StateReader, Transport,
 };
 use crate::wait::StateWaiter;
 
@@ -173,6 +174,10 @@ pub struct ControllerReport {
     pub stop_reason: Option<String>,
     pub error: Option<String>,
     pub wait: String,
+    /// Where the input limits came from: `config`, `plant` (announced,
+    /// protocol 3) or empty (none).
+    #[serde(default)]
+    pub limits_source: String,
     pub steps: u64,
     /// States answered with u = 0 because no gain applied yet.
     pub steps_without_gain: u64,
@@ -594,6 +599,7 @@ struct ControllerPorts {
     gains: GainReader,
     states: StateReader,
     inputs: InputWriter,
+    limits: LimitsReader,
     input_notifier: Notifier,
     state_listener: Listener,
 }
@@ -605,6 +611,7 @@ impl ControllerPorts {
             gains: transport.gain_subscriber()?,
             states: transport.state_subscriber(16)?,
             inputs: transport.input_publisher(DEFAULT_SLICE_HINT)?,
+            limits: transport.limits_subscriber()?,
             input_notifier: transport.input_notifier()?,
             state_listener: transport.state_listener()?,
             transport,
@@ -653,6 +660,8 @@ struct ControllerLoop<'o> {
     waiter: StateWaiter,
     liveness: Liveness,
     bufs: StateBuffers,
+    /// The plant session whose announced limits were looked for.
+    limits_session: Option<u64>,
 }
 
 impl ControllerLoop<'_> {
@@ -741,6 +750,43 @@ impl ControllerLoop<'_> {
             );
             self.waiter.forget_grid();
         }
+    }
+
+    /// The input limits the plant announced for `session` (protocol 3),
+    /// looked for once per session: applied unless the config has its
+    /// own (`[limits] input` wins).
+    fn take_announced_limits(&mut self, session: u64) -> Result<(), RoleError> {
+        if self.limits_session == Some(session) {
+            return Ok(());
+        }
+        self.limits_session = Some(session);
+        let announced = self.ports.limits.latest()?;
+        if !self.opts.input_limits.is_empty() {
+            self.report.limits_source = "config".into();
+            return Ok(());
+        }
+        let Some(m) = announced.filter(|m| m.session == session) else {
+            return Ok(());
+        };
+        match m.validate(None) {
+            Ok(()) if m.input.iter().any(|v| *v > 0.0) => {
+                log(
+                    "controller",
+                    &format!(
+                        "the plant announced input limits {:?} (0: none): inputs are saturated there",
+                        m.input
+                    ),
+                );
+                self.core.set_input_limits(m.input);
+                self.report.limits_source = "plant".into();
+            }
+            Ok(()) => {}
+            Err(e) => log(
+                "controller",
+                &format!("refused the limits the plant announced: {e}"),
+            ),
+        }
+        Ok(())
     }
 
     /// What to do with `state`: answer it, leave it (refused), or end the
@@ -854,12 +900,14 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         waiter: StateWaiter::new(opts.wait, opts.wake_margin_ns, opts.late_budget_ns),
         liveness: Liveness::new(opts.silence, opts.plant_timeout, start),
         bufs: StateBuffers::default(),
+        limits_session: None,
     };
     let mut compute = LatencyHistogram::new();
     // 1. Wait for the next state according to the strategy.
     while let Some(state) = c.next_state()? {
         let recv = now_ns();
         c.note_arrival(&state, recv);
+        c.take_announced_limits(state.session)?;
         // 2. A process that slept or blocked until this state polls the
         // gains once more (one empty receive), so a gain that arrived
         // meanwhile applies at its scheduled step.

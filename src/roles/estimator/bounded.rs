@@ -486,8 +486,8 @@ impl EstimatorCore for BoundedCore {
         let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
         let mut learner = BoundedLearner::new(cfg, o.strategy, &s.cost.0, &s.cost.1, &mut rng)?;
         learner
-            .set_limits(o.limits.clone())
-            .map_err(|e| RoleError::Invalid(format!("[limits] do not fit the plant: {e}")))?;
+            .set_limits(s.limits.clone())
+            .map_err(|e| RoleError::Invalid(format!("the limits do not fit the plant: {e}")))?;
         let switch_delay =
             switch_delay_steps(o.switch_delay_steps, period, BOUNDED_SWITCH_DELAY_NS);
         let s0 = first.header.step + lead;

@@ -73,6 +73,10 @@ pub struct EstimatorReport {
     pub pid: u32,
     /// finished | stopped | fit_failed | plant_lost | diverged | error
     pub outcome: Outcome,
+    /// Where the plant's limits came from: `config` (`[limits]`), `plant`
+    /// (announced by the plant, protocol 3) or `none`.
+    #[serde(default)]
+    pub limits_source: String,
     pub error: Option<String>,
     pub method: String,
     pub episodes: usize,
@@ -229,6 +233,9 @@ pub struct Start<'a> {
     pub first: &'a StateMsg,
     /// The LQR cost `(Q, R)` of the learned gain.
     pub cost: (DMatrix<f64>, DMatrix<f64>),
+    /// The plant's limits: the config's `[limits]`, else the ones the
+    /// plant announced, else none.
+    pub limits: crate::learn::Limits,
 }
 
 /// The pure core of one learner, as the loop drives it: no I/O, no

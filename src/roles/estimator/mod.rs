@@ -37,7 +37,7 @@ use crate::outcome::Outcome;
 use crate::protocol::{STATE_FLAG_STOP, StateMsg};
 use crate::roles::telemetry::TelemetryWatch;
 use crate::roles::{RateLimitedLog, RoleError, log};
-use crate::transport::{GainWriter, Role, STATE_BUFFER, StateReader, Transport};
+use crate::transport::{GainWriter, LimitsReader, Role, STATE_BUFFER, StateReader, Transport};
 
 /// Runs until the plant's final state or a signal.
 pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleError> {
@@ -49,6 +49,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     let telemetry = TelemetryWatch::new(transport.telemetry_subscriber()?);
     // Room for a 16-state, 16-input gain; a larger one grows the segment once.
     let gain_pub = transport.gain_publisher(16 * 16 + 16)?;
+    let limits_sub = transport.limits_subscriber()?;
     let state_sub = transport.state_subscriber(STATE_BUFFER)?;
     let mut report = EstimatorReport {
         pid: std::process::id(),
@@ -67,6 +68,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
         transport: &transport,
         state_sub: &state_sub,
         gain_pub: &gain_pub,
+        limits_sub: &limits_sub,
         telemetry,
     };
     let result = estimate(&mut io, &mut report);
@@ -89,6 +91,7 @@ struct Io<'a> {
     transport: &'a Transport,
     state_sub: &'a StateReader,
     gain_pub: &'a GainWriter,
+    limits_sub: &'a LimitsReader,
     telemetry: TelemetryWatch,
 }
 
@@ -120,10 +123,12 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
     report.r = r;
     report.plant_period_ns = first.period_ns.max(1);
     let cost = cost_for(opts, p, r, report)?;
+    let limits = limits_for(io, &first, report)?;
     let start = Start {
         opts,
         first: &first,
         cost,
+        limits,
     };
     if opts.strategy.exploration == Exploration::Bounded {
         drive::<bounded::BoundedCore>(io, &start, counters, report)
@@ -195,6 +200,55 @@ fn cost_for(
     Ok((DMatrix::identity(p, p), DMatrix::identity(r, r)))
 }
 
+/// The plant's limits: the config's `[limits]` (they win), else the ones
+/// the plant announced for the session of `first`, else none. Where they
+/// came from is in the report (`limits_source`).
+fn limits_for(
+    io: &Io<'_>,
+    first: &StateMsg,
+    report: &mut EstimatorReport,
+) -> Result<crate::learn::Limits, RoleError> {
+    let dims = (first.header.p as usize, first.header.r as usize);
+    let announced = io
+        .limits_sub
+        .latest()?
+        .filter(|m| m.session == first.session);
+    if !io.opts.limits.is_empty() {
+        report.limits_source = "config".into();
+        if announced.is_some() {
+            log(
+                "estimator",
+                "the plant announced limits; the configured [limits] win",
+            );
+        }
+        return Ok(io.opts.limits.clone());
+    }
+    let Some(m) = announced else {
+        report.limits_source = "none".into();
+        return Ok(crate::learn::Limits::default());
+    };
+    if let Err(e) = m.validate(Some(dims)) {
+        log(
+            "estimator",
+            &format!("refused the limits the plant announced ({e}): learning without limits"),
+        );
+        report.limits_source = "none".into();
+        return Ok(crate::learn::Limits::default());
+    }
+    report.limits_source = "plant".into();
+    log(
+        "estimator",
+        &format!(
+            "the plant announced its limits: state {:?}, input {:?} (0: none)",
+            m.state, m.input
+        ),
+    );
+    Ok(crate::learn::Limits {
+        state: m.state,
+        input: m.input,
+    })
+}
+
 /// The run's identity, as its checkpoint must match it.
 fn run_identity(opts: &EstimatorOptions, (p, r): (usize, usize)) -> RunIdentity {
     RunIdentity {
@@ -220,6 +274,8 @@ struct LoopState {
     /// (timestamp, step) of the latest state.
     latest: (u64, u64),
     last_checkpoint: u64,
+    /// The plant's limits ([`Start::limits`]).
+    limits: crate::learn::Limits,
 }
 
 /// The one estimator loop, over either learner's core: receive each state,
@@ -242,6 +298,7 @@ fn drive<C: EstimatorCore>(
         decay: crate::settle::Decay::default(),
         latest: (first.header.timestamp_ns, first.header.step),
         last_checkpoint: now_ns(),
+        limits: start.limits.clone(),
     };
     let resumed = load_checkpoint::<C>(opts, &id, report);
     report.resumed_from_checkpoint = resumed.is_some();
@@ -351,7 +408,7 @@ fn take_states<C: EstimatorCore>(
             Regime::AfterSwitch => {
                 ls.counters.switch_step.get_or_insert(s.saturating_sub(1));
                 ls.decay
-                    .after_switch(xnorm, io.opts.limits.state_fraction(&msg.x[..p]));
+                    .after_switch(xnorm, ls.limits.state_fraction(&msg.x[..p]));
             }
             Regime::Exploration => {
                 ls.decay.exploring(xnorm);
