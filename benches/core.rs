@@ -1,5 +1,6 @@
-//! Benchmarks of the numerical core: the Riccati solve, one SF replication
-//! and the throughput of the default Monte Carlo sweep.
+//! Benchmarks of the numerical core: the Riccati solve, one SF replication,
+//! the throughput of the default Monte Carlo sweep, and the estimator's fit
+//! (row update and solve) at p = 3, 64, 256.
 //!
 //! Run with `cargo bench --bench core`. Results and targets: BENCHMARKS.md.
 
@@ -119,5 +120,45 @@ fn bench_sweep(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_dare, bench_replication, bench_sweep);
+/// The estimator's fit at the plant's size: one Givens-QR row update of
+/// the pooled least squares (`x(t+1)` on `[x(t); u(t)]`, p + r unknowns per
+/// output, p outputs) and one solve, at p = 3, 64 and 256 (r = 4). The
+/// estimator runs them off the control path, once per state.
+fn bench_fit(c: &mut Criterion) {
+    use stabilizer::math::lstsq::OnlineLs;
+    let mut group = c.benchmark_group("fit");
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(3));
+    for p in [3usize, 64, 256] {
+        let r = 4;
+        let mut rng = ChaCha8Rng::seed_from_u64(p as u64);
+        let mut row = |n: usize| -> Vec<f64> {
+            (0..n)
+                .map(|_| {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    z
+                })
+                .collect()
+        };
+        let mut ls = OnlineLs::new(p + r, p);
+        for _ in 0..2 * (p + r) {
+            let (x, y) = (row(p + r), row(p));
+            ls.add_row(&x, &y, 0).expect("finite row");
+        }
+        let (x, y) = (row(p + r), row(p));
+        group.bench_function(BenchmarkId::new("add_row", format!("p{p}_r{r}")), |bench| {
+            bench.iter_batched_ref(
+                || ls.clone(),
+                |l| l.add_row(black_box(&x), black_box(&y), 0),
+                criterion::BatchSize::LargeInput,
+            )
+        });
+        group.bench_function(BenchmarkId::new("solve", format!("p{p}_r{r}")), |bench| {
+            bench.iter(|| ls.solve().expect("full rank"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_dare, bench_replication, bench_sweep, bench_fit);
 criterion_main!(benches);
