@@ -52,14 +52,21 @@ enum Command {
     /// Monte Carlo study of SF and SP (the paper's section IV): CSVs, summary and figures.
     Sweep {
         /// System file (TOML); the paper's system when omitted.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "random_plants")]
         system: Option<PathBuf>,
+        /// Instead of one system, a family of random plants, one drawn per
+        /// replication from the seed: n=STATES,r=INPUTS,unstable=MODES
+        /// (orthogonal eigenbasis, unstable |lambda| in 1.15-1.35, the rest
+        /// in (-0.9, 0.9), Gaussian B, Q = I, R = I, noise 1).
+        #[arg(long)]
+        random_plants: Option<stabilizer::family::RandomFamily>,
         /// Methods, comma separated: sf, sp, and ce (the certainty-equivalence
         /// baseline: white-noise open-loop input, then LQR; ignores k).
         #[arg(long, value_delimiter = ',', default_value = "sf,sp")]
         methods: Vec<Method>,
         /// Exploration schedules, comma separated: paper (k equal episodes, the
-        /// paper's figures), bounded (episodes end at --peak-bound, recovery in between).
+        /// paper's figures), bounded (episodes end at --peak-bound, recovery in
+        /// between), subspace (learns only the unstable subspace; --estimator pooled).
         #[arg(long, value_delimiter = ',', default_value = "paper")]
         exploration: Vec<stabilizer::learn::Exploration>,
         /// Estimators, comma separated: two-stage (the paper's) or pooled.
@@ -263,6 +270,7 @@ fn real_main() -> Result<()> {
         Command::Lqr { system, json } => lqr(system, json),
         Command::Sweep {
             system,
+            random_plants,
             methods,
             exploration,
             estimator,
@@ -291,6 +299,7 @@ fn real_main() -> Result<()> {
                 horizons,
                 reps,
                 seed,
+                random_plants,
             };
             run_sweep(system, cfg, out, !no_plots)
         }
@@ -568,7 +577,10 @@ fn run_sweep(
     out: PathBuf,
     plots_on: bool,
 ) -> Result<()> {
-    let sys = load_system(system)?;
+    let sys = match &cfg.random_plants {
+        Some(f) => f.draw(sweep::plant_seed(cfg.seed, 0)),
+        None => load_system(system)?,
+    };
     cfg.validate(&sys)?;
     let total = cfg.total() as u64;
     eprintln!(

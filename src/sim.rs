@@ -65,7 +65,34 @@ impl SimPlant {
 
     /// One step under `u = L x`, given `D = A + B L` row-major: overflow-safe.
     pub fn step_closed_loop<R: Rng + ?Sized>(&mut self, d: &[f64], rng: &mut R) {
+        self.step_closed_loop_plus(d, &[], rng);
+    }
+
+    /// One step under `u = L x + extra` (`extra`: plain, r values, e.g.
+    /// an exploration dither; empty: none), given `D = A + B L`
+    /// row-major: overflow-safe.
+    pub fn step_closed_loop_plus<R: Rng + ?Sized>(
+        &mut self,
+        d: &[f64],
+        extra: &[f64],
+        rng: &mut R,
+    ) {
         let p = self.p;
+        // B extra in mantissa units (x's power-of-two scale).
+        let e = self.state.exp();
+        let bu: Vec<f64> = if extra.is_empty() {
+            Vec::new()
+        } else {
+            (0..p)
+                .map(|i| {
+                    extra
+                        .iter()
+                        .enumerate()
+                        .map(|(j, v)| self.b[(i, j)] * scale_pow2(*v, -e))
+                        .sum()
+                })
+                .collect()
+        };
         let mut next = [0.0_f64; 32];
         let mut heap;
         let out: &mut [f64] = if p <= next.len() {
@@ -83,7 +110,7 @@ impl SimPlant {
                 s += dij * mj;
             }
             let z: f64 = StandardNormal.sample(rng);
-            *o = s + noise_scale * z;
+            *o = s + noise_scale * z + bu.get(i).copied().unwrap_or(0.0);
         }
         if self.mult_noise > 0.0 {
             // State-proportional noise, in mantissa units: mult ||m||.
@@ -209,7 +236,9 @@ pub fn run_learning<R: Rng + ?Sized>(
     }
     match strategy.exploration {
         Exploration::Paper => run_paper(system, cfg, strategy.estimator, rng),
-        Exploration::Bounded => run_bounded_replication(system, cfg, strategy, rng),
+        Exploration::Bounded | Exploration::Subspace => {
+            run_bounded_replication(system, cfg, strategy, rng)
+        }
     }
 }
 
@@ -337,8 +366,17 @@ fn run_bounded_replication<R: Rng + ?Sized>(
     let mut peak_log2 = prev.log2_norm();
     let mut exploded = false;
     // The learner commits or fails by 2 T; the bound is a guard only.
+    let mut dither = Vec::new();
     for t in 0..(2 * cfg.horizon as u64 + 1) {
-        plant.step_closed_loop(&d, rng);
+        // The dither a dithered gain adds (what the controller adds live:
+        // the same numbers, so the fit knows the input exactly).
+        dither.clear();
+        dither.extend(crate::protocol::dither(
+            &learner.gains()[id].dither_std,
+            id as u64,
+            t,
+        ));
+        plant.step_closed_loop_plus(&d, &dither, rng);
         let next = plant.state();
         if !next.is_finite() || next.log2_norm() > F64_LOG2_MAX {
             exploded = true;
@@ -346,7 +384,7 @@ fn run_bounded_replication<R: Rng + ?Sized>(
         if next.is_finite() {
             peak_log2 = peak_log2.max(next.log2_norm());
         }
-        if let Decision::Apply(new) = learner.observe(t, &prev, id, next) {
+        if let Decision::Apply(new) = learner.observe_dithered(t, &prev, id, &dither, next) {
             id = new;
             d = plant.closed_loop(&learner.gains()[id].gain);
         }

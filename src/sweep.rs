@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use crate::algorithm::{AlgorithmError, LearnerConfig, Method, min_episodes};
 use crate::learn::Strategy;
 use crate::sim::{Replication, run_learning};
+use crate::family::RandomFamily;
 use crate::system::System;
 
 /// What to sweep over.
@@ -29,6 +30,9 @@ pub struct SweepConfig {
     pub horizons: Vec<usize>,
     pub reps: usize,
     pub seed: u64,
+    /// Instead of the one system: replication `rep` of every combination
+    /// runs on the family's plant drawn with [`plant_seed`]`(seed, rep)`.
+    pub random_plants: Option<RandomFamily>,
 }
 
 impl Default for SweepConfig {
@@ -43,6 +47,7 @@ impl Default for SweepConfig {
             horizons: vec![10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 750, 1000],
             reps: 100,
             seed: 2019,
+            random_plants: None,
         }
     }
 }
@@ -224,13 +229,30 @@ pub fn replication_seed(seed: u64, combo: &Combo, rep: usize) -> u64 {
 
 use crate::math::{quantile, splitmix64 as splitmix};
 
+/// The seed replication `rep` draws its plant of a random family with:
+/// the same for every combination (method, strategy, k, sigma, T), so all
+/// of them meet the same plants.
+pub fn plant_seed(seed: u64, rep: usize) -> u64 {
+    splitmix(splitmix(seed ^ 0x706c_616e_7473_0000) ^ splitmix(rep as u64))
+}
+
 /// Runs the sweep in parallel on rayon's pool; `progress` is called once
-/// per finished replication (from any thread).
+/// per finished replication (from any thread). With
+/// [`SweepConfig::random_plants`], `system` is ignored.
 pub fn run_sweep(
     system: &System,
     config: &SweepConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<SweepResult, SweepError> {
+    let first;
+    let system = match &config.random_plants {
+        Some(f) => {
+            f.validate().map_err(SweepError::Config)?;
+            first = f.draw(plant_seed(config.seed, 0));
+            &first
+        }
+        None => system,
+    };
     config.validate(system)?;
     let combos = config.combos();
     let tasks: Vec<(usize, usize)> = (0..combos.len())
@@ -240,6 +262,14 @@ pub fn run_sweep(
         .par_iter()
         .map(|&(c, rep)| {
             let combo = combos[c];
+            let drawn;
+            let system = match &config.random_plants {
+                Some(f) => {
+                    drawn = f.draw(plant_seed(config.seed, rep));
+                    &drawn
+                }
+                None => system,
+            };
             let mut rng = ChaCha8Rng::seed_from_u64(replication_seed(config.seed, &combo, rep));
             let cfg = LearnerConfig {
                 method: combo.method,
@@ -436,10 +466,13 @@ impl SweepResult {
         let cfg = &self.config;
         let mut out = String::new();
         out.push_str(&format!(
-            "{} replications ({} per combination), seed {}\n",
+            "{} replications ({} per combination), seed {}{}\n",
             self.records.len(),
             cfg.reps,
-            cfg.seed
+            cfg.seed,
+            cfg.random_plants
+                .map(|f| format!(", random plants {f} (one per replication)"))
+                .unwrap_or_default()
         ));
         out.push_str("cells: % stabilized / median ||theta_hat - theta0||_2  (! = some states left f64 range)\n");
         let learners = self.learners();

@@ -292,6 +292,7 @@ fn study(horizons: Vec<usize>, ks: Vec<usize>) -> stabilizer::sweep::SweepResult
         horizons,
         reps: 200,
         seed: 20_190_101,
+        random_plants: None,
     };
     run_sweep(&System::paper(), &cfg, &|| {}).unwrap()
 }
@@ -354,6 +355,7 @@ fn sweep_is_reproducible_for_a_seed() {
         horizons: vec![60],
         reps: 20,
         seed: 1,
+        random_plants: None,
     };
     let a = run_sweep(&System::paper(), &cfg, &|| {}).unwrap();
     let b = run_sweep(&System::paper(), &cfg, &|| {}).unwrap();

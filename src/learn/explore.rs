@@ -24,9 +24,9 @@ impl BoundedLearner {
         rng: &mut R,
     ) -> Result<Self, AlgorithmError> {
         strategy.validate()?;
-        if strategy.exploration != Exploration::Bounded {
+        if strategy.exploration == Exploration::Paper {
             return Err(AlgorithmError::Strategy(
-                "BoundedLearner runs bounded exploration; the paper's schedule is algorithm::Learner".into(),
+                "BoundedLearner runs bounded or subspace exploration; the paper's schedule is algorithm::Learner".into(),
             ));
         }
         let (p, r) = (q_cost.nrows(), r_cost.nrows());
@@ -83,7 +83,12 @@ impl BoundedLearner {
             limits: Limits::default(),
             lookahead: 1,
             noise_learned: false,
+            sub: Default::default(),
         };
+        if me.is_subspace() {
+            me.start_free_response();
+            return Ok(me);
+        }
         match me.start_episode() {
             Decision::Apply(_) if me.phase != Phase::FitFailed => Ok(me),
             _ => Err(AlgorithmError::NoStabilizableDraw {
@@ -156,6 +161,13 @@ impl BoundedLearner {
     /// its residuals; two-stage: row-weighted over the gains' fits), for
     /// the steady-state level the learned loop predicts ([`crate::settle`]).
     pub fn noise_variance(&self) -> Option<f64> {
+        if self.is_subspace() {
+            // The reduced fit's residuals (the full fit has too few rows
+            // for a large plant).
+            return self
+                .subspace_noise_variance()
+                .or_else(|| self.pooled.residual_variance());
+        }
         if self.strategy.estimator == Estimator::Pooled {
             return self.pooled.residual_variance();
         }
@@ -261,6 +273,9 @@ impl BoundedLearner {
                 (Some(a), Some(b)) => self.near_limit(&a, &b),
                 _ => true,
             };
+        if self.is_subspace() {
+            return self.subspace_row(t, x_next.log2_norm(), near_limit);
+        }
         match self.phase {
             Phase::Exploring { .. } => self.explored_row(t, x_next.log2_norm(), near_limit),
             Phase::Recovering => self.recovery_row(t, x_next.log2_norm(), near_limit),
@@ -305,6 +320,10 @@ impl BoundedLearner {
         if self.pooled.add_row(&z, &y, e).is_err() || g.fit.add_row(xm, &y, e).is_err() {
             self.counts.dropped_nonfinite += 1;
             return false;
+        }
+        if self.is_subspace() {
+            let xm = xm.to_vec();
+            self.subspace_keep_row(&xm, &y, &z[p..], e);
         }
         true
     }

@@ -129,9 +129,13 @@ impl BoundedLearner {
         self.limits = limits;
         // Gains issued before (the first one), not yet applied, take the
         // limits' dither and scale too.
-        let dither = self.dither_std();
+        let dither = if self.is_subspace() {
+            self.subspace_dither()
+        } else {
+            self.dither_std()
+        };
         let scale = self.exploration_scale();
-        let sf = self.cfg.method != crate::algorithm::Method::Sp;
+        let sf = self.cfg.method != crate::algorithm::Method::Sp && !self.is_subspace();
         for g in self.gains.iter_mut() {
             if g.kind == GainKind::Exploration && g.rows() == 0 {
                 g.dither_std = dither.clone();
@@ -160,6 +164,15 @@ impl BoundedLearner {
         }
         self.cfg.noise_floor = noise_floor;
         self.noise_learned = true;
+        if self.is_subspace() {
+            // The free response's dither scales with the noise level.
+            let dither = self.subspace_dither();
+            for g in self.gains.iter_mut() {
+                if g.kind == GainKind::Exploration && g.rows() == 0 {
+                    g.dither_std = dither.clone();
+                }
+            }
+        }
         Ok(())
     }
 

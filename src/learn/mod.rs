@@ -65,6 +65,7 @@ mod limits;
 mod pooled;
 mod restore;
 mod strategy;
+mod subspace;
 #[cfg(test)]
 mod tests;
 
@@ -73,6 +74,7 @@ pub use limits::{
     estimate_noise_floor,
 };
 pub use strategy::{Commit, DEFAULT_PEAK_BOUND, Estimator, Exploration, Strategy};
+pub use subspace::{DETECT_FACTOR, FULL_BASIS_MAX, SUBSPACE_GAP, SUBSPACE_WINDOW, UNSTABILIZABLE_T};
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -239,6 +241,9 @@ pub struct BoundedLearner {
     /// The noise level was learned (it follows the fit's residuals).
     #[serde(default)]
     noise_learned: bool,
+    /// Subspace exploration's basis, rows and reduced fit.
+    #[serde(default)]
+    sub: subspace::SubspaceState,
 }
 
 /// An `f64` that may be `+inf` in JSON (which has no infinity): written as

@@ -39,6 +39,9 @@ impl BoundedLearner {
         let explorations = self.check_gains(p, r, max_gains)?;
         self.check_phase(explorations)?;
         self.check_counts(max_gains)?;
+        self.sub
+            .check(p, r)
+            .map_err(|e| Inconsistent(format!("learner.sub: {e}")))?;
         self.check_commitment(p, r)
     }
 

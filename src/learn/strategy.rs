@@ -13,6 +13,10 @@ pub enum Exploration {
     Paper,
     /// Episodes end at a peak bound; recovery phases in between.
     Bounded,
+    /// Learns only the unstable subspace: the free response under zero
+    /// gain (plus a dither) shows the growing directions, the reduced
+    /// model on them is fitted and stabilized (see `learn` module docs).
+    Subspace,
 }
 
 /// How theta is estimated from the exploration data.
@@ -66,7 +70,8 @@ names!(
     Exploration,
     "exploration",
     Paper = "paper",
-    Bounded = "bounded"
+    Bounded = "bounded",
+    Subspace = "subspace"
 );
 names!(
     Estimator,
@@ -183,6 +188,11 @@ impl Strategy {
         if self.commit == Commit::Confidence && self.estimator == Estimator::TwoStage {
             return bad(
                 "the confidence commit samples the pooled fit's error distribution; use --estimator pooled or --commit schedule".into(),
+            );
+        }
+        if self.exploration == Exploration::Subspace && self.estimator == Estimator::TwoStage {
+            return bad(
+                "subspace exploration fits the reduced model by pooled least squares (there are no per-episode gains to stack); use --estimator pooled".into(),
             );
         }
         if !(self.peak_bound.is_finite() && self.peak_bound > 1.0) {

@@ -124,7 +124,7 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
         first: &first,
         cost,
     };
-    if opts.strategy.exploration == Exploration::Bounded {
+    if opts.strategy.exploration != Exploration::Paper {
         drive::<bounded::BoundedCore>(io, &start, counters, report)
     } else {
         drive::<paper::PaperCore>(io, &start, counters, report)
