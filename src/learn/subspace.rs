@@ -67,13 +67,18 @@ pub const FULL_BASIS_MAX: usize = 6;
 /// is this many times the window's median one.
 pub const SUBSPACE_GAP: f64 = 3.0;
 /// States in the window the subspace is read from.
-pub const SUBSPACE_WINDOW: usize = 16;
+pub const SUBSPACE_WINDOW: usize = 8;
 /// A mode whose input response `|w' N|` is below this many standard errors
 /// counts as not moved by the inputs.
 pub const UNSTABILIZABLE_T: f64 = 2.0;
 /// The free response ends once `||x||` passes this many times `sqrt(p)`
 /// noise levels (at most a quarter of the peak bound).
 pub const DETECT_FACTOR: f64 = 10.0;
+/// A gain is held for at least this fraction of the free response's rows
+/// before it may be committed ([`BoundedLearner::min_hold`]).
+pub const HOLD_FRACTION: f64 = 0.5;
+/// ... and at least this fraction of the peak bound.
+pub const DETECT_FRACTION: f64 = 0.1;
 
 /// One kept row, at its power-of-two scale `2^exp`: `x` (p), `next` =
 /// `x(t+1)` (p, same scale), `u` = the applied input (r, same scale).
@@ -94,6 +99,12 @@ pub(super) struct SubspaceState {
     rows: Vec<StoredRow>,
     /// The reduced fit `y(t+1) ~ [M N] [y; u]` on the current basis.
     reduced: Option<OnlineLs>,
+    /// Rows kept since the basis last grew.
+    #[serde(default)]
+    since_grow: usize,
+    /// Rows the free response took.
+    #[serde(default)]
+    free_rows: usize,
 }
 
 impl Default for SubspaceState {
@@ -102,6 +113,8 @@ impl Default for SubspaceState {
             basis: DMatrix::zeros(0, 0),
             rows: Vec::new(),
             reduced: None,
+            since_grow: 0,
+            free_rows: 0,
         }
     }
 }
@@ -170,6 +183,12 @@ impl BoundedLearner {
         self.sub.basis.ncols()
     }
 
+    /// The estimated unstable subspace's basis `Q` (p x k_hat, orthonormal
+    /// columns; 0 columns before the first estimate).
+    pub fn subspace_basis(&self) -> &DMatrix<f64> {
+        &self.sub.basis
+    }
+
     /// The subspace learner's dither per input: the input limits' (a
     /// tenth of each limit) when the plant has them, otherwise `sigma`
     /// noise levels per input, the input a gain of the paper's scale sigma
@@ -188,7 +207,15 @@ impl BoundedLearner {
     /// at most a quarter of the peak bound.
     pub fn detect_level(&self) -> f64 {
         let p = self.p as f64;
-        (DETECT_FACTOR * p.sqrt()).min(self.strategy.peak_bound / 4.0) * self.cfg.noise_floor
+        (DETECT_FACTOR * p.sqrt()).max(self.strategy.peak_bound * DETECT_FRACTION)
+            .min(self.strategy.peak_bound / 2.0)
+            * self.cfg.noise_floor
+    }
+
+    /// log2 of the peak bound `P noise_floor` (the full one: the free
+    /// response is the only exploration episode).
+    fn peak_log2(&self) -> f64 {
+        (self.strategy.peak_bound * self.cfg.noise_floor).log2()
     }
 
     /// The first gain: zero input plus the dither.
@@ -224,6 +251,7 @@ impl BoundedLearner {
             // A non-finite row is refused and simply not added.
             let _ = ls.add_row(&z, &y, exp);
         }
+        self.sub.since_grow += 1;
         self.sub.rows.push(StoredRow {
             x: x.to_vec(),
             next: next.to_vec(),
@@ -257,7 +285,7 @@ impl BoundedLearner {
                 cap
             };
             let end = lx > self.detect_level().log2()
-                || lx > self.bound_log2()
+                || lx > self.peak_log2()
                 || near_limit
                 || self.seg_rows >= cap
                 || t + 1 >= self.deadline;
@@ -268,50 +296,76 @@ impl BoundedLearner {
                 self.counts.limit_stops += 1;
             }
             self.counts.episodes += 1;
-            return self.grow_and_hold(true);
+            self.sub.free_rows = self.seg_rows;
+            return self.grow_and_hold(true, false);
         }
         if t + 1 >= self.deadline {
             return self.subspace_commit(t);
         }
-        let grew = self.seg_rows >= 2 && lx > self.rec_min_log2 + 1.0;
-        if grew || lx > self.bound_log2() || (near_limit && lx > self.rec_min_log2) {
+        // A new gain shows its effect from its second row on (its first
+        // row's state was already under way).
+        let grew = self.seg_rows >= 2
+            && (lx > self.rec_min_log2 + 1.0
+                || lx > self.peak_log2()
+                || (near_limit && lx > self.rec_min_log2));
+        if grew {
+            // The state grows under the gain: refit with the rows so far,
+            // on a basis grown by any direction that now stands out.
             self.counts.refits += 1;
-            return self.grow_and_hold(true);
+            return self.grow_and_hold(false, true);
         }
         self.rec_min_log2 = self.rec_min_log2.min(lx);
         let k_r = self.unknowns();
+        // No growth: at the recovery level, or near the lowest state under
+        // this gain (a transient that decays).
+        let settled = lx <= self.recovery_level().log2() || lx <= self.rec_min_log2 + 0.5;
         if self.strategy.commit == Commit::Confidence
-            && self.seg_rows >= k_r.max(4)
-            && lx <= self.recovery_level().log2()
+            && self.seg_rows >= self.min_hold()
+            && settled
             && let Some(d) = self.try_subspace_commit(t)
         {
             return d;
         }
         if self.seg_rows % (2 * k_r).max(8) == 0 {
-            // Hovering above the recovery level (or not yet confident):
-            // refit with the rows so far, on a basis grown by any direction
-            // that now stands out.
+            // Hovering (or not yet confident): refit with the rows so far,
+            // on a basis grown by any direction that now stands out.
             self.counts.refits += 1;
-            return self.grow_and_hold(false);
+            return self.grow_and_hold(false, false);
         }
         Decision::Keep
     }
 
+    /// Rows under a gain before it may be committed: at least `k_hat + r`
+    /// (and 4), and a share of the free response's length: an unstable
+    /// mode the free response left at the noise level grows out of it
+    /// under the held gain in about as many rows as the detected ones took.
+    fn min_hold(&self) -> usize {
+        self.unknowns()
+            .max(4)
+            .max((HOLD_FRACTION * self.sub.free_rows as f64).ceil() as usize)
+    }
+
     /// Grows the basis by the directions that stand out of the latest
-    /// states' components outside it (at least one if `force`), refits
-    /// the reduced model and holds the plant with its LQR gain.
-    fn grow_and_hold(&mut self, force: bool) -> Decision {
+    /// states' components outside it (at least one at the `first`
+    /// estimate), refits the reduced model and holds the plant with its
+    /// LQR gain. `grew`: the state grew under the last gain (then a mode
+    /// the fit cannot move ends the run).
+    fn grow_and_hold(&mut self, first: bool, grew: bool) -> Decision {
         let before = self.subspace_dim();
-        self.grow_basis(force);
+        self.grow_basis(first);
         if self.subspace_dim() != before || self.sub.reduced.is_none() {
+            self.sub.since_grow = 0;
             self.rebuild_reduced();
         }
-        let enough = self.reduced_rows() >= 4 * self.unknowns();
+        // Evidence on the current basis: rows since it last grew (a new
+        // direction's input response rests on the rows that excited it).
+        let enough = self.reduced_rows() >= 4 * self.unknowns()
+            && self.sub.since_grow >= 4 * self.unknowns();
         match self.reduced_fit(self.prior_weight()) {
             Ok((theta, sol)) => {
                 // A mode the fit cannot move, seen on enough rows while the
                 // state grows: no gain of these inputs holds it.
-                if force
+                if grew
                     && enough
                     && let Some(e) = self.unstabilizable(&theta)
                 {
@@ -372,19 +426,21 @@ impl BoundedLearner {
         let rank = s.len().min(p - k);
         let bulk = s[rank / 2].max(f64::MIN_POSITIVE);
         let limit = rank.div_ceil(2).max(1);
-        let mut add = s
+        let standing = s
             .iter()
             .take(limit)
             .take_while(|v| **v > SUBSPACE_GAP * bulk)
             .count();
-        if force {
-            add = add.max(1);
+        let mut chosen: Vec<usize> = (0..standing).collect();
+        if force && chosen.is_empty() {
+            chosen.push(0);
         }
-        if add == 0 {
+        if chosen.is_empty() {
             return;
         }
-        let mut cols_new: Vec<DVector<f64>> = self.sub.basis.column_iter().map(|c| c.into_owned()).collect();
-        for j in 0..add {
+        let mut cols_new: Vec<DVector<f64>> =
+            self.sub.basis.column_iter().map(|c| c.into_owned()).collect();
+        for j in chosen {
             let mut v = u.column(j).into_owned();
             // Twice Gram-Schmidt against the basis so far.
             for _ in 0..2 {
