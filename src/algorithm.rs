@@ -220,7 +220,7 @@ pub enum AlgorithmError {
     #[error("the estimate theta_hat has no stabilizing LQR gain: {0}")]
     LearnedGain(#[source] DareError),
     #[error(
-        "the plant is not stabilizable from what the learner saw: the unstable mode(s) {modes} of the fitted {k}-dimensional unstable part (of {p} states) do not respond to any of the {r} inputs (their input response is within {stat:.2} standard errors of zero after {rows} rows), so no gain can hold them; check that an input acts on those modes (B), or add an actuator that does"
+        "the plant is not stabilizable from what the learner saw: the unstable mode(s) {modes} of the fitted {k}-dimensional unstable part (of {p} states) do not respond to the {r} inputs (the weakest input response is {stat:.2} standard errors from zero after {rows} rows), so no gain of these inputs can hold them; check that an input acts on those modes (B), or add an actuator that does"
     )]
     NotStabilizable {
         modes: String,

@@ -146,7 +146,14 @@ mod tests {
     #[test]
     fn a_family_plant_has_the_stated_spectrum_and_is_reproducible() {
         let f: RandomFamily = "n=20, r=2, unstable=3".parse().unwrap();
-        assert_eq!(f, RandomFamily { n: 20, r: 2, unstable: 3 });
+        assert_eq!(
+            f,
+            RandomFamily {
+                n: 20,
+                r: 2,
+                unstable: 3
+            }
+        );
         let s = f.draw(7);
         assert_eq!(s.a, f.draw(7).a);
         assert_ne!(s.a, f.draw(8).a);
@@ -160,14 +167,27 @@ mod tests {
                 .filter(|l| l.abs() < 1.0)
                 .all(|l| l.abs() < STABLE_MAX + 1e-9)
         );
-        assert!(eig.iter().filter(|l| l.abs() > 1.0).all(|l| l.abs() > UNSTABLE_MIN - 1e-9));
+        assert!(
+            eig.iter()
+                .filter(|l| l.abs() > 1.0)
+                .all(|l| l.abs() > UNSTABLE_MIN - 1e-9)
+        );
     }
 
     #[test]
     fn bad_families_are_refused_with_the_reason() {
-        for bad in ["n=3,r=1,unstable=4", "n=3,r=1", "n=0,r=1,unstable=0", "n=3,x=1,unstable=1", "n=a,r=1,unstable=1"] {
+        for bad in [
+            "n=3,r=1,unstable=4",
+            "n=3,r=1",
+            "n=0,r=1,unstable=0",
+            "n=3,x=1,unstable=1",
+            "n=a,r=1,unstable=1",
+        ] {
             let e = bad.parse::<RandomFamily>().unwrap_err();
-            assert!(e.contains("n=STATES") || e.contains("unstable <= n") || e.contains("at least one"), "{bad}: {e}");
+            assert!(
+                e.contains("n=STATES") || e.contains("unstable <= n") || e.contains("at least one"),
+                "{bad}: {e}"
+            );
         }
     }
 }

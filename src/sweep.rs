@@ -13,9 +13,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::algorithm::{AlgorithmError, LearnerConfig, Method, min_episodes};
+use crate::family::RandomFamily;
 use crate::learn::Strategy;
 use crate::sim::{Replication, run_learning};
-use crate::family::RandomFamily;
 use crate::system::System;
 
 /// What to sweep over.

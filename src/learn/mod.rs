@@ -74,7 +74,9 @@ pub use limits::{
     estimate_noise_floor,
 };
 pub use strategy::{Commit, DEFAULT_PEAK_BOUND, Estimator, Exploration, Strategy};
-pub use subspace::{DETECT_FACTOR, FULL_BASIS_MAX, SUBSPACE_GAP, SUBSPACE_WINDOW, UNSTABILIZABLE_T};
+pub use subspace::{
+    DETECT_FACTOR, FULL_BASIS_MAX, SUBSPACE_GAP, SUBSPACE_WINDOW, UNSTABILIZABLE_T,
+};
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};

@@ -207,7 +207,8 @@ impl BoundedLearner {
     /// at most a quarter of the peak bound.
     pub fn detect_level(&self) -> f64 {
         let p = self.p as f64;
-        (DETECT_FACTOR * p.sqrt()).max(self.strategy.peak_bound * DETECT_FRACTION)
+        (DETECT_FACTOR * p.sqrt())
+            .max(self.strategy.peak_bound * DETECT_FRACTION)
             .min(self.strategy.peak_bound / 2.0)
             * self.cfg.noise_floor
     }
@@ -297,7 +298,7 @@ impl BoundedLearner {
             }
             self.counts.episodes += 1;
             self.sub.free_rows = self.seg_rows;
-            return self.grow_and_hold(true, false);
+            return self.grow_and_hold(true, f64::NEG_INFINITY);
         }
         if t + 1 >= self.deadline {
             return self.subspace_commit(t);
@@ -312,7 +313,7 @@ impl BoundedLearner {
             // The state grows under the gain: refit with the rows so far,
             // on a basis grown by any direction that now stands out.
             self.counts.refits += 1;
-            return self.grow_and_hold(false, true);
+            return self.grow_and_hold(false, lx - self.peak_log2());
         }
         self.rec_min_log2 = self.rec_min_log2.min(lx);
         let k_r = self.unknowns();
@@ -330,7 +331,7 @@ impl BoundedLearner {
             // Hovering (or not yet confident): refit with the rows so far,
             // on a basis grown by any direction that now stands out.
             self.counts.refits += 1;
-            return self.grow_and_hold(false, false);
+            return self.grow_and_hold(false, f64::NEG_INFINITY);
         }
         Decision::Keep
     }
@@ -348,9 +349,10 @@ impl BoundedLearner {
     /// Grows the basis by the directions that stand out of the latest
     /// states' components outside it (at least one at the `first`
     /// estimate), refits the reduced model and holds the plant with its
-    /// LQR gain. `grew`: the state grew under the last gain (then a mode
-    /// the fit cannot move ends the run).
-    fn grow_and_hold(&mut self, first: bool, grew: bool) -> Decision {
+    /// LQR gain. `grew`: log2 of the state over the peak bound when it
+    /// grew under the last gain (`-inf`: it did not); then a mode the fit
+    /// cannot move ends the run.
+    fn grow_and_hold(&mut self, first: bool, grew: f64) -> Decision {
         let before = self.subspace_dim();
         self.grow_basis(first);
         if self.subspace_dim() != before || self.sub.reduced.is_none() {
@@ -359,15 +361,17 @@ impl BoundedLearner {
         }
         // Evidence on the current basis: rows since it last grew (a new
         // direction's input response rests on the rows that excited it).
+        // Past ten times the peak bound, the rows so far must do.
         let enough = self.reduced_rows() >= 4 * self.unknowns()
-            && self.sub.since_grow >= 4 * self.unknowns();
+            && (self.sub.since_grow >= 4 * self.unknowns() || grew > 10f64.log2());
+        let grew = grew > f64::NEG_INFINITY;
         match self.reduced_fit(self.prior_weight()) {
             Ok((theta, sol)) => {
                 // A mode the fit cannot move, seen on enough rows while the
                 // state grows: no gain of these inputs holds it.
                 if grew
                     && enough
-                    && let Some(e) = self.unstabilizable(&theta)
+                    && let Some(e) = self.unstabilizable(&theta, false)
                 {
                     return self.fail(e.to_string());
                 }
@@ -381,10 +385,15 @@ impl BoundedLearner {
             }
             Err(e) => {
                 if enough {
+                    // No stabilizing gain for the fitted reduced model:
+                    // name its unstable modes and how weakly the inputs
+                    // reach them.
                     let why = self
-                        .reduced_fit(0.0)
-                        .ok()
-                        .and_then(|(theta, _)| self.unstabilizable(&theta))
+                        .sub
+                        .reduced
+                        .as_ref()
+                        .and_then(|ls| ls.solve().ok())
+                        .and_then(|theta| self.unstabilizable(&theta, true))
                         .unwrap_or(e);
                     return self.fail(why.to_string());
                 }
@@ -438,8 +447,12 @@ impl BoundedLearner {
         if chosen.is_empty() {
             return;
         }
-        let mut cols_new: Vec<DVector<f64>> =
-            self.sub.basis.column_iter().map(|c| c.into_owned()).collect();
+        let mut cols_new: Vec<DVector<f64>> = self
+            .sub
+            .basis
+            .column_iter()
+            .map(|c| c.into_owned())
+            .collect();
         for j in chosen {
             let mut v = u.column(j).into_owned();
             // Twice Gram-Schmidt against the basis so far.
@@ -472,10 +485,7 @@ impl BoundedLearner {
 
     /// `[M N]` (k x (k + r)) of the reduced fit under the prior `lambda`
     /// (0: the data alone), and its LQR solution for `Q' Q_cost Q`, `R`.
-    pub fn reduced_fit(
-        &self,
-        lambda: f64,
-    ) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
+    pub fn reduced_fit(&self, lambda: f64) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
         let ls = self.sub.reduced.as_ref().ok_or(AlgorithmError::Strategy(
             "the subspace learner has no reduced model yet (still in its free response)".into(),
         ))?;
@@ -496,7 +506,8 @@ impl BoundedLearner {
         let q = &self.sub.basis;
         let q_red = q.transpose() * &self.q_cost * q;
         let q_red = (&q_red + q_red.transpose()) * 0.5;
-        let sol = lqr_from_theta(&theta, &q_red, &self.r_cost).map_err(AlgorithmError::LearnedGain)?;
+        let sol =
+            lqr_from_theta(&theta, &q_red, &self.r_cost).map_err(AlgorithmError::LearnedGain)?;
         Ok((theta, sol))
     }
 
@@ -504,8 +515,10 @@ impl BoundedLearner {
     /// moves: for each eigenvalue `mu` of `M` with `|mu| >= 1`, its left
     /// eigenvector `w` and `|w' N|` against the spread of `w' E_N` over
     /// draws `E` of the fit's error. `None` when every unstable mode
-    /// responds.
-    fn unstabilizable(&self, theta: &DMatrix<f64>) -> Option<AlgorithmError> {
+    /// responds. `known`: the fit is already known to have no stabilizing
+    /// gain; every unstable mode is then reported with the weakest
+    /// response, whatever its level.
+    fn unstabilizable(&self, theta: &DMatrix<f64>, known: bool) -> Option<AlgorithmError> {
         let (k, r) = (self.subspace_dim(), self.r);
         let ls = self.sub.reduced.as_ref()?;
         let m = theta.columns(0, k).into_owned();
@@ -513,7 +526,9 @@ impl BoundedLearner {
         let schur = nalgebra::linalg::Schur::try_new(m.clone(), f64::EPSILON, 1000)?;
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix(self.seed ^ 0x57ab_0000_0000_0000));
         let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
-        let draws: Vec<DMatrix<f64>> = (0..100).filter_map(|_| ls.error_draw(&mut normal)).collect();
+        let draws: Vec<DMatrix<f64>> = (0..100)
+            .filter_map(|_| ls.error_draw(&mut normal))
+            .collect();
         if draws.is_empty() {
             return None;
         }
@@ -545,7 +560,7 @@ impl BoundedLearner {
                 / draws.len() as f64)
                 .sqrt();
             let stat = resp / spread.max(f64::MIN_POSITIVE);
-            if stat < UNSTABILIZABLE_T {
+            if stat < UNSTABILIZABLE_T || known {
                 bad.push(if mu.im == 0.0 {
                     format!("{:.3}", mu.re)
                 } else {
@@ -658,7 +673,7 @@ impl BoundedLearner {
                     .reduced
                     .as_ref()
                     .and_then(|ls| ls.solve().ok())
-                    .and_then(|th| self.unstabilizable(&th))
+                    .and_then(|th| self.unstabilizable(&th, true))
                     .unwrap_or(e);
                 self.fail(why.to_string())
             }

@@ -506,3 +506,176 @@ fn with_a_dither_exploration_after_the_first_recovery_is_anchored_on_the_fit() {
         "anchored in {seeds_anchored} of 20 seeds"
     );
 }
+
+/// Drives a subspace learner against `sys` (the dither applied as the
+/// live controller applies it); returns the learner and the largest
+/// log2 ||x|| up to the commit.
+fn drive_subspace(sys: &System, horizon: usize, seed: u64) -> (BoundedLearner, f64) {
+    let strategy = Strategy {
+        exploration: Exploration::Subspace,
+        ..Strategy::safe()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut l = BoundedLearner::new(cfg(horizon), strategy, &sys.q, &sys.r, &mut rng).unwrap();
+    let mut plant = SimPlant::new(sys);
+    let mut id = l.current();
+    let mut d = plant.closed_loop(l.gain(id).unwrap());
+    let mut prev = plant.state().clone();
+    let mut peak = f64::NEG_INFINITY;
+    for t in 0..(3 * horizon) as u64 {
+        let dither: Vec<f64> =
+            crate::protocol::dither(&l.gains()[id].dither_std, id as u64, t).collect();
+        plant.step_closed_loop_plus(&d, &dither, &mut rng);
+        let next = plant.state().clone();
+        peak = peak.max(next.log2_norm());
+        if let Decision::Apply(new) = l.observe_dithered(t, &prev, id, &dither, &next) {
+            id = new;
+            d = plant.closed_loop(l.gain(id).unwrap());
+        }
+        prev = next;
+        if l.is_done() {
+            break;
+        }
+    }
+    (l, peak)
+}
+
+#[test]
+fn subspace_stabilizes_20_state_plants_on_a_few_unstable_directions() {
+    let family = crate::family::RandomFamily {
+        n: 20,
+        r: 2,
+        unstable: 2,
+    };
+    let mut steps = Vec::new();
+    let mut dims = Vec::new();
+    for seed in 0..8u64 {
+        let sys = family.draw(1000 + seed);
+        let (l, peak) = drive_subspace(&sys, 200, seed);
+        let c = l
+            .commitment()
+            .unwrap_or_else(|| panic!("seed {seed}: {:?}", l.failure()));
+        let rho = sys.closed_loop_rho(&c.lqr.l).unwrap();
+        assert!(rho < 1.0, "seed {seed}: true rho {rho}");
+        // The peak stays within two decades of the peak bound (1e3 noise).
+        assert!(peak < (1e5f64).log2(), "seed {seed}: peak 2^{peak}");
+        // The reduced model, not the full one: far fewer unknowns than
+        // p + r = 22 per row.
+        dims.push(l.subspace_dim());
+        let q = l.subspace_basis();
+        assert!((q.transpose() * q - DMatrix::identity(q.ncols(), q.ncols())).amax() < 1e-9);
+        // The committed model is the lifted reduced one.
+        assert_eq!(c.theta_hat.shape(), (20, 22));
+        assert_eq!(c.lqr.l.shape(), (2, 20));
+        steps.push(c.step + 1);
+    }
+    steps.sort();
+    assert!(steps[steps.len() / 2] <= 150, "median steps {steps:?}");
+    // k_hat starts at the directions the free response showed; refits
+    // may grow it up to p (measured: 6 to 20 here).
+    assert!(dims.iter().all(|k| (1..=20).contains(k)), "k_hat {dims:?}");
+    assert!(dims[0] < 20, "k_hat {dims:?}");
+}
+
+#[test]
+fn subspace_says_a_plant_whose_unstable_mode_no_input_reaches_is_not_stabilizable() {
+    let family = crate::family::RandomFamily {
+        n: 12,
+        r: 1,
+        unstable: 1,
+    };
+    let mut sys = family.draw(5);
+    // Remove B's component along the unstable eigenvector.
+    let e = sys.a.clone().symmetric_eigen();
+    let i = (0..12).find(|&i| e.eigenvalues[i].abs() > 1.0).unwrap();
+    let v = e.eigenvectors.column(i).into_owned();
+    sys.b = &sys.b - &v * (v.transpose() * &sys.b);
+    let (l, peak) = drive_subspace(&sys, 200, 3);
+    assert_eq!(
+        l.phase(),
+        Phase::FitFailed,
+        "{:?}",
+        l.commitment().map(|c| c.step)
+    );
+    let why = l.failure().unwrap();
+    assert!(why.contains("not stabilizable"), "{why}");
+    assert!(why.contains("add an actuator"), "{why}");
+    // The verdict comes while the state is still in f64's comfortable
+    // range (measured: 2.5e8; the mode grows at 1.15-1.35 per step while
+    // the rows accumulate).
+    assert!(peak < (1e9f64).log2(), "peak 2^{peak}");
+    // The safe gain applies, never a random one.
+    assert_eq!(l.gains()[l.current()].kind, GainKind::Safe);
+}
+
+#[test]
+fn subspace_takes_the_full_basis_on_small_plants_and_stabilizes_the_paper_system() {
+    let sys = System::paper();
+    for seed in 0..5 {
+        let (l, _) = drive_subspace(&sys, 200, seed);
+        assert_eq!(l.subspace_dim(), 3);
+        let c = l.commitment().unwrap();
+        assert!(sys.closed_loop_rho(&c.lqr.l).unwrap() < 1.0, "seed {seed}");
+    }
+}
+
+#[test]
+fn subspace_needs_the_pooled_fit_and_its_checkpoint_resumes() {
+    let s = Strategy {
+        exploration: Exploration::Subspace,
+        estimator: Estimator::TwoStage,
+        commit: Commit::Schedule,
+        ..Strategy::paper()
+    };
+    let e = s.validate().unwrap_err().to_string();
+    assert!(e.contains("--estimator pooled"), "{e}");
+    assert_eq!("subspace".parse::<Exploration>(), Ok(Exploration::Subspace));
+    // A learner stopped mid-run and read back passes the checks and goes
+    // on to the same decisions.
+    let sys = crate::family::RandomFamily {
+        n: 10,
+        r: 2,
+        unstable: 1,
+    }
+    .draw(2);
+    let strategy = Strategy {
+        exploration: Exploration::Subspace,
+        ..Strategy::safe()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut l = BoundedLearner::new(cfg(200), strategy, &sys.q, &sys.r, &mut rng).unwrap();
+    let mut plant = SimPlant::new(&sys);
+    let mut id = l.current();
+    let mut d = plant.closed_loop(l.gain(id).unwrap());
+    let mut prev = plant.state().clone();
+    let mut copy: Option<BoundedLearner> = None;
+    for t in 0..400u64 {
+        let dither: Vec<f64> =
+            crate::protocol::dither(&l.gains()[id].dither_std, id as u64, t).collect();
+        plant.step_closed_loop_plus(&d, &dither, &mut rng);
+        let next = plant.state().clone();
+        let a = l.observe_dithered(t, &prev, id, &dither, &next);
+        if let Some(c) = copy.as_mut() {
+            assert_eq!(
+                c.observe_dithered(t, &prev, id, &dither, &next),
+                a,
+                "t = {t}"
+            );
+        }
+        if let Decision::Apply(new) = a {
+            id = new;
+            d = plant.closed_loop(l.gain(id).unwrap());
+        }
+        if copy.is_none() && l.subspace_dim() > 0 {
+            let text = serde_json::to_string(&l).unwrap();
+            let back: BoundedLearner = serde_json::from_str(&text).unwrap();
+            back.check_restored(&cfg(200), &strategy, 10, 2).unwrap();
+            copy = Some(back);
+        }
+        prev = next;
+        if l.is_done() {
+            break;
+        }
+    }
+    assert!(copy.is_some() && l.is_done());
+}
