@@ -44,6 +44,26 @@
 //!   its *safe gain*: the last recovery gain (the LQR gain of a fitted
 //!   estimate) if there was one, otherwise zero input.
 //!
+//! **Subspace exploration** (`--exploration subspace`, pooled fit; see the
+//! `subspace` module for the details) runs on the same state machine for
+//! plants of many states with few unstable modes: the only exploration
+//! episode is the free response (gain zero plus a dither: `sigma` noise
+//! levels per input, or a tenth of each input limit), until `||x||` passes
+//! `max(10 sqrt(p), P / 10)` noise levels; the directions that stand out
+//! of a window of the latest states (singular values above 3 times the
+//! window's median) span `Q` (p x k_hat; `Q = I` for p <= 6); the reduced
+//! model `y(t+1) = M y + N u` on `y = Q' x` is fitted by the same
+//! Givens-QR least squares (k_hat + r unknowns per row) and its LQR gain
+//! applied as `L = K Q'` with the dither on (a `Recovery` gain). Growth
+//! under it refits on a basis grown by the directions that now stand out;
+//! the commit needs the reduced fit's confidence, a quiet complement and
+//! at least half the free response's rows under the gain. Its
+//! `Commitment` is the lifted reduced model (`theta_hat = [Q M Q', Q N]`,
+//! `estimated_rho = rho(M + N K)`); a fitted unstable mode that no input
+//! reaches ends in FitFailed with [`crate::algorithm::AlgorithmError::NotStabilizable`].
+//! Per row it costs O(p (p + r)) (the pooled fit's update, kept for the
+//! reports) plus O(p k_hat); the confidence draws are on the k_hat model.
+//!
 //! The gains applied on the way (recoveries, anchors) are the LQR gains of
 //! the pooled fit under a weak prior (theta entries ~ N(0, 1) in the
 //! plant's units, [`BoundedLearner::recovery_fit`]): a few rows near a
