@@ -130,7 +130,7 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
         cost,
         limits,
     };
-    if opts.strategy.exploration == Exploration::Bounded {
+    if opts.strategy.exploration != Exploration::Paper {
         drive::<bounded::BoundedCore>(io, &start, counters, report)
     } else {
         drive::<paper::PaperCore>(io, &start, counters, report)
