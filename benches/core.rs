@@ -160,5 +160,11 @@ fn bench_fit(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_dare, bench_replication, bench_sweep, bench_fit);
+criterion_group!(
+    benches,
+    bench_dare,
+    bench_replication,
+    bench_sweep,
+    bench_fit
+);
 criterion_main!(benches);

@@ -27,13 +27,16 @@ class Service:
 
     def __init__(self, tag: str, extra: List[str]) -> None:
         self.loop = f"py{os.getpid()}-{tag}"
-        args = [
-            str(stabilizer_bin()), "run", "--exploration", "paper", "--plant", "external", "--json", "--loop", self.loop,
-            "--connect-timeout", "30",
+        # The defaults, each overridden by the same flag in `extra`.
+        defaults = {
+            "--exploration": "paper",
+            "--connect-timeout": "30",
             # Event waits: robust on a loaded 2-core machine.
-            "--wait", "event",
-            "--episodes", "5", "--horizon", "400", "--settle-steps", "2000", "--seed", "1",
-        ] + extra
+            "--wait": "event",
+            "--episodes": "5", "--horizon": "400", "--settle-steps": "2000", "--seed": "1",
+        }
+        kept = [x for flag, value in defaults.items() if flag not in extra for x in (flag, value)]
+        args = [str(stabilizer_bin()), "run", "--plant", "external", "--json", "--loop", self.loop] + kept + extra
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def finish(self, timeout: float = 120.0) -> Tuple[Dict[str, Any], str]:

@@ -156,3 +156,28 @@ def test_bad_arguments_say_what_to_do() -> None:
         run(LinearPlant(np.eye(4097), np.ones((4097, 1))))
     with pytest.raises(PlantError, match="protocol 3 carries up to 4096"):
         run(LinearPlant(np.eye(17), np.ones((17, 1))), protocol_version=2)
+
+
+def random_plant(n: int, r: int, unstable: int, seed: int) -> "tuple[np.ndarray, np.ndarray]":
+    """The sweep's random family: an orthogonal eigenbasis, `unstable`
+    modes with |lambda| in 1.15-1.35, the rest in (-0.9, 0.9), Gaussian B."""
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    lam = np.concatenate([rng.uniform(1.15, 1.35, unstable) * rng.choice([-1.0, 1.0], unstable), rng.uniform(-0.9, 0.9, n - unstable)])
+    return q @ np.diag(lam) @ q.T, rng.standard_normal((n, r))
+
+
+def test_a_64_state_plant_through_the_package_is_stabilized(service) -> None:
+    # Protocol 3 carries the plant's 64 states as they are; the subspace
+    # learner finds its 3 unstable modes.
+    a, b = random_plant(64, 3, 3, seed=11)
+    svc = service(["--exploration", "subspace", "--settle-steps", "600"])
+    summary = run(LinearPlant(a, b, noise_std=1.0, seed=2), rate_hz=400, loop=svc.loop, verbose=False)
+    v, err = svc.finish()
+    assert summary.finished and v["outcome"] == "finished", err
+    assert (v["estimator"]["p"], v["estimator"]["r"]) == (64, 3)
+    assert v["stabilized"] is True, err
+    # The truth, known here: the learned gain stabilizes the plant.
+    gain = np.array(v["estimator"]["learned_gain"], dtype=float)
+    assert max(abs(np.linalg.eigvals(a + b @ gain))) < 1.0
+    assert_every_step_counted(v)
