@@ -49,6 +49,21 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write a system file of a random unstable plant (the sweep's
+    /// families): `stabilizer random-plant n=64,r=3,unstable=3 --seed 7
+    /// --out plant.toml`, then `stabilizer run --system plant.toml`.
+    RandomPlant {
+        /// n=STATES,r=INPUTS,unstable=MODES (orthogonal eigenbasis,
+        /// unstable |lambda| in 1.15-1.35, the rest in (-0.9, 0.9),
+        /// Gaussian B, Q = I, R = I, noise 1).
+        family: stabilizer::family::RandomFamily,
+        /// The plant drawn (the same seed, the same plant).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write it here (atomically); standard output when omitted.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Monte Carlo study of SF and SP (the paper's section IV): CSVs, summary and figures.
     Sweep {
         /// System file (TOML); the paper's system when omitted.
@@ -268,6 +283,19 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Command::Lqr { system, json } => lqr(system, json),
+        Command::RandomPlant { family, seed, out } => {
+            family.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let text = format!(
+                "# stabilizer random-plant {family} --seed {seed}\n{}",
+                family.draw(seed).to_toml()
+            );
+            match out {
+                Some(path) => stabilizer::files::write_private(&path, text.as_bytes())
+                    .with_context(|| format!("cannot write {}", path.display()))?,
+                None => print!("{text}"),
+            }
+            Ok(())
+        }
         Command::Sweep {
             system,
             random_plants,
