@@ -284,9 +284,10 @@ pub fn verdict(
         && window_fractions.len() == n
         && window_fractions.iter().all(|f| *f <= half);
     let reference = reference.filter(|r| r.is_finite() && *r > 0.0);
-    if inside_limits
-        && reference.is_none_or(|r| !(med <= REFERENCE_FACTOR * r && end <= REFERENCE_FACTOR * r))
-    {
+    // Back at the plant's own level before exploration (None: not seen).
+    let near_reference =
+        reference.map(|r| med <= REFERENCE_FACTOR * r && end <= REFERENCE_FACTOR * r);
+    if inside_limits && near_reference != Some(true) {
         let worst = window_fractions.iter().copied().fold(0.0, f64::max);
         v.verdict = "settled".into();
         v.reason = format!(
@@ -303,8 +304,7 @@ pub fn verdict(
         );
         return v;
     };
-    let cap = REFERENCE_FACTOR * reference;
-    if !(med <= cap && end <= cap) {
+    if near_reference == Some(false) {
         v.verdict = "not_settled".into();
         v.reason = format!(
             "the last {n} states have median norm {med:.3e} (the last {VERDICT_TAIL_MIN}: {end:.3e}), more than {REFERENCE_FACTOR}x the plant's own level before exploration (RMS {reference:.3e}){}: the plant did not come back to where it started, whatever the fit predicts",
