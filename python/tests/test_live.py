@@ -99,6 +99,19 @@ def test_a_protocol_1_plant_is_answered_without_telemetry(service) -> None:
     assert v["latency_source"] == "none"
 
 
+def test_a_protocol_2_plant_on_the_16_slot_layout_keeps_its_telemetry(service) -> None:
+    # An old plant (fixed 16-slot payloads on the version 1/2 services) is
+    # still answered in its own layout, and its telemetry still counts
+    # every step.
+    svc = service()
+    summary = run(LinearPlant(A, B, seed=6), rate_hz=400, loop=svc.loop, protocol_version=2, verbose=False)
+    v, err = svc.finish()
+    assert summary.finished and v["stabilized"] is True, err
+    assert v["estimator"]["plant_timing"]["protocol_version"] == 2
+    assert v["latency_source"] == "telemetry", err
+    assert_every_step_counted(v)
+
+
 def test_an_interrupted_plant_started_again_continues_the_run_as_a_new_session(service, tmp_path) -> None:
     svc = service()
     script = REPO / "examples" / "external_plant.py"
