@@ -71,8 +71,9 @@ pub struct LoopArgs {
     /// Exploration horizon T (episodes of floor(T/k) steps).
     #[arg(long)]
     pub horizon: Option<usize>,
-    /// Exploration: paper (k equal episodes) or bounded (episodes end at
-    /// --peak-bound, recovery in between).
+    /// Exploration: paper (k equal episodes), bounded (episodes end at
+    /// --peak-bound, recovery in between) or subspace (only the growing
+    /// directions are learned: plants of many states, few unstable modes).
     #[arg(long)]
     pub exploration: Option<crate::learn::Exploration>,
     /// Estimator: two-stage (the paper's) or pooled.
