@@ -29,7 +29,7 @@ pub type SliceSample<H> = iceoryx2::sample::Sample<Svc, [f64], H>;
 
 /// Values a sized publisher's samples hold before its segment first grows
 /// (iceoryx2 doubles it on the first larger loan, once).
-pub const DEFAULT_SLICE_HINT: usize = 64;
+pub const DEFAULT_SLICE_HINT: usize = 16;
 
 /// Subscriber buffer of the state service: the estimator may fall this many
 /// samples behind before the oldest are overwritten (and counted as lost).

@@ -125,7 +125,11 @@ fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     assert_eq!(ba["side"], "plant");
     assert_eq!(bb["side"], "service");
     for (b, k) in [(ba, "states_forwarded"), (bb, "states_forwarded")] {
-        assert!(b["counters"][k].as_u64().unwrap() >= steps, "{b}");
+        assert!(
+            b["counters"][k].as_u64().unwrap() >= steps,
+            "{steps} steps; plant stop: {}; {b}",
+            va["plant"]["outcome"]
+        );
     }
     assert!(ba["counters"]["inputs_forwarded"].as_u64().unwrap() + misses >= steps);
     assert_eq!(ba["counters"]["dropped_malformed"], 0);
