@@ -124,13 +124,17 @@ fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     let bb = &vb["bridge"];
     assert_eq!(ba["side"], "plant");
     assert_eq!(bb["side"], "service");
-    for (b, k) in [(ba, "states_forwarded"), (bb, "states_forwarded")] {
-        assert!(
-            b["counters"][k].as_u64().unwrap() >= steps,
-            "{steps} steps; plant stop: {}; {b}",
-            va["plant"]["outcome"]
-        );
-    }
+    // The plant side puts every state on zenoh; the service side publishes
+    // every one that arrived: a state zenoh lost on a loaded machine (its
+    // best-effort express path) is a step the plant counted as missed.
+    assert!(
+        ba["counters"]["states_forwarded"].as_u64().unwrap() >= steps,
+        "{steps} steps; {ba}"
+    );
+    assert!(
+        bb["counters"]["states_forwarded"].as_u64().unwrap() + misses >= steps,
+        "{steps} steps, {misses} missed; {bb}"
+    );
     assert!(ba["counters"]["inputs_forwarded"].as_u64().unwrap() + misses >= steps);
     assert_eq!(ba["counters"]["dropped_malformed"], 0);
     let away = ba["hops"]["away_ns"]["count"].as_u64().unwrap();

@@ -42,7 +42,8 @@
 //!
 //! A reduced model whose unstable mode does not respond to any input (its
 //! left eigenvector `w` has `w' N` within [`UNSTABILIZABLE_T`] standard
-//! errors of zero, with at least `4 (k_hat + r)` rows) fails with
+//! errors of zero on `16 (k_hat + r)` rows while the state grows, or past
+//! ten times the peak bound) fails with
 //! [`AlgorithmError::NotStabilizable`]: no gain of these inputs can hold it.
 
 use nalgebra::{Complex, DMatrix, DVector};
@@ -53,6 +54,10 @@ use serde::{Deserialize, Serialize};
 
 use super::*;
 use crate::algorithm::AlgorithmError;
+
+/// Rows per unknown of the reduced model (`k_hat + r`) before its input
+/// response may be judged too weak to hold the plant.
+const UNSTABILIZABLE_ROWS: usize = 16;
 use crate::math::dare::{DareSolution, lqr_from_theta};
 use crate::math::lstsq::OnlineLs;
 use crate::math::scaled::scale_pow2;
@@ -311,9 +316,19 @@ impl BoundedLearner {
                 || (near_limit && lx > self.rec_min_log2));
         if grew {
             // The state grows under the gain: refit with the rows so far,
-            // on a basis grown by any direction that now stands out.
+            // on a basis grown by any direction that now stands out. Only
+            // growth past twice the recovery level is evidence against the
+            // inputs (a state at the noise level doubles by chance).
             self.counts.refits += 1;
-            return self.grow_and_hold(false, lx - self.peak_log2());
+            let evidence = lx > self.recovery_level().log2() + 1.0;
+            return self.grow_and_hold(
+                false,
+                if evidence {
+                    lx - self.peak_log2()
+                } else {
+                    f64::NEG_INFINITY
+                },
+            );
         }
         self.rec_min_log2 = self.rec_min_log2.min(lx);
         let k_r = self.unknowns();
@@ -359,18 +374,27 @@ impl BoundedLearner {
             self.sub.since_grow = 0;
             self.rebuild_reduced();
         }
-        // Evidence on the current basis: rows since it last grew (a new
-        // direction's input response rests on the rows that excited it).
-        // Past ten times the peak bound, the rows so far must do.
-        let enough = self.reduced_rows() >= 4 * self.unknowns()
-            && (self.sub.since_grow >= 4 * self.unknowns() || grew > 10f64.log2());
+        // Evidence on the current basis: `per` rows per unknown, since it
+        // last grew (a new direction's input response rests on the rows
+        // that excited it); past ten times the peak bound, the rows so far
+        // must do.
+        let escaped = grew > 10f64.log2();
+        let rows = |per: usize| {
+            let need = per * self.unknowns();
+            self.reduced_rows() >= need && (self.sub.since_grow >= need || escaped)
+        };
+        let enough = rows(4);
         let grew = grew > f64::NEG_INFINITY;
         match self.reduced_fit(self.prior_weight()) {
             Ok((theta, sol)) => {
-                // A mode the fit cannot move, seen on enough rows while the
-                // state grows: no gain of these inputs holds it.
+                // A mode the fit cannot move, seen on
+                // `UNSTABILIZABLE_ROWS` rows per unknown while the state
+                // grows: no gain of these inputs holds it. The test is
+                // repeated at every refit, so it needs far more rows than a
+                // fit does: at 4 and at 8 per unknown a weak input (|b| ~
+                // 0.6 of the noise) read as none in 1 of 30 small plants.
                 if grew
-                    && enough
+                    && rows(UNSTABILIZABLE_ROWS)
                     && let Some(e) = self.unstabilizable(&theta, false)
                 {
                     return self.fail(e.to_string());

@@ -620,6 +620,36 @@ fn subspace_takes_the_full_basis_on_small_plants_and_stabilizes_the_paper_system
 }
 
 #[test]
+fn subspace_never_calls_a_weakly_actuated_small_plant_unstabilizable_from_noise() {
+    // examples/systems/random_p2_r1.toml: one weak input (|b| ~ 0.6). A
+    // state at the noise level that doubles by chance is no evidence that
+    // the input cannot hold the plant: before that was told apart, 10 of
+    // 100 sweep replications ended "not stabilizable" at peaks of 6-10
+    // noise levels. 30 seeds at T = 50: at most one miss, none a false
+    // "not stabilizable".
+    let sys = System::from_toml_str(
+        "a = [[0.0286, 1.1354], [1.0226, -0.4261]]\nb = [[-0.2980], [-0.5274]]\nq = [[1.0, 0.0], [0.0, 1.0]]\nr = [[1.0]]\n",
+    )
+    .unwrap();
+    let mut stabilized = 0;
+    for seed in 0..30 {
+        let (l, _) = drive_subspace(&sys, 50, seed);
+        assert_ne!(
+            l.phase(),
+            Phase::FitFailed,
+            "seed {seed}: {:?}",
+            l.failure()
+        );
+        if l.commitment()
+            .is_some_and(|c| sys.closed_loop_rho(&c.lqr.l).unwrap_or(f64::INFINITY) < 1.0)
+        {
+            stabilized += 1;
+        }
+    }
+    assert!(stabilized >= 29, "{stabilized} of 30 stabilized");
+}
+
+#[test]
 fn subspace_needs_the_pooled_fit_and_its_checkpoint_resumes() {
     let s = Strategy {
         exploration: Exploration::Subspace,
