@@ -200,9 +200,28 @@ fn quick_latency_bench_prints_every_row_with_finite_numbers() {
             );
         }
     }
+    // The loop by plant size: pinned only, one row per size.
+    let sizes = [3, 64, 512];
+    for p in sizes {
+        let n = rows
+            .iter()
+            .filter(|r| r.name == "iox2 loop adaptive 1kHz (by size)" && r.p == p && r.pinned)
+            .count();
+        assert_eq!(
+            n,
+            1,
+            "the p = {p} size row appears {n} times\n{}",
+            context()
+        );
+    }
+    assert!(
+        stdout.contains("iox2 loop by plant size"),
+        "the size summary is printed\n{}",
+        context()
+    );
     assert_eq!(
         rows.len(),
-        2 * expected_rows().len(),
+        2 * expected_rows().len() + sizes.len(),
         "unexpected extra rows\n{}",
         context()
     );
