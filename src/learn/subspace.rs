@@ -610,29 +610,13 @@ impl BoundedLearner {
     /// fit's error (its own generator; Student-t tails as in the full fit).
     fn reduced_confidence(&mut self, theta: &DMatrix<f64>, l_red: &DMatrix<f64>) -> Option<f64> {
         let (k, r) = (self.subspace_dim(), self.r);
-        self.counts.confidence_checks += 1;
+        let mut rng = self.confidence_rng();
         let ls = self.sub.reduced.as_ref()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(splitmix(
-            self.seed ^ 0xc0f1_de00_0000_0000 ^ splitmix(self.counts.confidence_checks as u64),
-        ));
-        let dof = ls.rows().saturating_sub(k + r).max(1);
-        let chi2 = rand_distr::ChiSquared::new(dof as f64).ok()?;
-        let mut rhos = Vec::with_capacity(self.strategy.samples);
-        for _ in 0..self.strategy.samples {
-            let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
-            let mut e = ls.error_draw(&mut normal)?;
-            for mut row in e.row_iter_mut() {
-                let c: f64 = chi2.sample(&mut rng);
-                row *= (dof as f64 / c.max(f64::MIN_POSITIVE)).sqrt();
-            }
-            let th = theta + e;
-            let cl = th.columns(0, k) + th.columns(k, r) * l_red;
-            rhos.push(spectral_radius(&cl).unwrap_or(f64::INFINITY));
-        }
-        rhos.sort_by(f64::total_cmp);
-        let idx =
-            ((self.strategy.quantile * rhos.len() as f64).ceil() as usize).clamp(1, rhos.len()) - 1;
-        let q = rhos[idx];
+        let q =
+            super::confidence::rho_quantile(ls, k + r, &self.strategy, &mut rng, theta, |th| {
+                let cl = th.columns(0, k) + th.columns(k, r) * l_red;
+                spectral_radius(&cl).unwrap_or(f64::INFINITY)
+            })?;
         self.last_confidence = Some(q);
         Some(q)
     }
