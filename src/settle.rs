@@ -126,18 +126,31 @@ impl Decay {
 
 /// RMS of ||x|| in the steady state of `x(t+1) = a_cl x(t) + w(t)` with
 /// white noise of variance `noise_var` in every state: `sqrt(trace P)`,
-/// `P = a_cl P a_cl' + noise_var I` (by doubling: `P = sum_j A^j W A'^j`
-/// in `log2` of the horizon steps). `None` when `a_cl` is not stable or
-/// the numbers leave f64.
+/// `P = a_cl P a_cl' + noise_var I` ([`stationary_covariance`]). `None`
+/// when `a_cl` is not stable or the numbers leave f64.
 pub fn stationary_rms(a_cl: &DMatrix<f64>, noise_var: f64) -> Option<f64> {
     let p = a_cl.nrows();
-    if p == 0 || a_cl.ncols() != p || !noise_var.is_finite() || noise_var < 0.0 {
+    if !noise_var.is_finite() || noise_var < 0.0 {
+        return None;
+    }
+    let pm = stationary_covariance(a_cl, &(DMatrix::<f64>::identity(p, p) * noise_var))?;
+    let tr = pm.trace();
+    (tr.is_finite() && tr >= 0.0).then(|| tr.sqrt())
+}
+
+/// The steady-state covariance `P = a_cl P a_cl' + w` of `x(t+1) = a_cl
+/// x(t) + w(t)`, `w(t)` white with covariance `w`, by doubling: `P =
+/// sum_j A^j W A'^j` in `log2` of the horizon steps. `None` when `a_cl` is
+/// not square and stable, `w` not of its size, or the numbers leave f64.
+pub fn stationary_covariance(a_cl: &DMatrix<f64>, w: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let p = a_cl.nrows();
+    if p == 0 || a_cl.ncols() != p || w.shape() != (p, p) || !w.iter().all(|v| v.is_finite()) {
         return None;
     }
     if crate::math::spectral_radius(a_cl).is_none_or(|rho| rho >= 1.0) {
         return None;
     }
-    let mut pm = DMatrix::<f64>::identity(p, p) * noise_var;
+    let mut pm = w.clone();
     let mut a = a_cl.clone();
     for _ in 0..64 {
         pm += &a * &pm * a.transpose();
@@ -149,8 +162,7 @@ pub fn stationary_rms(a_cl: &DMatrix<f64>, noise_var: f64) -> Option<f64> {
             break;
         }
     }
-    let tr = pm.trace();
-    (tr.is_finite() && tr >= 0.0).then(|| tr.sqrt())
+    Some(pm)
 }
 
 /// The steady-state RMS of ||x|| that the fit predicts for gain `l`:

@@ -86,6 +86,10 @@ def test_the_pole_is_kept_up_and_learned_before_the_budget_and_the_verdict_never
             # Nothing configured them: the plant announced its limits.
             assert est["limits_source"] == "plant", err
             assert report["controller"]["limits_source"] == "plant", err
+            # The dither's ceiling in the plant's units (a tenth of 3 N),
+            # and each exploration gain's own size, are in the log.
+            assert "exploration dither at most [3.000e-1] per input" in err, err
+            assert ", dither [" in err, err
             step = report.get("learned_applied_step")
             if est.get("confident") and step is not None and step < 2 * est["horizon"]:
                 learned_in_time += 1

@@ -84,6 +84,7 @@ impl BoundedLearner {
             lookahead: 1,
             noise_learned: false,
             sub: Default::default(),
+            excite: None,
         };
         if me.is_subspace() {
             me.start_free_response();
@@ -307,9 +308,12 @@ impl BoundedLearner {
         let g = &self.gains[applied];
         let mut z = Vec::with_capacity(p + r);
         z.extend_from_slice(xm);
-        for i in 0..r {
+        let feedback: Vec<f64> = (0..r)
+            .map(|i| (0..p).map(|j| g.gain[(i, j)] * xm[j]).sum::<f64>())
+            .collect();
+        for (i, f) in feedback.iter().enumerate() {
             let d = dither.get(i).map_or(0.0, |d| scale_pow2(*d, -e));
-            z.push((0..p).map(|j| g.gain[(i, j)] * xm[j]).sum::<f64>() + d);
+            z.push(f + d);
         }
         let u_true: Vec<f64> = z[p..].iter().map(|v| scale_pow2(*v, e)).collect();
         if self.limits.saturates(&u_true) {
@@ -320,6 +324,13 @@ impl BoundedLearner {
         if self.pooled.add_row(&z, &y, e).is_err() || g.fit.add_row(xm, &y, e).is_err() {
             self.counts.dropped_nonfinite += 1;
             return false;
+        }
+        if self.has_dither() && !self.is_subspace() {
+            // The gains' own excitation of the inputs, for the dither's size.
+            let excite = self.excite.get_or_insert_with(|| OnlineLs::new(p, r));
+            // A non-finite row was refused above; a refusal here only
+            // leaves the dither larger.
+            let _ = excite.add_row(xm, &feedback, e);
         }
         if self.is_subspace() {
             let xm = xm.to_vec();
@@ -451,7 +462,7 @@ impl BoundedLearner {
         episode: Option<usize>,
     ) -> Decision {
         let dither_std = if kind == GainKind::Exploration {
-            self.dither_std()
+            self.dither_for(&gain)
         } else {
             Vec::new()
         };

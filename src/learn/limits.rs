@@ -24,8 +24,15 @@ pub struct Limits {
 pub const EPISODE_LIMIT_FRACTION: f64 = 0.5;
 /// ... and the first episodes, which no recovery separates, at this one.
 pub const FIRST_EPISODES_LIMIT_FRACTION: f64 = 0.25;
-/// Exploration dither: this fraction of each input's limit.
+/// Exploration dither: at most this fraction of each input's limit...
 pub const DITHER_FRACTION: f64 = 0.1;
+/// ... and at most the size whose steady response alone, through the
+/// fit's closed loop under the episode's gain, has a standard deviation of
+/// this fraction of any state limit.
+pub const DITHER_STATE_FRACTION: f64 = 0.1;
+/// The dither of an input is off once the gains' variety alone excited
+/// it (variance per row) this many times the dither's variance.
+pub const DITHER_OFF_EXCITATION: f64 = 4.0;
 
 impl Limits {
     /// No limit at all.
@@ -132,7 +139,7 @@ impl BoundedLearner {
         let dither = if self.is_subspace() {
             self.subspace_dither()
         } else {
-            self.dither_std()
+            self.limit_dither()
         };
         let scale = self.exploration_scale();
         let sf = self.cfg.method != crate::algorithm::Method::Sp && !self.is_subspace();
@@ -234,16 +241,23 @@ impl BoundedLearner {
     }
 
     /// The exploration carries a dither and the fit is pooled.
-    fn dithered_pooled(&self) -> bool {
-        !self.dither_std().is_empty() && self.strategy.estimator == Estimator::Pooled
+    pub(super) fn dithered_pooled(&self) -> bool {
+        self.has_dither() && self.strategy.estimator == Estimator::Pooled
     }
 
-    /// The dither of an exploration gain, per input: a tenth of the input
-    /// limit (the plant's own scale of input), none for an input without
-    /// a limit. Excites a quiet plant in every input direction, which
-    /// `u = L x` alone cannot: x follows the unstable mode.
-    pub(super) fn dither_std(&self) -> Vec<f64> {
-        if self.limits.input.iter().all(|l| *l <= 0.0) {
+    /// Exploration carries a dither: the plant has an input limit, the
+    /// scale of input it can take. (Without one the paper's random gains
+    /// excite, unbounded.)
+    pub(super) fn has_dither(&self) -> bool {
+        self.limits.input.iter().any(|l| *l > 0.0)
+    }
+
+    /// The dither's ceiling per input: a tenth of the input limit (the
+    /// plant's own scale of input), none for an input without a limit;
+    /// empty without input limits. The first episode, before any fit,
+    /// carries it.
+    pub fn limit_dither(&self) -> Vec<f64> {
+        if !self.has_dither() {
             return Vec::new();
         }
         self.limits
@@ -251,6 +265,97 @@ impl BoundedLearner {
             .iter()
             .map(|l| if *l > 0.0 { DITHER_FRACTION * l } else { 0.0 })
             .collect()
+    }
+
+    /// The dither of exploration gain `gain`, per input, sized from what
+    /// the learner has estimated (empty: none). Excites a quiet plant in
+    /// every input direction, which `u = L x` alone cannot (x follows the
+    /// closed loop). Starting from [`Self::limit_dither`]:
+    /// 1. **kept inside the state limits**: at most the size whose steady
+    ///    response through the fit's closed loop `A_hat + B_hat gain` has a
+    ///    standard deviation of [`DITHER_STATE_FRACTION`] of each state
+    ///    limit ([`Self::dither_state_caps`]);
+    /// 2. **off where the plant's own data already excite**: zero for an
+    ///    input that the gains' variety alone (the feedback input's
+    ///    variance per row left unexplained by the state,
+    ///    [`Self::gain_variety_excitation`]) excited by
+    ///    [`DITHER_OFF_EXCITATION`] times the dither's variance. (A partial
+    ///    top-up measured worse on the cart-pole: BENCHMARKS.md.)
+    pub(super) fn dither_for(&self, gain: &DMatrix<f64>) -> Vec<f64> {
+        let mut d = self.limit_dither();
+        if d.is_empty() {
+            return d;
+        }
+        if let Some(caps) = self.dither_state_caps(gain) {
+            for (di, c) in d.iter_mut().zip(caps) {
+                *di = di.min(c);
+            }
+        }
+        if let Some(v) = self.gain_variety_excitation() {
+            for (di, vi) in d.iter_mut().zip(v) {
+                if vi >= DITHER_OFF_EXCITATION * *di * *di {
+                    *di = 0.0;
+                }
+            }
+        }
+        d
+    }
+
+    /// Per input `i`: the largest dither whose steady response alone,
+    /// through the fit's closed loop under `gain`, keeps every limited
+    /// coordinate's standard deviation within [`DITHER_STATE_FRACTION`]
+    /// of its limit (`P = Acl P Acl' + b_i b_i'`, `b_i` the fit's input
+    /// column). Infinite for an input the fit says does not reach a
+    /// limited coordinate or whose loop it does not hold (that episode's
+    /// limit stop guards it). `None` without state limits or a fit.
+    pub(super) fn dither_state_caps(&self, gain: &DMatrix<f64>) -> Option<Vec<f64>> {
+        let (p, r) = (self.p, self.r);
+        if self.limits.state.iter().all(|l| *l <= 0.0)
+            || self.pooled.rows() < p + r
+            || gain.shape() != (r, p)
+        {
+            return None;
+        }
+        let theta = self.pooled.solve_with_prior(self.prior_weight()).ok()?;
+        let a_cl = theta.columns(0, p) + theta.columns(p, r) * gain;
+        Some(
+            (0..r)
+                .map(|i| {
+                    let b = theta.column(p + i);
+                    let Some(cov) =
+                        crate::settle::stationary_covariance(&a_cl, &(b * b.transpose()))
+                    else {
+                        return f64::INFINITY;
+                    };
+                    self.limits
+                        .state
+                        .iter()
+                        .enumerate()
+                        .filter(|(j, l)| **l > 0.0 && cov[(*j, *j)] > 0.0)
+                        .map(|(j, l)| DITHER_STATE_FRACTION * l / cov[(j, j)].sqrt())
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .collect(),
+        )
+    }
+
+    /// Per input: the variance per fitted row of the feedback input `gain
+    /// x` left unexplained by the state (the residual of regressing it on
+    /// `x` over every fitted row): the excitation the gains' variety gave
+    /// the fit, the dither apart. Zero under one gain. `None` before more
+    /// rows than states.
+    pub(super) fn gain_variety_excitation(&self) -> Option<Vec<f64>> {
+        let ls = self.excite.as_ref()?;
+        if ls.rows() <= self.p {
+            return None;
+        }
+        let n = ls.rows() as f64;
+        Some(
+            ls.residual_ss_per_output()?
+                .into_iter()
+                .map(|v| v / n)
+                .collect(),
+        )
     }
 
     /// Per input, the factor on an SF exploration gain's row: with an

@@ -27,6 +27,12 @@
 //!   recovery gain exists, an episode is *anchored*: it applies the LQR
 //!   gain of the current fit plus the dither, `2 (p + r)` rows, checked
 //!   for confidence every `p + r` rows (see `BoundedLearner::anchored`).
+//!   The dither is sized per gain from the data (`dither_for`): at most a
+//!   tenth of each input limit, less where the fit's closed loop under the
+//!   gain predicts it would move the state past a tenth of a state limit
+//!   (one standard deviation), and off for an input that the gains' own
+//!   variety (the feedback input left unexplained by the state) already
+//!   excited four times the dither's variance per row.
 //! * **Recovering** applies the LQR gain of the current estimate until the
 //!   state is back near the noise level (`||x|| <= 3 sqrt(p) noise_floor`).
 //!   If the state doubles past its smallest value in the recovery, the fit
@@ -90,8 +96,8 @@ mod subspace;
 mod tests;
 
 pub use limits::{
-    DITHER_FRACTION, EPISODE_LIMIT_FRACTION, FIRST_EPISODES_LIMIT_FRACTION, Limits,
-    estimate_noise_floor,
+    DITHER_FRACTION, DITHER_OFF_EXCITATION, DITHER_STATE_FRACTION, EPISODE_LIMIT_FRACTION,
+    FIRST_EPISODES_LIMIT_FRACTION, Limits, estimate_noise_floor,
 };
 pub use strategy::{Commit, DEFAULT_PEAK_BOUND, Estimator, Exploration, Strategy};
 pub use subspace::{
@@ -266,6 +272,11 @@ pub struct BoundedLearner {
     /// Subspace exploration's basis, rows and reduced fit.
     #[serde(default)]
     sub: subspace::SubspaceState,
+    /// The feedback part of each fitted row's input (`gain x`, the dither
+    /// apart) regressed on its state, with a dither only: what the gains'
+    /// variety excited ([`BoundedLearner::gain_variety_excitation`]).
+    #[serde(default)]
+    excite: Option<OnlineLs>,
 }
 
 /// An `f64` that may be `+inf` in JSON (which has no infinity): written as

@@ -42,6 +42,13 @@ impl BoundedLearner {
         self.sub
             .check(p, r)
             .map_err(|e| Inconsistent(format!("learner.sub: {e}")))?;
+        if let Some(ls) = &self.excite {
+            ls.check_shape(p, r)
+                .map_err(|e| Inconsistent(format!("learner.excite: {e}")))?;
+            if !ls.is_finite() {
+                return Err(RestoreError::NonFinite("learner.excite".into()));
+            }
+        }
         self.check_commitment(p, r)
     }
 

@@ -200,7 +200,7 @@ impl BoundedLearner {
     /// puts out for a state one noise level along one coordinate. Under
     /// zero gain it is the only input, and it is what identifies `N`.
     pub(super) fn subspace_dither(&self) -> Vec<f64> {
-        let d = self.dither_std();
+        let d = self.limit_dither();
         if !d.is_empty() {
             return d;
         }

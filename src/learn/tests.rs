@@ -474,6 +474,7 @@ fn with_a_dither_exploration_after_the_first_recovery_is_anchored_on_the_fit() {
         input: vec![1.0],
     };
     let mut seeds_anchored = 0;
+    let mut dithers = Vec::new();
     for seed in 0..20 {
         let (l, _) = drive_limited(limits.clone(), 400, seed);
         let gains = l.gains();
@@ -490,8 +491,20 @@ fn with_a_dither_exploration_after_the_first_recovery_is_anchored_on_the_fit() {
         // A scalar plant often commits in its first recovery already.
         seeds_anchored += usize::from(!anchored.is_empty());
         for g in anchored {
-            assert_eq!(g.dither_std, vec![0.1], "seed {seed}");
             let a = 1.3 + g.gain[(0, 0)];
+            // Either the first episode's random gain and the recovery
+            // gains, far apart, excited the input four times beyond the
+            // dither's size and it is off, or it is on, under its ceiling
+            // (0.1) and inside the state limit: one standard deviation of
+            // its response through the anchored loop within a tenth of
+            // the limit (the fit's loop: 25 % leeway against the true one).
+            let d = g.dither_std[0];
+            let cap = DITHER_STATE_FRACTION * 0.5 * (1.0 - a * a).sqrt();
+            assert!(
+                d == 0.0 || (d <= 0.1 && d <= 1.25 * cap),
+                "seed {seed}: dither {d}, cap {cap}"
+            );
+            dithers.push(d);
             assert!(
                 a.abs() < 1.0,
                 "seed {seed}: anchor 1.3 + {} = {a}",
@@ -505,6 +518,87 @@ fn with_a_dither_exploration_after_the_first_recovery_is_anchored_on_the_fit() {
         seeds_anchored >= 3,
         "anchored in {seeds_anchored} of 20 seeds"
     );
+    assert!(!dithers.is_empty());
+}
+
+#[test]
+fn the_dither_is_sized_by_the_fit_to_keep_the_state_inside_its_limits() {
+    // x' = 0.5 x + u + 0.01 w, limits |x| <= 0.05, |u| <= 1: the dither's
+    // ceiling is 0.1, but a dither d moves x by d / sqrt(1 - 0.25) at one
+    // standard deviation through this loop, so a tenth of the state limit
+    // allows d = 0.005 sqrt(0.75) = 0.00433. Every row comes under one
+    // gain: nothing but the dither excites the input, so none of it is
+    // taken off.
+    let q = DMatrix::from_element(1, 1, 1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let c = LearnerConfig {
+        noise_floor: 0.01,
+        ..cfg(2000)
+    };
+    let mut l = BoundedLearner::new(c, Strategy::safe(), &q, &q, &mut rng).unwrap();
+    l.set_limits(Limits {
+        state: vec![0.05],
+        input: vec![1.0],
+    })
+    .unwrap();
+    let zero = DMatrix::zeros(1, 1);
+    assert_eq!(
+        l.dither_for(&zero),
+        vec![DITHER_FRACTION],
+        "before any fit: the ceiling"
+    );
+    let g0 = l.gains()[0].gain[(0, 0)];
+    let mut x: f64 = 0.0;
+    for t in 0..300u64 {
+        let d = 0.05 * crate::protocol::dither_normal(7, t, 0);
+        let w: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+        let next = 0.5 * x + g0 * x + d + 0.01 * w;
+        let _ = l.observe_dithered(
+            t,
+            &ScaledVec::from_plain(&[x]),
+            0,
+            &[d],
+            &ScaledVec::from_plain(&[next]),
+        );
+        x = next;
+    }
+    let want = DITHER_STATE_FRACTION * 0.05 * 0.75_f64.sqrt();
+    let got = l.dither_for(&zero)[0];
+    assert!(
+        (got - want).abs() < 0.1 * want,
+        "dither {got}, the true loop allows {want}"
+    );
+    // Through a loop that damps harder the same limit allows more.
+    let damped = l.dither_for(&DMatrix::from_element(1, 1, -0.5))[0];
+    assert!(
+        damped > 1.1 * got && damped <= DITHER_FRACTION,
+        "{damped} vs {got}"
+    );
+    // One gain: the gains' variety excited nothing.
+    let v = l.gain_variety_excitation().expect("rows")[0];
+    assert!(v < 1e-12 * want * want, "{v}");
+    // Rows under a second, far different gain: the feedback input now
+    // varies apart from the state by far more than the dither would add,
+    // and the dither is off.
+    let Decision::Apply(id) = l.issue(GainKind::Recovery, DMatrix::from_element(1, 1, -0.45), None)
+    else {
+        panic!("a gain issued");
+    };
+    for t in 300..600u64 {
+        let w: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+        let next = 0.05 * x + 0.05 * w;
+        let _ = l.observe_dithered(
+            t,
+            &ScaledVec::from_plain(&[x]),
+            id,
+            &[],
+            &ScaledVec::from_plain(&[next]),
+        );
+        x = next;
+    }
+    let v = l.gain_variety_excitation().expect("rows")[0];
+    assert!(v > DITHER_OFF_EXCITATION * want * want, "{v} vs {want}");
+    assert_eq!(l.dither_for(&zero), vec![0.0]);
 }
 
 /// Drives a subspace learner against `sys` (the dither applied as the

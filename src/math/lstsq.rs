@@ -294,6 +294,27 @@ impl OnlineLs {
             .all(|v| v.is_finite())
     }
 
+    /// Residual sum of squares of each output, in the units of the data
+    /// (`None` when one does not fit in f64, or the factorisation predates
+    /// the per-output sums).
+    pub fn residual_ss_per_output(&self) -> Option<Vec<f64>> {
+        if self.rss_out.len() != self.m {
+            return None;
+        }
+        let v: Vec<f64> = self
+            .rss_out
+            .iter()
+            .map(|v| {
+                if self.rows == 0 {
+                    0.0
+                } else {
+                    scale_pow2(*v, 2 * self.scale_exp)
+                }
+            })
+            .collect();
+        v.iter().all(|x| x.is_finite()).then_some(v)
+    }
+
     /// Residual variance per output, `rss / (m (rows - n))`, in the units of
     /// the data (`None` when it does not fit in f64 or there are no
     /// degrees of freedom).

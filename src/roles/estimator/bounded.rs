@@ -176,8 +176,19 @@ impl BoundedCore {
                 lim.input
             )
         };
+        let ceiling = l.limit_dither();
+        let dither = if ceiling.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; exploration dither at most {} per input ({:.0} % of each input limit), less where the fit predicts it would move the state past {:.0} % of a state limit, off where the gains' own variety already excites the input",
+                fmt_values(&ceiling),
+                100.0 * crate::learn::DITHER_FRACTION,
+                100.0 * crate::learn::DITHER_STATE_FRACTION
+            )
+        };
         format!(
-            "noise level {nf:.3e} per coordinate ({source}): episodes end past ||x|| = {:.3e} (peak bound {:.0e} x noise), recovered below ||x|| = {:.3e}; {limits}",
+            "noise level {nf:.3e} per coordinate ({source}): episodes end past ||x|| = {:.3e} (peak bound {:.0e} x noise), recovered below ||x|| = {:.3e}; {limits}{dither}",
             l.strategy().peak_bound * nf,
             l.strategy().peak_bound,
             l.recovery_level()
@@ -410,8 +421,40 @@ fn on_decision(core: &BoundedCore, g: &WireGain, counters: &mut Counters, msg: &
                 l.rows()
             ),
         ),
-        GainKind::Exploration => {}
+        GainKind::Exploration => {
+            if !g.dither_std.is_empty() {
+                log(
+                    "estimator",
+                    &format!(
+                        "exploration gain {} from step {} (episode {}), dither {} per input",
+                        g.id,
+                        g.apply_from,
+                        l.gains()
+                            .iter()
+                            .filter(|x| x.kind == GainKind::Exploration)
+                            .count()
+                            .saturating_sub(1),
+                        fmt_values(&g.dither_std)
+                    ),
+                );
+            }
+        }
     }
+}
+
+/// `[1.000e-1, 0]`: values as the logs print them.
+fn fmt_values(v: &[f64]) -> String {
+    let parts: Vec<String> = v
+        .iter()
+        .map(|x| {
+            if *x == 0.0 {
+                "0".into()
+            } else {
+                format!("{x:.3e}")
+            }
+        })
+        .collect();
+    format!("[{}]", parts.join(", "))
 }
 
 impl Restorable for BoundedCore {
