@@ -111,6 +111,7 @@ pub fn controller_main(args: ControllerArgs) -> i32 {
                 cfg.faults.controller_delay_us * 1000,
                 cfg.faults.controller_delay_every,
             )),
+            drop_every: cfg.faults.controller_drop_every,
             rt,
         };
         let report = run_controller(&opts)?;

@@ -35,7 +35,9 @@ pub struct LoopArgs {
     /// How processes wait for samples.
     #[arg(long, value_enum)]
     pub wait: Option<WaitStrategy>,
-    /// Input the plant applies when u(t) misses its deadline.
+    /// Input the plant applies when u(t) misses its deadline: `gain` (the
+    /// default) the controller's rule with the gain in force, computed by
+    /// the plant itself; `hold` the last input; `zero`.
     #[arg(long, value_enum)]
     pub miss_policy: Option<MissPolicy>,
     /// After the plant was descheduled past whole ticks: skip them (keep

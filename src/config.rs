@@ -5,7 +5,7 @@
 //! loop = "lab1"          # namespace of the loop's services
 //! rate_hz = 1000.0       # plant tick rate
 //! wait = "adaptive"      # spin | event | adaptive
-//! miss_policy = "hold"   # hold | zero: input used when u(t) misses its deadline
+//! miss_policy = "gain"   # gain | hold | zero: input used when u(t) misses its deadline
 //! overrun = "catch-up"   # catch-up | skip: after a stall past whole ticks
 //! rt = true              # plant and controller: mlockall + SCHED_FIFO (not for a busy-polling process)
 //! cpu_idle = "poll"      # poll | sleep: idle CPUs poll while the loop runs (PM QoS 0 us)
@@ -27,6 +27,7 @@
 //! [faults]               # deliberate faults, for testing the reports (off by default)
 //! controller_delay_us = 0     # the controller delays its input by this much...
 //! controller_delay_every = 0  # ...on every n-th state
+//! controller_drop_every = 0   # the controller drops the input of every n-th state (2: half)
 //!
 //! [system]               # the simulated plant; same keys as a system file
 //! a = [[...]]            # (or `system_file = "path.toml"` at top level)
@@ -93,6 +94,10 @@ pub enum MissPolicy {
     Hold,
     /// Apply u = 0.
     Zero,
+    /// Apply the controller's rule itself: `u = L x(t) + dither` with the
+    /// gain in force for the step (the plant keeps the estimator's gain
+    /// schedule; [`crate::fallback`]); u = 0 before the first gain.
+    Gain,
 }
 
 /// What the plant does after it was descheduled past whole ticks.
@@ -188,6 +193,10 @@ pub struct FaultSection {
     /// input of every `controller_delay_every`-th state (0: never).
     pub controller_delay_us: u64,
     pub controller_delay_every: u64,
+    /// The controller never publishes the input of every n-th state (2:
+    /// half of them; 0: none): the plant misses those steps and applies
+    /// its miss policy. The run's final input is never dropped.
+    pub controller_drop_every: u64,
 }
 
 /// The whole file.
@@ -238,7 +247,7 @@ impl Default for LoopConfig {
             domain: None,
             rate_hz: 1000.0,
             wait: WaitStrategy::Adaptive,
-            miss_policy: MissPolicy::Hold,
+            miss_policy: MissPolicy::Gain,
             overrun: Overrun::CatchUp,
             rt: true,
             cpu_idle: CpuIdle::Poll,

@@ -9,6 +9,7 @@ pub mod bridge;
 pub mod cli;
 pub mod clock;
 pub mod config;
+pub mod fallback;
 pub mod family;
 pub mod files;
 pub mod latency;

@@ -36,15 +36,17 @@ use std::time::{Duration, Instant};
 
 use crate::clock::{now_ns, set_timer_slack_ns, sleep_until_ns, spin_until_ns};
 use crate::config::{MissPolicy, Overrun};
+use crate::fallback::FallbackGains;
 use crate::latency::{Resolved, StepCounts, StepLatencies, StepLatencyReport};
 use crate::protocol::{
     Header, INPUT_FLAG_FINAL, INPUT_FLAG_LEARNED, InputMsg, LimitsMsg, MIN_PROTOCOL_VERSION,
-    PROTOCOL_VERSION, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP, StateMsg, TelemetryMsg, max_dims,
+    PROTOCOL_VERSION, STATE_FLAG_FALLBACK_INPUT, STATE_FLAG_MISSED_INPUT, STATE_FLAG_STOP,
+    StateMsg, TelemetryMsg, max_dims,
 };
 use crate::report::{LatencyHistogram, LatencySummary};
 use crate::transport::{
-    InputReader, LimitsWriter, Listener, Notifier, Publisher, Role, StateWriter, Transport,
-    TransportError,
+    GainReader, InputReader, LimitsWriter, Listener, Notifier, Publisher, Role, StateWriter,
+    Transport, TransportError,
 };
 use crate::wait::{InputAction, InputWaiter};
 
@@ -201,14 +203,14 @@ pub struct PlantConfig {
 }
 
 impl PlantConfig {
-    /// Protocol 2, miss policy `hold`, 60 s to connect, no step limit, a
+    /// Protocol 3, miss policy `gain`, 60 s to connect, no step limit, a
     /// controller and an estimator, silent on a signal.
     pub fn new(loop_name: &str, rate_hz: f64) -> Self {
         PlantConfig {
             loop_name: loop_name.to_string(),
             rate_hz,
             protocol: PROTOCOL_VERSION,
-            miss_policy: MissPolicy::Hold,
+            miss_policy: MissPolicy::Gain,
             overrun: Overrun::CatchUp,
             connect_timeout: Duration::from_secs(60),
             max_steps: None,
@@ -256,6 +258,11 @@ pub struct PlantRun {
     /// On time, late and censored steps (one per published state).
     pub counts: StepCounts,
     pub skipped_ticks: u64,
+    /// Missed steps (published or skipped) whose input the plant computed
+    /// itself under the gain in force (miss policy `gain`).
+    pub fallback_steps: u64,
+    /// Gain messages the fallback refused (wrong size, non-finite).
+    pub fallback_refused_gains: u64,
     pub rejected_inputs: u64,
     /// Inputs of earlier steps that matched no missed step, discarded.
     pub stale_inputs: u64,
@@ -429,7 +436,9 @@ pub fn overrun_ticks(overrun: Overrun, now: u64, tick: u64, period: u64) -> u64 
 }
 
 /// The miss policy's input after a step without `u(t)`: the last input
-/// (`hold`) or zero (`zero`).
+/// (`hold`) or zero (`zero`). (`gain` computes `L x` with the gain in
+/// force, [`crate::fallback::FallbackGains::input`]; without a schedule it
+/// holds.)
 pub fn apply_miss_policy(policy: MissPolicy, u: &mut [f64]) {
     if policy == MissPolicy::Zero {
         u.iter_mut().for_each(|v| *v = 0.0);
@@ -589,6 +598,8 @@ struct Ports {
     limits: Option<LimitsWriter>,
     telemetry: Option<Publisher<TelemetryMsg>>,
     input: InputReader,
+    /// The estimator's gains, for miss policy `gain`.
+    gains: Option<GainReader>,
     notifier: Notifier,
     listener: Listener,
 }
@@ -609,6 +620,11 @@ impl Ports {
                 None
             },
             input: transport.input_subscriber(Some(cfg.protocol))?,
+            gains: if cfg.miss_policy == MissPolicy::Gain {
+                Some(transport.gain_subscriber()?)
+            } else {
+                None
+            },
             notifier: transport.state_notifier()?,
             listener: transport.input_listener()?,
             transport,
@@ -661,6 +677,8 @@ impl Accounts {
                 deadline_misses: 0,
                 counts: StepCounts::default(),
                 skipped_ticks: 0,
+                fallback_steps: 0,
+                fallback_refused_gains: 0,
                 rejected_inputs: 0,
                 stale_inputs: 0,
                 step_latency: StepLatencyReport::default(),
@@ -693,6 +711,10 @@ struct Ticker {
     applied: u64,
     /// The last step had no input in time (the next state says so).
     missed: bool,
+    /// ... and the plant applied the gain in force itself (`applied`).
+    fell_back: bool,
+    /// Miss policy `gain`: the gain schedule.
+    fallback: Option<FallbackGains>,
     controller_gone_since: Option<Instant>,
 }
 
@@ -715,8 +737,10 @@ impl Ticker {
                 count: passed,
             });
             apply_miss_policy(cfg.miss_policy, &mut self.u);
+            self.take_gains(ports, acct)?;
             for i in 0..passed {
                 let due = self.t0 + (self.tick_index + i) * self.period;
+                self.fallback_input(cfg, acct);
                 self.act(plant, due, StepInput::Skipped)?;
             }
             self.tick_index += passed;
@@ -755,10 +779,10 @@ impl Ticker {
     ) -> Result<u64, PlantApiError> {
         let (p, r) = self.dims;
         let pub_ts = now_ns();
-        let flags = if self.missed {
-            STATE_FLAG_MISSED_INPUT
-        } else {
-            0
+        let flags = match (self.missed, self.fell_back) {
+            (false, _) => 0,
+            (true, false) => STATE_FLAG_MISSED_INPUT,
+            (true, true) => STATE_FLAG_MISSED_INPUT | STATE_FLAG_FALLBACK_INPUT,
         };
         let mut msg = StateMsg::new(
             Header::with_version(cfg.protocol, p, r, self.step, pub_ts, flags),
@@ -808,6 +832,7 @@ impl Ticker {
                 self.u.copy_from_slice(&m.u[..self.dims.1]);
                 self.applied = m.gain_id;
                 self.missed = false;
+                self.fell_back = false;
                 StepInput::OnTime {
                     gain_id: m.gain_id,
                     episode: m.episode,
@@ -823,11 +848,40 @@ impl Ticker {
                     acct.steps.late_input(step, arrival, &mut acct.resolved);
                 }
                 apply_miss_policy(cfg.miss_policy, &mut self.u);
-                self.applied = 0;
+                self.applied = self.fallback_input(cfg, acct).unwrap_or(0);
+                self.fell_back = self.applied != 0;
                 self.missed = true;
                 StepInput::Missed
             }
         }
+    }
+
+    /// Miss policy `gain`: the input of this step computed by the plant
+    /// itself, `L x + dither` with the gain in force (zero before the
+    /// first), into `self.u`; returns the gain's id. `None` (and `u`
+    /// untouched) under the other policies.
+    fn fallback_input(&mut self, cfg: &PlantConfig, acct: &mut Accounts) -> Option<u64> {
+        let f = self.fallback.as_mut()?;
+        let id = f.input(self.step, &self.x, &cfg.limits, &mut self.u);
+        if id.is_some() {
+            acct.run.fallback_steps += 1;
+        }
+        id
+    }
+
+    /// Miss policy `gain`: takes every gain the estimator published since
+    /// the last tick into the schedule (off the step's critical path).
+    fn take_gains(&mut self, ports: &Ports, acct: &mut Accounts) -> Result<(), PlantApiError> {
+        let (Some(reader), Some(f)) = (&ports.gains, self.fallback.as_mut()) else {
+            return Ok(());
+        };
+        while let Some(g) = reader.receive()? {
+            // A refused gain is counted (`fallback_refused_gains`); the
+            // controller refuses and reports the same message.
+            let _ = f.on_gain(&g);
+        }
+        acct.run.fallback_refused_gains = f.refused;
+        Ok(())
     }
 
     /// Steps the plant with the input decided.
@@ -895,8 +949,13 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         u: vec![0.0; r],
         applied: 0,
         missed: false,
+        fell_back: false,
+        fallback: None,
         controller_gone_since: None,
     };
+    if cfg.miss_policy == MissPolicy::Gain {
+        s.fallback = Some(FallbackGains::new(p, r, s.session));
+    }
     acct.run.session = s.session;
     acct.run.start_ns = s.t0;
     if let (Some(w), Some(mut m)) = (&ports.limits, limits) {
@@ -918,8 +977,14 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         if s.controller_gone(&inputs, &ports, cfg) {
             break PlantOutcome::ControllerGone;
         }
+        if inputs.on_time().is_none() {
+            // A miss: the fallback needs every gain published by now (the
+            // one due at this step came while the plant waited).
+            s.take_gains(&ports, &mut acct)?;
+        }
         let input = s.decide_input(&inputs, (pub_ts, deadline), cfg, &mut acct);
         s.act(plant, pub_ts, input)?;
+        s.take_gains(&ports, &mut acct)?;
         send_telemetry(&ports, cfg.protocol, s.dims, s.session, &mut acct)?;
         if let Some(code) = plant.terminated(&s.x) {
             break PlantOutcome::Terminated { code };

@@ -75,6 +75,13 @@ pub const INPUT_FLAG_LEARNED: u32 = 4;
 /// StateMsg flag: the input of the previous step missed its deadline (the
 /// plant applied its miss policy instead).
 pub const STATE_FLAG_MISSED_INPUT: u32 = 2;
+/// StateMsg flag, with [`STATE_FLAG_MISSED_INPUT`]: the missed input was
+/// replaced by the plant itself with the controller's rule under the gain
+/// in force for that step (`u = L x + dither`, clipped to the plant's
+/// input limits; miss policy `gain`), and `applied_gain_id` names that
+/// gain. (Before the first gain is in force a miss applies `u = 0`,
+/// unflagged.) The estimator fits such a pair like any other.
+pub const STATE_FLAG_FALLBACK_INPUT: u32 = 8;
 /// StateMsg flag, with [`STATE_FLAG_STOP`]: the plant ended the run
 /// itself (it fell, it left its limits, its episode terminated). The run's
 /// outcome is `plant_terminated`, never `stabilized`. The reason is the
@@ -957,6 +964,11 @@ mod tests {
         assert_eq!(dither_normal(3, 10, 0), -dither_normal(3, 11, 0));
         assert_ne!(dither_normal(3, 10, 0), dither_normal(4, 10, 0));
         assert_ne!(dither_normal(3, 10, 0), dither_normal(3, 10, 1));
+        // The reference values docs/PROTOCOL.md gives for other languages
+        // (the Python package's fallback computes the same).
+        assert!((dither_normal(3, 10, 0) - 1.375247503789111).abs() < 1e-14);
+        assert!((dither_normal(3, 11, 0) + 1.375247503789111).abs() < 1e-14);
+        assert!((dither_normal(17, 5, 1) - 1.0888978633720496).abs() < 1e-14);
         let n = 40_000;
         let v: Vec<f64> = (0..n).map(|s| dither_normal(17, s, 0)).collect();
         let mean = v.iter().sum::<f64>() / n as f64;

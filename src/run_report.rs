@@ -163,6 +163,11 @@ pub struct RunReport {
     pub controller_compute_ns: LatencySummary,
     /// Ticks the plant skipped after stalls (`--overrun skip`).
     pub skipped_ticks: u64,
+    /// Missed steps the plant served itself with the gain in force
+    /// (`--miss-policy gain`): the built-in plant's count (skipped ticks
+    /// included), else the states an external plant flagged so.
+    #[serde(default)]
+    pub fallback_steps: u64,
     pub tick_jitter_ns: LatencySummary,
     /// Last exploration sample x(S + k n) published -> learned gain
     /// published (in shared memory, ready for the controller's next state).
@@ -402,6 +407,7 @@ impl RunReport {
         self.step_latency = p.step_latency;
         self.latency_source = "plant".into();
         self.skipped_ticks = p.skipped_ticks;
+        self.fallback_steps = p.fallback_steps;
         self.tick_jitter_ns = p.tick_jitter_ns;
         self.norm_at_switch = p.norm_at_switch;
         self.settled_rms_norm = p.settled_rms_norm;
@@ -413,6 +419,7 @@ impl RunReport {
 
     /// An external plant: its steps, decay and timing as the estimator saw them.
     fn take_external_plant(&mut self, e: &EstimatorReport) {
+        self.fallback_steps = e.fallback_pairs;
         self.steps = e.samples.saturating_sub(1);
         self.norm_at_switch = e.norm_at_switch;
         self.settled_rms_norm = e.settled_rms_norm;
@@ -606,8 +613,17 @@ impl RunReport {
     fn render_timing(&self, s: &mut String) {
         let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "steps: {}   deadline misses: {}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
-            self.steps, self.deadline_misses, self.lost_samples, self.off_schedule_pairs, self.used_rows
+            "steps: {}   deadline misses: {}{}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
+            self.steps,
+            self.deadline_misses,
+            if self.fallback_steps > 0 {
+                format!(" ({} served by the plant's fallback gain)", self.fallback_steps)
+            } else {
+                String::new()
+            },
+            self.lost_samples,
+            self.off_schedule_pairs,
+            self.used_rows
         ));
         let c = self.step_latency.counts;
         match self.latency_source.as_str() {

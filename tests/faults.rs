@@ -201,10 +201,17 @@ fn a_killed_controller_is_replaced_and_picks_up_the_current_gain() {
     // The restarted controller applied the exploration gain of the running
     // episode from its first state on (from the gain history), never none.
     assert_eq!(c["steps_without_gain"], 0, "{c}");
+    // With no controller, the plant closed the loop itself with the gain
+    // in force (miss policy `gain`, the default), flagged those states,
+    // and the estimator fitted them.
+    assert!(
+        p["fallback_steps"].as_u64().unwrap() >= 10,
+        "the plant served the missing inputs: {p}"
+    );
     let e = l.report("estimator", 0);
     assert!(
-        e["off_schedule_pairs"].as_u64().unwrap() >= 10,
-        "pairs without a scheduled input are not fitted"
+        e["fallback_pairs"].as_u64().unwrap() >= 10,
+        "the fallback's pairs are counted: {e}"
     );
     assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
 }

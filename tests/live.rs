@@ -564,3 +564,60 @@ fn adaptive_and_spin_runs_learn_a_stabilizing_gain_too() {
         assert_every_step_counted(&v);
     }
 }
+
+/// `stabilizer run --json` with the default learner, on `system` (a file
+/// of examples/systems), `--miss-policy policy`, and the controller
+/// dropping every second input when `drop`.
+fn run_lossy(system: &str, policy: &str, drop: bool, dir: &std::path::Path) -> (Value, String) {
+    let cfg = dir.join(format!("drop-{drop}.toml"));
+    let faults = if drop {
+        "[faults]\ncontroller_drop_every = 2\n"
+    } else {
+        ""
+    };
+    std::fs::write(&cfg, faults).unwrap();
+    let sys = format!("{}/examples/systems/{system}", env!("CARGO_MANIFEST_DIR"));
+    let name = unique("lossy");
+    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+        .args(["run", "--json", "--loop", &name, "--system", &sys])
+        .args(["--config", cfg.to_str().unwrap(), "--miss-policy", policy])
+        .args(["--wait", "event", "--seed", "4"])
+        .output()
+        .expect("stabilizer run starts");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
+    (v, stderr)
+}
+
+#[test]
+fn with_miss_policy_gain_half_the_inputs_lost_change_nothing_and_hold_lets_the_chain_diverge() {
+    // The 5-state chain (every mode at 1.1, the input four stages from the
+    // first): the controller drops every second input. Under `gain` the
+    // plant applies the gain in force itself on each miss, and the run is
+    // the run without drops: the same learning, the same peak. Under
+    // `hold` the held inputs are open-loop time, and the chain diverges.
+    let dir = tempfile::tempdir().unwrap();
+    let (clean, e0) = run_lossy("chain5.toml", "gain", false, dir.path());
+    let (lossy, e1) = run_lossy("chain5.toml", "gain", true, dir.path());
+    assert_eq!(clean["verdict"], "stabilized", "{e0}");
+    assert_eq!(lossy["verdict"], "stabilized", "{e1}");
+    let steps = lossy["steps"].as_u64().unwrap();
+    let misses = lossy["deadline_misses"].as_u64().unwrap();
+    assert!(misses >= steps * 45 / 100, "{misses} of {steps}");
+    // Every miss after the first gain was served by the plant, and the
+    // estimator fitted those pairs (it sees the gain and the flag).
+    let served = lossy["fallback_steps"].as_u64().unwrap();
+    assert!(served + 12 >= misses, "{served} of {misses} misses served");
+    assert!(lossy["estimator"]["fallback_pairs"].as_u64().unwrap() + 12 >= misses);
+    let peak = |v: &Value| v["estimator"]["peak_norm"].as_f64().unwrap();
+    assert!(
+        peak(&lossy) <= 1.5 * peak(&clean),
+        "peak {} with drops, {} without",
+        peak(&lossy),
+        peak(&clean)
+    );
+    let (held, e2) = run_lossy("chain5.toml", "hold", true, dir.path());
+    assert_ne!(held["verdict"], "stabilized", "{e2}");
+    assert_eq!(held["fallback_steps"], 0);
+}

@@ -38,6 +38,7 @@ import iceoryx2 as iox2
 
 from . import ipc
 from . import protocol as wire
+from .fallback import FallbackGains
 from .latency import Resolved, StepLatencies
 
 ArrayLike = npt.ArrayLike
@@ -153,6 +154,10 @@ class RunSummary:
     late: int = 0
     censored: int = 0
     skipped_ticks: int = 0
+    #: Missed steps whose input the plant computed itself under the gain
+    #: in force (``miss_policy="gain"``), and gain messages it refused.
+    fallback_steps: int = 0
+    fallback_refused_gains: int = 0
     rejected_inputs: int = 0
     stale_inputs: int = 0
     steps_with_learned_gain: int = 0
@@ -293,7 +298,7 @@ class _Input:
 class _Loop:
     """The ports of one loop (kept together so they are released together)."""
 
-    def __init__(self, loop: str, protocol_version: int, p: int, domain: Optional[str] = None, limit_values: int = 0) -> None:
+    def __init__(self, loop: str, protocol_version: int, p: int, domain: Optional[str] = None, limit_values: int = 0, gains: bool = False) -> None:
         names = wire.ServiceNames.of(loop)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         # The loop's iceoryx2 place: this user's root path and prefix, as the
@@ -345,6 +350,11 @@ class _Loop:
                 f"another plant is already running on loop `{loop}` (service `{state_name}` allows one publisher): stop it first or use another loop name ({e!r})"
             ) from e
         self.input_sub = self.input_svc.subscriber_builder().create()
+        #: Miss policy ``gain``: the estimator's gains (the controller's schedule).
+        self.gain_sub = None
+        if gains:
+            self.gain_svc = _open_pubsub(self.node, names.gain, values, s["gain"], wire.GainHeader)
+            self.gain_sub = self.gain_svc.subscriber_builder().create()
         self.telemetry_pub = self.telemetry_svc.publisher_builder().create() if protocol_version >= 2 else None
         state_evt = _retry_interrupted(self.node, lambda: self.node.service_builder(iox2.ServiceName.new(names.state_event)).event().open_or_create())
         input_evt = _retry_interrupted(self.node, lambda: self.node.service_builder(iox2.ServiceName.new(names.input_event)).event().open_or_create())
@@ -382,7 +392,7 @@ def run(
     rate_hz: float = 400.0,
     loop: str = "default",
     *,
-    miss_policy: str = "hold",
+    miss_policy: str = "gain",
     connect_timeout: float = 30.0,
     max_steps: Optional[int] = None,
     protocol_version: int = wire.PROTOCOL_VERSION,
@@ -406,14 +416,17 @@ def run(
     the default one); the loop's iceoryx2 files are this user's own
     (:mod:`stabilizer_plant.ipc`).
     ``miss_policy``: the input applied after a deadline miss, ``hold`` (the
-    last input) or ``zero``. ``max_steps``: stop (with a STOP state) after
+    last input), ``zero``, or ``gain``: the controller's rule computed here,
+    ``u = L x + dither`` with the gain in force for the step (the plant
+    keeps the estimator's gain schedule; :mod:`stabilizer_plant.fallback`),
+    so a missed step is not open loop and its pair is still fitted. ``max_steps``: stop (with a STOP state) after
     this many steps regardless. ``protocol_version`` 1 sends no telemetry
     (only for testing old plants). Raises :class:`PlantError` when the
     plant cannot start or returns a state of the wrong shape.
     """
     p, r = int(plant.p), int(plant.r)
-    if miss_policy not in ("hold", "zero"):
-        raise PlantError(f"miss_policy {miss_policy!r} is unknown: use 'hold' or 'zero'")
+    if miss_policy not in ("hold", "zero", "gain"):
+        raise PlantError(f"miss_policy {miss_policy!r} is unknown: use 'gain', 'hold' or 'zero'")
     if not (wire.MIN_PROTOCOL_VERSION <= protocol_version <= wire.PROTOCOL_VERSION):
         raise PlantError(f"protocol_version {protocol_version} is not spoken: use {wire.MIN_PROTOCOL_VERSION} to {wire.PROTOCOL_VERSION}")
     max_p, max_r = wire.max_dims(protocol_version)
@@ -426,7 +439,7 @@ def run(
         raise PlantError(f"rate_hz {rate_hz} must be a positive number of ticks per second")
     limits = _limits(state_limits, input_limits, p, r, protocol_version)
     log = _log if verbose else (lambda _m: None)
-    ports = _Loop(loop, protocol_version, p, domain, limit_values=0 if limits is None else p + r)
+    ports = _Loop(loop, protocol_version, p, domain, limit_values=0 if limits is None else p + r, gains=miss_policy == "gain")
 
     log(f"loop `{loop}` (p = {p}, r = {r}): waiting for a controller and an estimator (start `stabilizer run --plant external --loop {loop}`)")
     give_up = time.monotonic() + connect_timeout
@@ -449,6 +462,31 @@ def run(
     u = np.zeros(r)
     applied_gain_id = 0
     missed_prev = False
+    fell_back = False
+    fallback = FallbackGains(p, r, session) if miss_policy == "gain" else None
+    input_limits = None if limits is None else np.asarray(limits[p:], dtype=float)
+
+    def take_gains() -> None:
+        """Every gain published since the last call into the fallback's schedule."""
+        if fallback is None or ports.gain_sub is None:
+            return
+        sample = ports.gain_sub.receive()
+        while sample is not None:
+            head = wire.GainHeader.from_buffer_copy(sample.user_header().contents)
+            n = min(int(sample.header.number_of_elements), wire.MAX_STATES * wire.MAX_INPUTS + wire.MAX_INPUTS)
+            values = list((ctypes.c_double * n).from_address(sample.payload_ptr)) if n else []
+            sample = ports.gain_sub.receive()
+            fallback.on_gain(int(head.gain_id), int(head.session), int(head.header.step), int(head.header.p), int(head.header.r), values)
+        summary.fallback_refused_gains = fallback.refused
+
+    def miss_input(at: int) -> Optional[int]:
+        """Miss policy ``gain``: the input of step ``at`` computed here (into ``u``)."""
+        if fallback is None:
+            return None
+        gid = fallback.input(at, x, input_limits, u)
+        if gid is not None:
+            summary.fallback_steps += 1
+        return gid
     steps = StepLatencies()
     resolved: List[Resolved] = []
     summary = RunSummary("finished", 0, session)
@@ -531,8 +569,10 @@ def run(
             # and keep the grid (overrun policy `skip`, counted).
             if miss_policy == "zero":
                 u[:] = 0.0
+            take_gains()
             try:
                 for _ in range(passed):
+                    miss_input(step)
                     x = _state_vector(plant.step(u.copy()), p, step)
                     step += 1
             except Terminated as t:
@@ -549,7 +589,10 @@ def run(
             break
         while time.monotonic_ns() < tick:
             pass
-        pub_ts = publish_state(step, wire.STATE_FLAG_MISSED_INPUT if missed_prev else 0, x)
+        flags = 0
+        if missed_prev:
+            flags = wire.STATE_FLAG_MISSED_INPUT | (wire.STATE_FLAG_FALLBACK_INPUT if fell_back else 0)
+        pub_ts = publish_state(step, flags, x)
         deadline = tick + deadline_offset
         got: Optional[_Input] = None
         late_arrival: Optional[int] = None
@@ -611,7 +654,9 @@ def run(
                 steps.late_input(step, late_arrival, resolved)
             if miss_policy == "zero":
                 u[:] = 0.0
-            applied_gain_id = 0
+            take_gains()  # the gain due now came while this step waited
+            applied_gain_id = miss_input(step) or 0
+            fell_back = applied_gain_id != 0
             missed_prev = True
         publish_telemetry()
         try:
@@ -621,6 +666,7 @@ def run(
             step += 1
             break
         step += 1
+        take_gains()
         n = float(np.linalg.norm(x))
         if math.isfinite(n):
             summary.peak_norm = max(summary.peak_norm, n)

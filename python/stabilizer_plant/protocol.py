@@ -43,6 +43,10 @@ STATE_FLAG_MISSED_INPUT = 2
 #: StateMsg flag, with STOP: the plant ended the run itself (it fell, it
 #: left its limits); the reason code sits in bits 16..32 of the flags.
 STATE_FLAG_TERMINATED = 4
+#: StateMsg flag, with MISSED_INPUT: the plant replaced the missed input
+#: itself with the gain in force for that step (miss policy ``gain``,
+#: ``u = L x + dither``); ``applied_gain_id`` names the gain (0: none yet).
+STATE_FLAG_FALLBACK_INPUT = 8
 TERMINATION_CODE_SHIFT = 16
 
 

@@ -194,3 +194,38 @@ def test_a_64_state_plant_through_the_package_is_stabilized(service) -> None:
     gain = np.array(v["estimator"]["learned_gain"], dtype=float)
     assert max(abs(np.linalg.eigvals(a + b @ gain))) < 1.0
     assert_every_step_counted(v)
+
+
+def test_with_miss_policy_gain_half_the_inputs_lost_still_close_the_loop(service, tmp_path) -> None:
+    # The controller drops every second input on purpose ([faults]); the
+    # plant applies L x (+ dither) with the gain in force itself, flags it,
+    # and the estimator fits those pairs: the run learns and stabilizes as
+    # if nothing was lost.
+    cfg = tmp_path / "drop.toml"
+    cfg.write_text("[faults]\ncontroller_drop_every = 2\n")
+    svc = service(["--config", str(cfg), "--exploration", "bounded"])
+    plant = LinearPlant(A, B, noise_std=0.01, seed=3)
+    summary = run(plant, rate_hz=400, loop=svc.loop, verbose=False, miss_policy="gain")
+    v, err = svc.finish()
+    assert summary.finished and v["outcome"] == "finished", err
+    assert v["stabilized"] is True, err
+    # About half the steps missed, nearly all served by the fallback (the
+    # first few, before any gain, were u = 0).
+    assert summary.deadline_misses >= 0.45 * summary.steps, summary
+    assert summary.fallback_steps >= summary.deadline_misses - 20, summary
+    assert summary.fallback_refused_gains == 0
+    # The service counted the flagged states, and fitted their pairs.
+    # (A tick the plant was descheduled past is stepped unpublished, and
+    # the state after it follows a gap: neither is a pair.)
+    assert v["fallback_steps"] == v["estimator"]["fallback_pairs"]
+    assert v["fallback_steps"] >= summary.fallback_steps - 2 * summary.skipped_ticks - 5, (v["fallback_steps"], summary)
+    assert v["estimator"]["off_schedule_pairs"] <= 20, err
+
+
+def test_the_dither_is_the_protocols_reference_numbers() -> None:
+    # docs/PROTOCOL.md's reference values, the same as the Rust ones.
+    from stabilizer_plant.fallback import dither_normal
+
+    assert abs(dither_normal(3, 10, 0) - 1.375247503789111) < 1e-14
+    assert abs(dither_normal(3, 11, 0) + 1.375247503789111) < 1e-14
+    assert abs(dither_normal(17, 5, 1) - 1.0888978633720496) < 1e-14

@@ -160,6 +160,9 @@ pub struct ControllerOptions {
     pub input_limits: Vec<f64>,
     /// Fault injection: delay the input of every `.1`-th state by `.0` ns.
     pub inject_delay: Option<(u64, u64)>,
+    /// Fault injection: never publish the input of every n-th state (0:
+    /// none; the final input always goes out).
+    pub drop_every: u64,
     /// What `--rt` set up (applied before the loop started).
     pub rt: Option<crate::clock::RtSetup>,
 }
@@ -179,6 +182,9 @@ pub struct ControllerReport {
     #[serde(default)]
     pub limits_source: String,
     pub steps: u64,
+    /// Inputs deliberately not published (`[faults] controller_drop_every`).
+    #[serde(default)]
+    pub dropped_inputs: u64,
     /// States answered with u = 0 because no gain applied yet.
     pub steps_without_gain: u64,
     /// Older states skipped because a newer one was already waiting.
@@ -944,7 +950,15 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             }
         }
         let ts = now_ns();
-        c.ports.send(&reply, ts, opts.wait)?;
+        let dropped = opts.drop_every > 0
+            && reply.step % opts.drop_every == opts.drop_every - 1
+            && reply.flags & crate::protocol::INPUT_FLAG_FINAL == 0;
+        if dropped {
+            // Deliberately lost (the `[faults]` config section).
+            c.report.dropped_inputs += 1;
+        } else {
+            c.ports.send(&reply, ts, opts.wait)?;
+        }
         compute.record(ts - recv);
         c.core.recycle(reply);
         c.ports.poll_gains(&mut c.core, &mut c.rejects)?;

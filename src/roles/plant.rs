@@ -86,6 +86,10 @@ pub struct PlantReport {
     /// the miss policy's input, not published.
     #[serde(default)]
     pub skipped_ticks: u64,
+    /// Missed steps whose input the plant computed itself under the gain
+    /// in force (`--miss-policy gain`; published and skipped ones).
+    #[serde(default)]
+    pub fallback_steps: u64,
     /// Actual minus scheduled tick time.
     pub tick_jitter_ns: LatencySummary,
     /// Inputs for an earlier step that matched no missed step (duplicates),
@@ -326,6 +330,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         step_latency: run.step_latency,
         latency_cdf: run.latency_cdf,
         skipped_ticks: run.skipped_ticks,
+        fallback_steps: run.fallback_steps,
         tick_jitter_ns: run.tick_jitter_ns,
         stale_inputs: run.stale_inputs,
         rejected_inputs: run.rejected_inputs,

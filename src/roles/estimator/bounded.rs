@@ -29,7 +29,8 @@ use crate::learn::{BoundedLearner, Decision, GainKind, Phase, Strategy};
 use crate::math::scaled::ScaledVec;
 use crate::outcome::Outcome;
 use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_MISSED_INPUT, StateMsg,
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_FALLBACK_INPUT, STATE_FLAG_MISSED_INPUT,
+    StateMsg,
 };
 use crate::report::matrix_rows;
 use crate::roles::{RateLimitedLog, RoleError, log};
@@ -612,7 +613,13 @@ impl EstimatorCore for BoundedCore {
                     .last
                     .as_ref()
                     .map_or_else(|| msg.x[..p].to_vec(), |l| l.x.clone());
-                let missed = msg.header.flags & STATE_FLAG_MISSED_INPUT != 0;
+                // A missed input the plant replaced with the gain in force
+                // (miss policy `gain`) is that gain's input: fitted.
+                let fell_back = msg.header.flags & STATE_FLAG_FALLBACK_INPUT != 0;
+                let missed = msg.header.flags & STATE_FLAG_MISSED_INPUT != 0 && !fell_back;
+                if fell_back {
+                    c.fallback_pairs += 1;
+                }
                 let applied = msg.applied_gain_id;
                 let (used, decided) = self.on_pair(s - 1, &pv, applied, missed, &msg.x[..p]);
                 pair = Some(match used {

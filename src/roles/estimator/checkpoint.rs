@@ -246,6 +246,7 @@ fn check_counters(c: &Counters) -> Result<(), RestoreError> {
         ("lost_samples", c.lost_samples),
         ("out_of_order", c.out_of_order),
         ("off_schedule_pairs", c.off_schedule_pairs),
+        ("fallback_pairs", c.fallback_pairs),
         ("rejected_states", c.rejected_states),
         ("plant_silences", c.plant_silences),
         ("plant_restarts", c.plant_restarts),

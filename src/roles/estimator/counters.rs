@@ -13,6 +13,11 @@ pub struct Counters {
     pub lost_samples: u64,
     pub out_of_order: u64,
     pub off_schedule_pairs: u64,
+    /// States whose previous input missed its deadline and was the
+    /// plant's own fallback under a gain (`STATE_FLAG_FALLBACK_INPUT`):
+    /// fitted like any other pair.
+    #[serde(default)]
+    pub fallback_pairs: u64,
     pub rejected_states: u64,
     pub plant_silences: u64,
     pub plant_restarts: u64,

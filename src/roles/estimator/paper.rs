@@ -31,7 +31,8 @@ use crate::clock::now_ns;
 use crate::math::scaled::ScaledVec;
 use crate::outcome::Outcome;
 use crate::protocol::{
-    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_MISSED_INPUT, StateMsg,
+    GAIN_KIND_EXPLORATION, GAIN_KIND_LEARNED, STATE_FLAG_FALLBACK_INPUT, STATE_FLAG_MISSED_INPUT,
+    StateMsg,
 };
 use crate::report::matrix_rows;
 use crate::roles::{RateLimitedLog, RoleError, log};
@@ -445,9 +446,12 @@ impl PaperCore {
                     // The pair (x(ps), x(ps + 1)): fitted only if u(ps) was the scheduled gain.
                     let episode = t / self.n;
                     let expected = self.session.first_id + episode;
+                    // A missed input the plant replaced with the scheduled
+                    // gain itself (miss policy `gain`) is that gain's input.
+                    let fell_back = msg.header.flags & STATE_FLAG_FALLBACK_INPUT != 0;
                     pair = Some(
                         if msg.applied_gain_id != expected
-                            || msg.header.flags & STATE_FLAG_MISSED_INPUT != 0
+                            || (msg.header.flags & STATE_FLAG_MISSED_INPUT != 0 && !fell_back)
                         {
                             PaperPair::OffSchedule {
                                 episode,
@@ -698,6 +702,9 @@ impl EstimatorCore for PaperCore {
                         s - 1
                     ),
                 );
+            }
+            Arrival::Next if msg.header.flags & STATE_FLAG_FALLBACK_INPUT != 0 => {
+                c.fallback_pairs += 1;
             }
             Arrival::First | Arrival::Next => {}
         }
