@@ -192,6 +192,12 @@ pub struct RunReport {
     pub exploration_rms_norm: Option<f64>,
     pub steps_to_settle: Option<u64>,
     pub lost_samples: u64,
+    /// Of `lost_samples`, the states the plant published that the
+    /// estimator never received (the rest are ticks the plant skipped
+    /// unpublished after a stall, `skipped_ticks`): 0 unless a subscriber
+    /// buffer overflowed or samples were lost on the way (a bridge).
+    #[serde(default)]
+    pub lost_in_transport: u64,
     pub off_schedule_pairs: u64,
     pub used_rows: Vec<usize>,
     /// CPU time / wall time of each process.
@@ -359,6 +365,7 @@ impl RunReport {
         if let Some(c) = &controller {
             rep.take_controller(c, estimator.as_ref());
         }
+        rep.lost_in_transport = rep.lost_samples.saturating_sub(rep.skipped_ticks);
         rep.settle = estimator.as_ref().and_then(|e| e.settle.clone());
         let codes = &parts.exit_codes;
         rep.outcome = run_outcome(&RunEnds {
@@ -613,7 +620,7 @@ impl RunReport {
     fn render_timing(&self, s: &mut String) {
         let ns = |v: Option<u64>| v.map(crate::report::fmt_ns).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "steps: {}   deadline misses: {}{}   lost samples: {}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
+            "steps: {}   deadline misses: {}{}   lost samples: {}{}   pairs off schedule: {}   rows fitted per episode: {:?}\n",
             self.steps,
             self.deadline_misses,
             if self.fallback_steps > 0 {
@@ -622,6 +629,15 @@ impl RunReport {
                 String::new()
             },
             self.lost_samples,
+            if self.lost_samples > 0 {
+                format!(
+                    " ({} ticks the plant skipped unpublished after stalls, {} published but never received)",
+                    self.lost_samples - self.lost_in_transport,
+                    self.lost_in_transport
+                )
+            } else {
+                String::new()
+            },
             self.off_schedule_pairs,
             self.used_rows
         ));

@@ -137,6 +137,12 @@ fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     );
     assert!(ba["counters"]["inputs_forwarded"].as_u64().unwrap() + misses >= steps);
     assert_eq!(ba["counters"]["dropped_malformed"], 0);
+    // The gains reach the plant's host too (reliably), for its fallback:
+    // every gain the estimator sent (the exploration episodes, the learned
+    // one) was published on both sides.
+    let gains = bb["counters"]["gains_forwarded"].as_u64().unwrap();
+    assert!(gains >= 2, "{bb}");
+    assert_eq!(ba["counters"]["gains_forwarded"].as_u64().unwrap(), gains, "{ba}");
     let away = ba["hops"]["away_ns"]["count"].as_u64().unwrap();
     assert!(away * 10 >= steps * 9, "{away} answered states timed");
     assert!(ba["hops"]["network_ns"]["count"].as_u64().unwrap() * 10 >= steps * 9);

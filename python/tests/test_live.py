@@ -153,6 +153,11 @@ def test_a_plant_suspended_and_resumed_goes_on_to_the_end_of_the_run(service, tm
     assert s["outcome"] == "finished" and s["finished"], s
     assert v["outcome"] == "finished" and v["stabilized"] is True, err
     assert v["estimator"]["plant_restarts"] == 0, v["estimator"]
+    # Every state the estimator lacks is a tick the plant skipped while it
+    # was stopped (stepped unpublished, under the gain in force): none was
+    # published and then lost.
+    assert v["lost_in_transport"] == 0, (v["lost_samples"], v["skipped_ticks"], err)
+    assert v["skipped_ticks"] == s["skipped_ticks"] > 0, s
 
 
 def test_no_service_is_a_clear_error_within_the_timeout() -> None:

@@ -11,6 +11,10 @@ pub struct BridgeCounters {
     pub telemetry_forwarded: u64,
     /// Inputs forwarded (plant side: zenoh -> local; service side: local -> zenoh).
     pub inputs_forwarded: u64,
+    /// Gains forwarded (service side: local -> zenoh; plant side: zenoh ->
+    /// local), for the plant's miss policy `gain`.
+    #[serde(default)]
+    pub gains_forwarded: u64,
     /// Samples not forwarded: wrong size or invalid payload from zenoh, a
     /// failed send, or (plant side) states put while no service-side bridge
     /// was there to receive them.

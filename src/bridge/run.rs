@@ -12,7 +12,7 @@ use zenoh::sample::SampleKind;
 
 use super::{BridgeError, BridgeOptions, BridgeReport, Side, key, liveliness_key};
 use crate::clock::now_ns;
-use crate::protocol::{InputMsg, StateMsg, TelemetryMsg};
+use crate::protocol::{GainMsg, InputMsg, StateMsg, TelemetryMsg};
 use crate::report::LatencyHistogram;
 use crate::transport::{STATE_BUFFER, Transport};
 
@@ -247,8 +247,30 @@ fn put_publisher<'a>(
         .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
 }
 
-/// Plant side: local state/telemetry -> zenoh (this thread), zenoh input ->
-/// local (a second thread with its own node).
+/// The gains' publisher: rare samples the plant's fallback needs, so
+/// reliable and blocking rather than dropped under congestion.
+fn gain_put_publisher<'a>(
+    session: &'a zenoh::Session,
+    k: String,
+) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
+    session
+        .declare_publisher(k.clone())
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::InteractiveHigh)
+        .wait()
+        .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
+}
+
+/// What the plant side's downlink thread publishes locally.
+enum Down {
+    /// An input's bytes, the remote turnaround attached, its arrival time.
+    Input(Vec<u8>, Option<u64>, u64),
+    /// A gain's bytes.
+    Gain(Vec<u8>),
+}
+
+/// Plant side: local state/telemetry -> zenoh (this thread), zenoh input
+/// and gain -> local (a second thread with its own node).
 fn plant_side(
     opts: &BridgeOptions,
     session: &zenoh::Session,
@@ -329,8 +351,15 @@ fn start_input_path(
     session: &zenoh::Session,
     shared: &SharedRef,
     stop: &Arc<AtomicBool>,
-) -> Result<(zenoh::pubsub::Subscriber<()>, std::thread::JoinHandle<()>), BridgeError> {
-    let (tx, rx) = mpsc::channel::<(Vec<u8>, Option<u64>, u64)>();
+) -> Result<
+    (
+        [zenoh::pubsub::Subscriber<()>; 2],
+        std::thread::JoinHandle<()>,
+    ),
+    BridgeError,
+> {
+    let (tx, rx) = mpsc::channel::<Down>();
+    let tx_gain = tx.clone();
     let inputs = session
         .declare_subscriber(key(&opts.loop_name, "input"))
         .callback(move |s| {
@@ -339,10 +368,17 @@ fn start_input_path(
                 let b = a.to_bytes();
                 <[u8; 8]>::try_from(&b[..]).ok().map(u64::from_le_bytes)
             });
-            let _ = tx.send((s.payload().to_bytes().into_owned(), remote, at));
+            let _ = tx.send(Down::Input(s.payload().to_bytes().into_owned(), remote, at));
         })
         .wait()
         .map_err(zerr("cannot subscribe to the inputs on zenoh"))?;
+    let gains = session
+        .declare_subscriber(key(&opts.loop_name, "gain"))
+        .callback(move |s| {
+            let _ = tx_gain.send(Down::Gain(s.payload().to_bytes().into_owned()));
+        })
+        .wait()
+        .map_err(zerr("cannot subscribe to the gains on zenoh"))?;
     let loop_name = opts.loop_name.clone();
     let shared = shared.clone();
     let stop = stop.clone();
@@ -350,7 +386,7 @@ fn start_input_path(
         .name("bridge-input".into())
         .spawn(move || plant_downlink(&loop_name, rx, &shared, &stop))
         .map_err(|e| BridgeError::Zenoh(format!("cannot start the input thread: {e}")))?;
-    Ok((inputs, down))
+    Ok(([inputs, gains], down))
 }
 
 /// Waits until the service-side bridge is announced (`true`), or a stop
@@ -418,7 +454,7 @@ fn put_state(
 
 fn plant_downlink(
     loop_name: &str,
-    rx: mpsc::Receiver<(Vec<u8>, Option<u64>, u64)>,
+    rx: mpsc::Receiver<Down>,
     shared: &SharedRef,
     stop: &AtomicBool,
 ) {
@@ -426,9 +462,33 @@ fn plant_downlink(
         let local = Transport::open_as(loop_name, "bridge")?;
         let inputs = local.input_publisher(crate::transport::DEFAULT_SLICE_HINT)?;
         let notifier = local.input_notifier()?;
+        let mut gains: Option<crate::transport::GainWriter> = None;
         while !stop.load(Ordering::SeqCst) {
-            let Ok((bytes, remote, at)) = rx.recv_timeout(Duration::from_millis(50)) else {
-                continue;
+            let (bytes, remote, at) = match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(Down::Input(bytes, remote, at)) => (bytes, remote, at),
+                Ok(Down::Gain(bytes)) => {
+                    let msg = crate::protocol::gain_from_bytes(&bytes)
+                        .filter(|m: &GainMsg| m.validate(None).is_ok());
+                    let Some(msg) = msg else {
+                        let mut sh = lock(shared);
+                        sh.report.counters.dropped += 1;
+                        sh.report.counters.dropped_malformed += 1;
+                        continue;
+                    };
+                    // The gain service on this host, opened at the first gain.
+                    if gains.is_none() {
+                        gains = Some(local.gain_publisher(msg.l.len() + msg.dither_std.len())?);
+                    }
+                    let sent = gains.as_ref().is_some_and(|w| w.send(&msg).is_ok());
+                    let mut sh = lock(shared);
+                    if sent {
+                        sh.report.counters.gains_forwarded += 1;
+                    } else {
+                        sh.report.counters.dropped += 1;
+                    }
+                    continue;
+                }
+                Err(_) => continue,
             };
             let msg = crate::protocol::input_from_bytes(&bytes)
                 .filter(|m: &InputMsg| m.validate(None).is_ok());
@@ -484,6 +544,8 @@ fn service_side(
     stop: &Arc<AtomicBool>,
 ) -> Result<(), BridgeError> {
     let input_pub = put_publisher(session, key(&opts.loop_name, "input"))?;
+    let gain_pub = gain_put_publisher(session, key(&opts.loop_name, "gain"))?;
+    let gains = local.gain_subscriber()?;
     let newest = Arc::new(AtomicU64::new(0));
     let (_subscribers, down) = start_state_path(opts, session, shared, stop, &newest)?;
     let inputs = local.input_subscriber(None)?;
@@ -501,6 +563,17 @@ fn service_side(
         while let Some(u) = inputs.receive()? {
             any = true;
             put_input(&u, &input_pub, shared, &newest);
+        }
+        // The gains, for the plant's fallback (after the inputs: never
+        // in the way of an answer).
+        while let Some(g) = gains.receive()? {
+            let ok = gain_pub.put(g.to_bytes()).wait().is_ok();
+            let mut sh = lock(shared);
+            if ok {
+                sh.report.counters.gains_forwarded += 1;
+            } else {
+                sh.report.counters.dropped += 1;
+            }
         }
         if ticker.due() {
             write_report(opts, shared);
