@@ -168,7 +168,7 @@ def test_no_service_is_a_clear_error_within_the_timeout() -> None:
 
 
 def test_bad_arguments_say_what_to_do() -> None:
-    with pytest.raises(PlantError, match="miss_policy 'later' is unknown: use 'hold' or 'zero'"):
+    with pytest.raises(PlantError, match="miss_policy 'later' is unknown: use 'gain', 'hold' or 'zero'"):
         run(LinearPlant(A, B), miss_policy="later")
     with pytest.raises(PlantError, match="out of range: protocol 3 carries 1..4096 states"):
         run(LinearPlant(np.eye(4097), np.ones((4097, 1))))
