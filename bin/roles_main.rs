@@ -62,6 +62,7 @@ pub fn plant_main(args: PlantArgs) -> i32 {
             report: args.report,
             wake_margin_ns: args.wake_margin_us * 1000,
             spin_budget_ns: args.spin_budget_us * 1000,
+            input_limits: cfg.limits.input.clone(),
             rt,
         };
         let report = run_plant(&system, &opts)?;

@@ -61,6 +61,9 @@ impl FallbackGains {
     /// known (history replay) or for another plant session; `Err`: refused
     /// (why, in words), counted.
     pub fn on_gain(&mut self, g: &GainMsg) -> Result<bool, String> {
+        if g.session != self.session || self.seen.contains(&g.gain_id) {
+            return Ok(false);
+        }
         let l = match g.validate(Some((self.p, self.r))) {
             Ok(l) => l.to_vec(),
             Err(e) => {
@@ -68,9 +71,7 @@ impl FallbackGains {
                 return Err(format!("refused gain {} for the fallback: {e}", g.gain_id));
             }
         };
-        if g.session != self.session || !self.seen.insert(g.gain_id) {
-            return Ok(false);
-        }
+        self.seen.insert(g.gain_id);
         let dither_std = if g.dither_std.iter().any(|d| *d > 0.0) {
             g.dither_std.clone()
         } else {

@@ -122,6 +122,9 @@ pub enum StepInput {
     },
     /// No `u(t)` by the deadline: the miss policy's input.
     Missed,
+    /// No `u(t)` by the deadline, served by the plant itself under gain
+    /// `gain_id` in force (miss policy `gain`): still a miss.
+    Fallback { gain_id: u64 },
     /// A tick passed over after a stall (overrun `skip`), not published.
     Skipped,
 }
@@ -200,6 +203,11 @@ pub struct PlantConfig {
     /// the controller saturates at the input limits, unless the service's
     /// own `[limits]` say otherwise (they win).
     pub limits: crate::learn::Limits,
+    /// The input limits the fallback (miss policy `gain`) clips to, when
+    /// they are not the announced `limits`: the built-in plant's are the
+    /// service's `[limits]`, which the controller clips to (it announces
+    /// none). `None`: `limits`.
+    pub fallback_limits: Option<crate::learn::Limits>,
 }
 
 impl PlantConfig {
@@ -223,6 +231,7 @@ impl PlantConfig {
             on_signal: OnSignal::GoSilent,
             rt: None,
             limits: crate::learn::Limits::default(),
+            fallback_limits: None,
         }
     }
 }
@@ -747,6 +756,7 @@ impl Ticker {
             acct.run.skipped_ticks += passed;
             self.applied = 0;
             self.missed = true;
+            self.fell_back = false; // the next state follows a gap
             tick = self.t0 + self.tick_index * self.period;
         }
         sleep_until_ns(tick.saturating_sub(cfg.wake_margin_ns));
@@ -851,7 +861,13 @@ impl Ticker {
                 self.applied = self.fallback_input(cfg, acct).unwrap_or(0);
                 self.fell_back = self.applied != 0;
                 self.missed = true;
-                StepInput::Missed
+                if self.fell_back {
+                    StepInput::Fallback {
+                        gain_id: self.applied,
+                    }
+                } else {
+                    StepInput::Missed
+                }
             }
         }
     }
@@ -862,7 +878,8 @@ impl Ticker {
     /// untouched) under the other policies.
     fn fallback_input(&mut self, cfg: &PlantConfig, acct: &mut Accounts) -> Option<u64> {
         let f = self.fallback.as_mut()?;
-        let id = f.input(self.step, &self.x, &cfg.limits, &mut self.u);
+        let limits = cfg.fallback_limits.as_ref().unwrap_or(&cfg.limits);
+        let id = f.input(self.step, &self.x, limits, &mut self.u);
         if id.is_some() {
             acct.run.fallback_steps += 1;
         }

@@ -22,7 +22,7 @@ use crate::learn::Estimator;
 use crate::learn::{BoundedLearner, Exploration, Strategy};
 use crate::math::lstsq::OnlineLs;
 use crate::math::scaled::ScaledVec;
-use crate::protocol::{Header, STATE_FLAG_MISSED_INPUT, StateMsg};
+use crate::protocol::{Header, STATE_FLAG_FALLBACK_INPUT, STATE_FLAG_MISSED_INPUT, StateMsg};
 use crate::roles::RateLimitedLog;
 use crate::roles::bounded::BoundedCore;
 use crate::roles::estimator::wire::{PairUse, WireGain};
@@ -60,6 +60,9 @@ pub struct RecordRow {
     pub u: Vec<f64>,
     pub gain_id: u64,
     pub missed: bool,
+    /// Missed and served by the plant's fallback under `gain_id` (the
+    /// `missed` column's 3): the live estimator fitted that pair.
+    pub fallback: bool,
 }
 
 /// A `--record` CSV.
@@ -143,6 +146,7 @@ impl Record {
                 u,
                 gain_id: int(f[2 + p + r], "gain_id")?,
                 missed: int(f[expected - 1], "missed")? != 0,
+                fallback: int(f[expected - 1], "missed")? == 3,
             });
         }
         Ok(Record { p, r, rows })
@@ -285,10 +289,10 @@ fn feed<C: EstimatorCore>(
         let (applied, flags) = match prev.filter(|pv| pv.step + 1 == row.step) {
             Some(pv) => (
                 pv.gain_id,
-                if pv.missed {
-                    STATE_FLAG_MISSED_INPUT
-                } else {
-                    0
+                match (pv.missed, pv.fallback) {
+                    (false, _) => 0,
+                    (true, false) => STATE_FLAG_MISSED_INPUT,
+                    (true, true) => STATE_FLAG_MISSED_INPUT | STATE_FLAG_FALLBACK_INPUT,
                 },
             ),
             None => (0, 0),
@@ -625,6 +629,7 @@ mod tests {
             u: vec![0.0],
             gain_id,
             missed,
+            fallback: false,
         };
         let rec = |rows| Record { p: 1, r: 1, rows };
         // Steps 14-21 missed (a slow start), episode 0 scheduled at 20 =

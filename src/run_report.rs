@@ -196,8 +196,10 @@ pub struct RunReport {
     /// estimator never received (the rest are ticks the plant skipped
     /// unpublished after a stall, `skipped_ticks`): 0 unless a subscriber
     /// buffer overflowed or samples were lost on the way (a bridge).
+    /// `None` when the plant's skipped ticks are unknown (a protocol 1
+    /// plant sends no telemetry).
     #[serde(default)]
-    pub lost_in_transport: u64,
+    pub lost_in_transport: Option<u64>,
     pub off_schedule_pairs: u64,
     pub used_rows: Vec<usize>,
     /// CPU time / wall time of each process.
@@ -365,7 +367,8 @@ impl RunReport {
         if let Some(c) = &controller {
             rep.take_controller(c, estimator.as_ref());
         }
-        rep.lost_in_transport = rep.lost_samples.saturating_sub(rep.skipped_ticks);
+        rep.lost_in_transport = (rep.latency_source != "none")
+            .then(|| rep.lost_samples.saturating_sub(rep.skipped_ticks));
         rep.settle = estimator.as_ref().and_then(|e| e.settle.clone());
         let codes = &parts.exit_codes;
         rep.outcome = run_outcome(&RunEnds {
@@ -629,14 +632,13 @@ impl RunReport {
                 String::new()
             },
             self.lost_samples,
-            if self.lost_samples > 0 {
-                format!(
-                    " ({} ticks the plant skipped unpublished after stalls, {} published but never received)",
-                    self.lost_samples - self.lost_in_transport,
-                    self.lost_in_transport
-                )
-            } else {
-                String::new()
+            match (self.lost_samples, self.lost_in_transport) {
+                (0, _) => String::new(),
+                (n, Some(t)) => format!(
+                    " ({} ticks the plant skipped unpublished after stalls, {t} published but never received)",
+                    n.saturating_sub(t)
+                ),
+                (_, None) => " (the plant sends no telemetry: skipped ticks and losses cannot be told apart)".into(),
             },
             self.off_schedule_pairs,
             self.used_rows

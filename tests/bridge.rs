@@ -142,7 +142,11 @@ fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     // one) was published on both sides.
     let gains = bb["counters"]["gains_forwarded"].as_u64().unwrap();
     assert!(gains >= 2, "{bb}");
-    assert_eq!(ba["counters"]["gains_forwarded"].as_u64().unwrap(), gains, "{ba}");
+    assert_eq!(
+        ba["counters"]["gains_forwarded"].as_u64().unwrap(),
+        gains,
+        "{ba}"
+    );
     let away = ba["hops"]["away_ns"]["count"].as_u64().unwrap();
     assert!(away * 10 >= steps * 9, "{away} answered states timed");
     assert!(ba["hops"]["network_ns"]["count"].as_u64().unwrap() * 10 >= steps * 9);

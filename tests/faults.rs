@@ -210,8 +210,8 @@ fn a_killed_controller_is_replaced_and_picks_up_the_current_gain() {
     );
     let e = l.report("estimator", 0);
     assert!(
-        e["fallback_pairs"].as_u64().unwrap() >= 10,
-        "the fallback's pairs are counted: {e}"
+        e["fallback_fitted"].as_u64().unwrap() >= 10,
+        "the fallback's pairs mid-exploration are fitted: {e}"
     );
     assert!(e["estimated_rho"].as_f64().unwrap() < 1.0);
 }

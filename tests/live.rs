@@ -610,6 +610,14 @@ fn with_miss_policy_gain_half_the_inputs_lost_change_nothing_and_hold_lets_the_c
     let served = lossy["fallback_steps"].as_u64().unwrap();
     assert!(served + 12 >= misses, "{served} of {misses} misses served");
     assert!(lossy["estimator"]["fallback_pairs"].as_u64().unwrap() + 12 >= misses);
+    // The learner explores for some 40 steps: about half of them were the
+    // plant's own inputs, fitted; none was left out as off schedule.
+    let fitted = lossy["estimator"]["fallback_fitted"].as_u64().unwrap();
+    assert!(fitted >= 10, "{fitted} fallback pairs fitted; {e1}");
+    assert!(
+        lossy["estimator"]["off_schedule_pairs"].as_u64().unwrap() <= 2,
+        "{e1}"
+    );
     let peak = |v: &Value| v["estimator"]["peak_norm"].as_f64().unwrap();
     assert!(
         peak(&lossy) <= 1.5 * peak(&clean),

@@ -51,15 +51,24 @@ class FallbackGains:
         #: Gains refused (wrong size, non-finite, negative dither).
         self.refused = 0
 
-    def on_gain(self, gain_id: int, session: int, apply_from: int, p: int, r: int, values: Sequence[float]) -> bool:
+    def on_gain(self, gain_id: int, session: int, apply_from: int, p: int, r: int, values: Sequence[float], kind: int = 0, version: int = 3) -> bool:
         """Takes one gain message (its header fields and its ``r p + r``
-        values). ``True``: scheduled; ``False``: a replay, another
-        session's, or refused (counted in ``refused``)."""
-        v = np.asarray(values, dtype=float)
-        if p != self.p or r != self.r or v.shape != (r * p + r,) or not np.all(np.isfinite(v)) or np.any(v[r * p :] < 0):
-            self.refused += 1
-            return False
+        values). ``True``: scheduled; ``False``: another session's, a
+        replay, or refused (counted in ``refused``: the controller refuses
+        the same)."""
         if session != self.session or gain_id in self._seen:
+            return False
+        v = np.asarray(values, dtype=float)
+        if (
+            version != 3
+            or kind not in (0, 1)
+            or p != self.p
+            or r != self.r
+            or v.shape != (r * p + r,)
+            or not np.all(np.isfinite(v))
+            or np.any(v[r * p :] < 0)
+        ):
+            self.refused += 1
             return False
         self._seen[gain_id] = True
         dither = v[r * p :].copy()

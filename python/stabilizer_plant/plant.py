@@ -476,7 +476,10 @@ def run(
             n = min(int(sample.header.number_of_elements), wire.MAX_STATES * wire.MAX_INPUTS + wire.MAX_INPUTS)
             values = list((ctypes.c_double * n).from_address(sample.payload_ptr)) if n else []
             sample = ports.gain_sub.receive()
-            fallback.on_gain(int(head.gain_id), int(head.session), int(head.header.step), int(head.header.p), int(head.header.r), values)
+            fallback.on_gain(
+                int(head.gain_id), int(head.session), int(head.header.step), int(head.header.p), int(head.header.r), values,
+                kind=int(head.kind), version=int(head.header.version),
+            )
         summary.fallback_refused_gains = fallback.refused
 
     def miss_input(at: int) -> Optional[int]:
@@ -581,6 +584,7 @@ def run(
             summary.skipped_ticks += passed
             applied_gain_id = 0
             missed_prev = True
+            fell_back = False  # the next state follows a gap
             tick = t0 + step * period
         left = tick - time.monotonic_ns()
         if left > 600_000 and not ports.sleep_ns(left - 400_000):
@@ -644,6 +648,7 @@ def run(
             u = np.array(got.u, dtype=float)
             applied_gain_id = got.gain_id
             missed_prev = False
+            fell_back = False
             final = final or bool(got.header.flags & wire.INPUT_FLAG_FINAL)
             if got.header.flags & wire.INPUT_FLAG_LEARNED:
                 norms_learned.append(float(np.linalg.norm(x)))

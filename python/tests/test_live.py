@@ -222,8 +222,10 @@ def test_with_miss_policy_gain_half_the_inputs_lost_still_close_the_loop(service
     # The service counted the flagged states, and fitted their pairs.
     # (A tick the plant was descheduled past is stepped unpublished, and
     # the state after it follows a gap: neither is a pair.)
-    assert v["fallback_steps"] == v["estimator"]["fallback_pairs"]
     assert v["fallback_steps"] >= summary.fallback_steps - 2 * summary.skipped_ticks - 5, (v["fallback_steps"], summary)
+    # Those during exploration were fitted (the learner explores for some
+    # 20-30 steps here, half of them served by the plant).
+    assert v["estimator"]["fallback_fitted"] >= 5, err
     assert v["estimator"]["off_schedule_pairs"] <= 20, err
 
 
@@ -234,3 +236,25 @@ def test_the_dither_is_the_protocols_reference_numbers() -> None:
     assert abs(dither_normal(3, 10, 0) - 1.375247503789111) < 1e-14
     assert abs(dither_normal(3, 11, 0) + 1.375247503789111) < 1e-14
     assert abs(dither_normal(17, 5, 1) - 1.0888978633720496) < 1e-14
+
+
+def test_a_plant_at_normal_priority_competing_with_busy_loops_still_learns(service) -> None:
+    # A busy loop pinned to every CPU competes with this plant (this very
+    # process, normal priority) and the service's processes. Misses and
+    # skipped ticks happen; the plant serves them with the gain in force
+    # (miss_policy "gain", the default), and nothing it published is lost.
+    import os
+
+    hogs = [subprocess.Popen(["taskset", "-c", str(c), "sh", "-c", "while :; do :; done"]) for c in range(os.cpu_count() or 1)]
+    try:
+        svc = service(["--exploration", "bounded"])
+        summary = run(LinearPlant(A, B, noise_std=0.01, seed=4), rate_hz=400, loop=svc.loop, verbose=False)
+        v, err = svc.finish()
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert summary.finished and v["outcome"] == "finished", err
+    assert v["stabilized"] is True, err
+    assert summary.fallback_steps + 15 >= summary.deadline_misses, summary
+    assert v["lost_in_transport"] == 0, (v["lost_samples"], v["skipped_ticks"], err)

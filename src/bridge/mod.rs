@@ -11,7 +11,10 @@
 //!   service and wakes the plant (`input.event`);
 //! - the **service side** (the controller's and estimator's host) does the
 //!   reverse: zenoh `state`/`telemetry` -> local services (waking the
-//!   controller on `state.event`), local `input` -> zenoh.
+//!   controller on `state.event`), local `input` -> zenoh; and local
+//!   `gain` -> zenoh (the newest gains repeated every 200 ms), which the
+//!   plant side publishes on its host's `gain` service (each id once) for
+//!   the plant's fallback (miss policy `gain`).
 //!
 //! The payloads are the same `#[repr(C)]` bytes as in shared memory. The
 //! service side attaches to each input its own turnaround (state in from

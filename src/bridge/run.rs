@@ -247,19 +247,27 @@ fn put_publisher<'a>(
         .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
 }
 
-/// The gains' publisher: rare samples the plant's fallback needs, so
-/// reliable and blocking rather than dropped under congestion.
+/// The gains' publisher. Like every put of a bridge it never blocks on
+/// the network; instead the service side puts the newest gains again
+/// every [`GAIN_REPEAT`] (the plant keeps each id once), so a gain lost
+/// on the way, or sent while the plant-side bridge was down, still
+/// arrives.
 fn gain_put_publisher<'a>(
     session: &'a zenoh::Session,
     k: String,
 ) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
     session
         .declare_publisher(k.clone())
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(CongestionControl::Drop)
         .priority(Priority::InteractiveHigh)
         .wait()
         .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
 }
+
+/// The service side puts its newest [`GAINS_KEPT`] gains again this often.
+const GAIN_REPEAT: Duration = Duration::from_millis(200);
+/// Gains the service side keeps to put again (the gain service's history).
+const GAINS_KEPT: usize = 8;
 
 /// What the plant side's downlink thread publishes locally.
 enum Down {
@@ -463,6 +471,7 @@ fn plant_downlink(
         let inputs = local.input_publisher(crate::transport::DEFAULT_SLICE_HINT)?;
         let notifier = local.input_notifier()?;
         let mut gains: Option<crate::transport::GainWriter> = None;
+        let mut seen_gains = std::collections::HashSet::new();
         while !stop.load(Ordering::SeqCst) {
             let (bytes, remote, at) = match rx.recv_timeout(Duration::from_millis(50)) {
                 Ok(Down::Input(bytes, remote, at)) => (bytes, remote, at),
@@ -475,9 +484,22 @@ fn plant_downlink(
                         sh.report.counters.dropped_malformed += 1;
                         continue;
                     };
-                    // The gain service on this host, opened at the first gain.
+                    if !seen_gains.insert(msg.gain_id) {
+                        continue; // the service side's repeat of a gain already here
+                    }
+                    // The gain service on this host, opened at the first gain;
+                    // a failure there costs the fallback, never the inputs.
                     if gains.is_none() {
-                        gains = Some(local.gain_publisher(msg.l.len() + msg.dither_std.len())?);
+                        match local.gain_publisher(msg.l.len() + msg.dither_std.len()) {
+                            Ok(w) => gains = Some(w),
+                            Err(e) => {
+                                if lock(shared).report.counters.dropped == 0 {
+                                    eprintln!(
+                                        "[bridge] cannot publish the gains on this host ({e}): the plant's fallback gets none"
+                                    );
+                                }
+                            }
+                        }
                     }
                     let sent = gains.as_ref().is_some_and(|w| w.send(&msg).is_ok());
                     let mut sh = lock(shared);
@@ -546,6 +568,8 @@ fn service_side(
     let input_pub = put_publisher(session, key(&opts.loop_name, "input"))?;
     let gain_pub = gain_put_publisher(session, key(&opts.loop_name, "gain"))?;
     let gains = local.gain_subscriber()?;
+    let mut kept: std::collections::VecDeque<Vec<u8>> = std::collections::VecDeque::new();
+    let mut last_repeat = Instant::now();
     let newest = Arc::new(AtomicU64::new(0));
     let (_subscribers, down) = start_state_path(opts, session, shared, stop, &newest)?;
     let inputs = local.input_subscriber(None)?;
@@ -565,14 +589,25 @@ fn service_side(
             put_input(&u, &input_pub, shared, &newest);
         }
         // The gains, for the plant's fallback (after the inputs: never
-        // in the way of an answer).
+        // in the way of an answer), the newest ones put again now and then.
         while let Some(g) = gains.receive()? {
-            let ok = gain_pub.put(g.to_bytes()).wait().is_ok();
+            let bytes = g.to_bytes();
+            let ok = gain_pub.put(bytes.clone()).wait().is_ok();
+            kept.push_back(bytes);
+            if kept.len() > GAINS_KEPT {
+                kept.pop_front();
+            }
             let mut sh = lock(shared);
             if ok {
                 sh.report.counters.gains_forwarded += 1;
             } else {
                 sh.report.counters.dropped += 1;
+            }
+        }
+        if last_repeat.elapsed() >= GAIN_REPEAT {
+            last_repeat = Instant::now();
+            for b in &kept {
+                let _ = gain_pub.put(b.clone()).wait();
             }
         }
         if ticker.due() {

@@ -52,6 +52,9 @@ pub struct PlantOptions {
     pub wake_margin_ns: u64,
     /// Adaptive: spin this long for u(t) before falling back to an event wait.
     pub spin_budget_ns: u64,
+    /// The input limits the controller saturates at (`[limits] input`; empty:
+    /// none): the fallback of miss policy `gain` clips to them too.
+    pub input_limits: Vec<f64>,
 }
 
 /// What the plant saw; written as JSON.
@@ -90,6 +93,10 @@ pub struct PlantReport {
     /// in force (`--miss-policy gain`; published and skipped ones).
     #[serde(default)]
     pub fallback_steps: u64,
+    /// Gain messages the fallback refused (wrong size, non-finite): the
+    /// controller refuses and logs the same ones.
+    #[serde(default)]
+    pub fallback_refused_gains: u64,
     /// Actual minus scheduled tick time.
     pub tick_jitter_ns: LatencySummary,
     /// Inputs for an earlier step that matched no missed step (duplicates),
@@ -233,7 +240,8 @@ impl BuiltinPlant {
 
     /// One decided step: its `--record` row, the switch, the miss log.
     fn on_step(&mut self, step: u64, t: u64, x: &[f64], u: &[f64], input: StepInput) {
-        // The row's gain id, episode, latency and kind (0 on time, 1 missed, 2 skipped).
+        // The row's gain id, episode, latency and kind (0 on time, 1 missed,
+        // 2 skipped, 3 missed and served by the fallback under `gain_id`).
         let (gain_id, episode, lat, kind) = match input {
             StepInput::OnTime {
                 gain_id,
@@ -259,6 +267,18 @@ impl BuiltinPlant {
                     );
                 }
                 (0, u32::MAX, 0, 1)
+            }
+            StepInput::Fallback { gain_id } => {
+                self.misses += 1;
+                if self.misses <= 5 {
+                    log(
+                        "plant",
+                        &format!(
+                            "deadline miss at step {step}: served with gain {gain_id} in force (gain policy)"
+                        ),
+                    );
+                }
+                (gain_id, u32::MAX, 0, 3)
             }
             StepInput::Skipped => (0, u32::MAX, 0, 2),
         };
@@ -331,6 +351,7 @@ pub fn run_plant(system: &System, opts: &PlantOptions) -> Result<PlantReport, Ro
         latency_cdf: run.latency_cdf,
         skipped_ticks: run.skipped_ticks,
         fallback_steps: run.fallback_steps,
+        fallback_refused_gains: run.fallback_refused_gains,
         tick_jitter_ns: run.tick_jitter_ns,
         stale_inputs: run.stale_inputs,
         rejected_inputs: run.rejected_inputs,
@@ -369,6 +390,10 @@ fn runner_config(opts: &PlantOptions) -> PlantConfig {
     cfg.safety_bound = opts.safety_bound;
     cfg.on_signal = OnSignal::PublishStop;
     cfg.rt = opts.rt.clone();
+    cfg.fallback_limits = Some(crate::learn::Limits {
+        state: Vec::new(),
+        input: opts.input_limits.clone(),
+    });
     cfg
 }
 
@@ -557,6 +582,7 @@ mod tests {
             rt: None,
             wake_margin_ns: 100_000,
             spin_budget_ns: 30_000,
+            input_limits: Vec::new(),
         }
     }
 

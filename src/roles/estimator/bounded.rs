@@ -622,6 +622,9 @@ impl EstimatorCore for BoundedCore {
                 }
                 let applied = msg.applied_gain_id;
                 let (used, decided) = self.on_pair(s - 1, &pv, applied, missed, &msg.x[..p]);
+                if fell_back && used == PairUse::Fitted {
+                    c.fallback_fitted += 1;
+                }
                 pair = Some(match used {
                     PairUse::Fitted => wire::PairUse::Fitted {
                         gain: self.learner_id(applied).unwrap_or(0),

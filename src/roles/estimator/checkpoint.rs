@@ -247,6 +247,7 @@ fn check_counters(c: &Counters) -> Result<(), RestoreError> {
         ("out_of_order", c.out_of_order),
         ("off_schedule_pairs", c.off_schedule_pairs),
         ("fallback_pairs", c.fallback_pairs),
+        ("fallback_fitted", c.fallback_fitted),
         ("rejected_states", c.rejected_states),
         ("plant_silences", c.plant_silences),
         ("plant_restarts", c.plant_restarts),

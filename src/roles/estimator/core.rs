@@ -107,10 +107,13 @@ pub struct EstimatorReport {
     /// Pairs not fitted because their input was not the scheduled gain
     /// (deadline miss, late gain, no gain).
     pub off_schedule_pairs: u64,
-    /// Pairs whose missed input the plant replaced with the gain in force
-    /// (miss policy `gain`): fitted like any other.
+    /// States whose missed input the plant replaced with the gain in
+    /// force (miss policy `gain`, `STATE_FLAG_FALLBACK_INPUT`).
     #[serde(default)]
     pub fallback_pairs: u64,
+    /// Of those, the pairs fed to the fit.
+    #[serde(default)]
+    pub fallback_fitted: u64,
     pub rejected_states: u64,
     pub rejections: std::collections::BTreeMap<String, u64>,
     /// Times the plant went silent; times it came back as a new session.
@@ -298,6 +301,7 @@ impl EstimatorReport {
         self.out_of_order = c.out_of_order;
         self.off_schedule_pairs = c.off_schedule_pairs;
         self.fallback_pairs = c.fallback_pairs;
+        self.fallback_fitted = c.fallback_fitted;
         self.rejected_states = c.rejected_states;
         self.plant_silences = c.plant_silences;
         self.plant_restarts = c.plant_restarts;

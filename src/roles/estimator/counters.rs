@@ -14,10 +14,13 @@ pub struct Counters {
     pub out_of_order: u64,
     pub off_schedule_pairs: u64,
     /// States whose previous input missed its deadline and was the
-    /// plant's own fallback under a gain (`STATE_FLAG_FALLBACK_INPUT`):
-    /// fitted like any other pair.
+    /// plant's own fallback under a gain (`STATE_FLAG_FALLBACK_INPUT`).
     #[serde(default)]
     pub fallback_pairs: u64,
+    /// Of those, the pairs fed to the fit (the others came before
+    /// exploration, after the commit, or were left out like any pair).
+    #[serde(default)]
+    pub fallback_fitted: u64,
     pub rejected_states: u64,
     pub plant_silences: u64,
     pub plant_restarts: u64,

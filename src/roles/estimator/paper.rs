@@ -733,9 +733,14 @@ impl EstimatorCore for PaperCore {
                 );
                 PairUse::NonFinite
             }
-            PaperPair::Fitted { episode } => PairUse::Fitted {
-                gain: episode as usize,
-            },
+            PaperPair::Fitted { episode } => {
+                if msg.header.flags & STATE_FLAG_FALLBACK_INPUT != 0 {
+                    c.fallback_fitted += 1;
+                }
+                PairUse::Fitted {
+                    gain: episode as usize,
+                }
+            }
         });
         if d.fit_due {
             c.last_sample_seen_ns = Some(now_ns());
