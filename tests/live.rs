@@ -284,8 +284,16 @@ fn sp_run_learns_a_stabilizing_gain() {
                 .all(|c| c.parse::<f64>().unwrap().is_finite())
         );
     }
-    let missed = rows.iter().filter(|r| r[11] == "1").count() as u64;
+    // A miss is kind 1, or 3 when the plant served it with the gain in
+    // force (miss policy `gain`, the default): that row names the gain.
+    let missed = rows.iter().filter(|r| r[11] == "1" || r[11] == "3").count() as u64;
     assert_eq!(missed, v["deadline_misses"].as_u64().unwrap());
+    let served: Vec<_> = rows.iter().filter(|r| r[11] == "3").collect();
+    assert_eq!(
+        served.len() as u64,
+        v["plant"]["fallback_steps"].as_u64().unwrap()
+    );
+    assert!(served.iter().all(|r| r[8].parse::<u64>().unwrap() > 0));
     let skipped = rows.iter().filter(|r| r[11] == "2").count() as u64;
     assert_eq!(skipped, v["skipped_ticks"].as_u64().unwrap());
     assert_eq!(v["plant"]["record_rows_dropped"], 0);
