@@ -72,11 +72,7 @@ impl FallbackGains {
             }
         };
         self.seen.insert(g.gain_id);
-        let dither_std = if g.dither_std.iter().any(|d| *d > 0.0) {
-            g.dither_std.clone()
-        } else {
-            Vec::new()
-        };
+        let dither_std = g.active_dither();
         self.pending.push(Scheduled {
             id: g.gain_id,
             apply_from: g.header.step,

@@ -813,6 +813,16 @@ impl GainMsg {
         Ok(&self.l)
     }
 
+    /// The dither to apply: `dither_std` when some input has one, empty
+    /// (none) when every entry is 0.
+    pub fn active_dither(&self) -> Vec<f64> {
+        if self.dither_std.iter().any(|d| *d > 0.0) {
+            self.dither_std.clone()
+        } else {
+            Vec::new()
+        }
+    }
+
     /// The bytes of this gain on a byte transport: the [`GainHead`], `L`,
     /// the dither.
     pub fn to_bytes(&self) -> Vec<u8> {

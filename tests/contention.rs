@@ -4,6 +4,8 @@
 //! plant serves them with the gain in force (`--miss-policy gain`, the
 //! default), so the run still learns, stabilizes and counts every step.
 
+mod support;
+
 use std::process::{Child, Command, Stdio};
 
 use serde_json::Value;
@@ -41,15 +43,11 @@ fn run_chain(tag: &str) -> (Value, String) {
         "{}/examples/systems/chain5.toml",
         env!("CARGO_MANIFEST_DIR")
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args(["run", "--json", "--system", &sys, "--wait", "event"])
-        .args(["--loop", &format!("t{}-{tag}", std::process::id())])
-        .output()
-        .expect("stabilizer run starts");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    let v: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
-    (v, stderr)
+    support::json_run(
+        Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+            .args(["run", "--json", "--system", &sys, "--wait", "event"])
+            .args(["--loop", &format!("t{}-{tag}", std::process::id())]),
+    )
 }
 
 fn assert_learned_and_counted(v: &Value, stderr: &str) {

@@ -1,33 +1,12 @@
 //! Plants of real size over the live loop: real processes, real iceoryx2
 //! shared memory, payloads sized by the plant (protocol 3).
 
+mod support;
+
 use std::process::Command;
 
-use serde_json::Value;
 use stabilizer::family::RandomFamily;
-
-fn run(tag: &str, extra: &[&str]) -> (Value, String) {
-    let name = format!("t{}-{tag}", std::process::id());
-    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args([
-            "run",
-            "--json",
-            "--loop",
-            &name,
-            // Event waits: robust on a loaded 2-vCPU machine.
-            "--wait",
-            "event",
-            "--settle-steps",
-            "600",
-        ])
-        .args(extra)
-        .output()
-        .expect("stabilizer run starts");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    let v: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
-    (v, stderr)
-}
+use support::run_default as run;
 
 /// A 64-state plant of the sweep's random family (3 inputs, 3 unstable
 /// modes, a fixed seed) through the built-in plant: every state crosses

@@ -1,32 +1,12 @@
 //! The live default learner (bounded exploration, pooled fit, confident
 //! commit) as real processes over real iceoryx2 shared memory.
 
+mod support;
+
 use std::process::Command;
 
 use serde_json::Value;
-
-fn run(tag: &str, extra: &[&str]) -> (Value, String) {
-    let name = format!("t{}-{tag}", std::process::id());
-    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args([
-            "run",
-            "--json",
-            "--loop",
-            &name,
-            // Event waits: robust on a loaded 2-vCPU machine.
-            "--wait",
-            "event",
-            "--settle-steps",
-            "600",
-        ])
-        .args(extra)
-        .output()
-        .expect("stabilizer run starts");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    let v: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
-    (v, stderr)
-}
+use support::run_default as run;
 
 /// The learned gain is the last gain the controller switched to: nothing
 /// (exploration or recovery) after it.

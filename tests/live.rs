@@ -2,6 +2,8 @@
 //! launcher, the three binaries started by hand, two loops side by side,
 //! and a second controller refused.
 
+mod support;
+
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -586,16 +588,12 @@ fn run_lossy(system: &str, policy: &str, drop: bool, dir: &std::path::Path) -> (
     std::fs::write(&cfg, faults).unwrap();
     let sys = format!("{}/examples/systems/{system}", env!("CARGO_MANIFEST_DIR"));
     let name = unique("lossy");
-    let out = Command::new(env!("CARGO_BIN_EXE_stabilizer"))
-        .args(["run", "--json", "--loop", &name, "--system", &sys])
-        .args(["--config", cfg.to_str().unwrap(), "--miss-policy", policy])
-        .args(["--wait", "event", "--seed", "4"])
-        .output()
-        .expect("stabilizer run starts");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    let v: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("stdout is one JSON object ({e}); stderr:\n{stderr}"));
-    (v, stderr)
+    support::json_run(
+        Command::new(env!("CARGO_BIN_EXE_stabilizer"))
+            .args(["run", "--json", "--loop", &name, "--system", &sys])
+            .args(["--config", cfg.to_str().unwrap(), "--miss-policy", policy])
+            .args(["--wait", "event", "--seed", "4"]),
+    )
 }
 
 #[test]

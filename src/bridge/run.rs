@@ -352,6 +352,13 @@ fn plant_side(
     Ok(())
 }
 
+/// One direction's zenoh subscribers (kept alive while it runs) and the
+/// thread that publishes what they receive on the local services.
+type Forwarding = (
+    [zenoh::pubsub::Subscriber<()>; 2],
+    std::thread::JoinHandle<()>,
+);
+
 /// The zenoh subscriber of the inputs and the thread that publishes them
 /// locally, in arrival order.
 fn start_input_path(
@@ -359,13 +366,7 @@ fn start_input_path(
     session: &zenoh::Session,
     shared: &SharedRef,
     stop: &Arc<AtomicBool>,
-) -> Result<
-    (
-        [zenoh::pubsub::Subscriber<()>; 2],
-        std::thread::JoinHandle<()>,
-    ),
-    BridgeError,
-> {
+) -> Result<Forwarding, BridgeError> {
     let (tx, rx) = mpsc::channel::<Down>();
     let tx_gain = tx.clone();
     let inputs = session
@@ -626,20 +627,13 @@ fn service_side(
 /// The zenoh subscribers of the states and telemetry, feeding one channel
 /// in zenoh's arrival order (telemetry before the STOP state), and the
 /// thread that publishes them locally, once it has its publisher.
-#[allow(clippy::type_complexity)]
 fn start_state_path(
     opts: &BridgeOptions,
     session: &zenoh::Session,
     shared: &SharedRef,
     stop: &Arc<AtomicBool>,
     newest: &Arc<AtomicU64>,
-) -> Result<
-    (
-        [zenoh::pubsub::Subscriber<()>; 2],
-        std::thread::JoinHandle<()>,
-    ),
-    BridgeError,
-> {
+) -> Result<Forwarding, BridgeError> {
     let (tx, rx) = mpsc::channel::<Incoming>();
     let tx2 = tx.clone();
     let states = session

@@ -376,11 +376,7 @@ impl ControllerCore {
             return Ok(false); // scheduled for another plant session
         }
         let (p, r) = (g.header.p as usize, g.header.r as usize);
-        let dither_std = if g.dither_std.iter().any(|d| *d > 0.0) {
-            g.dither_std.clone()
-        } else {
-            Vec::new()
-        };
+        let dither_std = g.active_dither();
         self.pending.push(Gain {
             id: g.gain_id,
             kind: g.kind,
