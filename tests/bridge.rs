@@ -112,7 +112,11 @@ fn two_domains_joined_by_bridges_stabilize_the_paper_plant() {
     let steps = va["steps"].as_u64().unwrap();
     assert!(steps > 1000, "{steps} steps");
     assert_eq!(va["latency_ns"]["count"].as_u64().unwrap(), steps);
-    assert_eq!(vb["latency_ns"]["count"], va["latency_ns"]["count"]);
+    assert_eq!(
+        vb["latency_ns"]["count"], va["latency_ns"]["count"],
+        "the service host's telemetry; plant side {}, service side {}",
+        va["bridge"]["counters"], vb["bridge"]["counters"]
+    );
     assert_eq!(vb["latency_ns"]["p50"], va["latency_ns"]["p50"]);
     // Most steps are answered in time across the bridges (a bound loose
     // enough for a shared 2-vCPU machine under other builds: 7 processes
@@ -178,14 +182,19 @@ impl Procs {
     fn role(&self, role: &str, domain: &str, extra: &[&str]) -> Child {
         let mut cmd = Command::new(bin(&format!("stabilizer-{role}")));
         // The paper's schedule: the kill below is timed into its exploration.
-        cmd.args(["--exploration", "paper"])
+        // Its random gains at sigma 0.3, not 1: through the outage (about 170
+        // steps, the restart included) the plant's fallback keeps applying
+        // the episode's gain, and the paper's sigma-1 gains (rho up to 2.8
+        // on this plant) held that long pass the 1e100 safety bound: a true
+        // `diverged`, but not what this test is about.
+        cmd.args(["--exploration", "paper", "--sigma", "0.3"])
             .args(["--loop", &self.loop_name, "--domain", domain])
             .args(["--rate-hz", "200", "--settle-steps", "400"])
             .args(["--plant-timeout", "20", "--wait", "event"])
             .args(extra)
             .arg("--report")
             .arg(self.report_path(role))
-            .stderr(Stdio::null());
+            .stderr(self.stderr_file(role));
         if role == "estimator" {
             cmd.arg("--state-file")
                 .arg(self.dir.path().join("estimator.state.json"));
@@ -205,28 +214,59 @@ impl Procs {
             .args([endpoint, &format!("tcp/127.0.0.1:{}", self.port)])
             .arg("--report")
             .arg(self.report_path(&format!("bridge-{side}{n}")))
-            .stderr(Stdio::null())
+            .stderr(self.stderr_file(&format!("bridge-{side}{n}")))
             .spawn()
             .unwrap()
     }
-}
 
-fn wait_ok(c: &mut Child, what: &str) {
-    let end = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Some(s) = c.try_wait().unwrap() {
-            assert!(s.success(), "{what} exited with {s}");
-            return;
+    /// Where a process's stderr goes: read back when it fails.
+    fn stderr_file(&self, name: &str) -> std::fs::File {
+        std::fs::File::create(self.dir.path().join(format!("{name}.stderr"))).unwrap()
+    }
+
+    fn stderr_of(&self, name: &str) -> String {
+        std::fs::read_to_string(self.dir.path().join(format!("{name}.stderr"))).unwrap_or_default()
+    }
+
+    /// Wait (at most 60 s) for `name` to exit successfully; its stderr on failure.
+    fn wait_ok(&self, c: &mut Child, name: &str) {
+        let end = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                assert!(
+                    s.success(),
+                    "{name} exited with {s}; its stderr:\n{}",
+                    self.stderr_of(name)
+                );
+                return;
+            }
+            assert!(
+                Instant::now() < end,
+                "{name} did not finish; its stderr:\n{}",
+                self.stderr_of(name)
+            );
+            std::thread::sleep(Duration::from_millis(20));
         }
-        assert!(Instant::now() < end, "{what} did not finish");
-        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    fn sigterm_and_wait(&self, c: &mut Child, name: &str) {
+        // SAFETY: a signal to our own child.
+        unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        self.wait_ok(c, name);
     }
 }
 
-fn sigterm_and_wait(c: &mut Child, what: &str) {
-    // SAFETY: a signal to our own child.
-    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-    wait_ok(c, what);
+/// Children killed when the test ends, failed or not: a failing test must not
+/// leave bridges running (they would hold the test's output pipe open).
+struct KillOnDrop(Vec<u32>);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        for pid in &self.0 {
+            // SAFETY: SIGKILL to our own (possibly already reaped) child.
+            unsafe { libc::kill(*pid as i32, libc::SIGKILL) };
+        }
+    }
 }
 
 #[test]
@@ -244,6 +284,12 @@ fn a_bridge_killed_mid_exploration_and_restarted_the_run_finishes_with_the_gap_l
     let mut est = p.role("estimator", &db, &[]);
     let mut ctl = p.role("controller", &db, &[]);
     let mut bridge_b = p.bridge("service", 0);
+    let mut guard = KillOnDrop(
+        [&bridge_a, &plant, &est, &ctl, &bridge_b]
+            .iter()
+            .map(|c| c.id())
+            .collect(),
+    );
     // The exploration at 200 Hz runs from about step 10 to 210 (1 s): kill
     // the service-side bridge shortly after the states flow.
     let end = Instant::now() + Duration::from_secs(30);
@@ -265,11 +311,12 @@ fn a_bridge_killed_mid_exploration_and_restarted_the_run_finishes_with_the_gap_l
     let _ = bridge_b.wait();
     std::thread::sleep(Duration::from_millis(400));
     let mut bridge_b = p.bridge("service", 1);
-    wait_ok(&mut plant, "plant");
-    wait_ok(&mut ctl, "controller");
-    wait_ok(&mut est, "estimator");
-    sigterm_and_wait(&mut bridge_b, "restarted service bridge");
-    sigterm_and_wait(&mut bridge_a, "plant bridge");
+    guard.0.push(bridge_b.id());
+    p.wait_ok(&mut plant, "plant");
+    p.wait_ok(&mut ctl, "controller");
+    p.wait_ok(&mut est, "estimator");
+    p.sigterm_and_wait(&mut bridge_b, "bridge-service1");
+    p.sigterm_and_wait(&mut bridge_a, "bridge-plant0");
 
     let pl = p.report("plant");
     assert_eq!(pl["outcome"], "finished", "{pl}");
@@ -278,7 +325,11 @@ fn a_bridge_killed_mid_exploration_and_restarted_the_run_finishes_with_the_gap_l
         "the learned gain was applied"
     );
     let settled = pl["settled_rms_norm"].as_f64().unwrap();
-    assert!(settled < 10.0, "settled RMS {settled}");
+    assert!(
+        settled < 10.0,
+        "settled RMS {settled}; plant {pl}; estimator {}",
+        p.report("estimator")
+    );
     // The plant applied its miss policy through the gap (at 200 Hz the
     // 400 ms without a bridge are 80 steps).
     assert!(pl["deadline_misses"].as_u64().unwrap() >= 40, "{pl}");

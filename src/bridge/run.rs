@@ -99,6 +99,18 @@ fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, BridgeError> {
             "connect/retry",
             r#"{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}"#.into(),
         )?;
+        // Room for 16 batches per priority where zenoh keeps 2: every put
+        // here is express (a batch of its own), so on a loaded machine two
+        // puts in a stall of zenoh's TX task used up the queue and the
+        // third was dropped after 1 ms (8 of 1041 telemetry samples in a
+        // test with 7 processes on 2 cores). 16 x 64 KiB, allocated lazily.
+        for prio in ["real_time", "interactive_high"] {
+            set(
+                &mut config,
+                &format!("transport/link/tx/queue/size/{prio}"),
+                "16".into(),
+            )?;
+        }
     } else if opts.multicast_scouting {
         set(&mut config, "scouting/multicast/enabled", "true".into())?;
     }
