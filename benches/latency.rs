@@ -86,7 +86,7 @@ fn parse_args(args: &[String]) -> Result<Opts, String> {
             }
             "-h" | "--help" => {
                 println!(
-                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,sizes,rates,compute,gain]"
+                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,monitor,sizes,rates,compute,gain]"
                 );
                 std::process::exit(0);
             }
@@ -309,6 +309,7 @@ fn run(opts: &Opts) -> bool {
         rate_hz: 1000,
         steps: main_steps,
         pinned,
+        monitor: false,
     };
     let mut live_rows: Vec<Row> = Vec::new();
     let mut live_lines: Vec<String> = Vec::new();
@@ -351,6 +352,79 @@ fn run(opts: &Opts) -> bool {
                     Err(e) => failed(&name, pinned, 3, &e, &mut live_rows),
                 }
             }
+        }
+    }
+
+    // 3a. `stabilizer monitor` attached: the loop with and without it,
+    // alternating (A B A B), adaptive and pinned at 1 kHz, side by side.
+    let mut monitor_lines: Vec<String> = Vec::new();
+    if opts.wants("monitor") {
+        let steps: u64 = if quick { 4_000 } else { 30_000 };
+        let mut sums: [(Vec<f64>, Vec<f64>, u64, u64); 2] = Default::default();
+        let mut cpu = Vec::new();
+        for round in 0..2 {
+            for (i, with) in [false, true].into_iter().enumerate() {
+                let key = LiveKey {
+                    steps,
+                    monitor: with,
+                    ..main_key("adaptive", true)
+                };
+                let name = format!("loop {} monitor", if with { "with" } else { "without" });
+                match live.run_uncached(key, false, false) {
+                    Ok(r) => {
+                        log(&format!(
+                            "{name} (round {}): {} steps, {} misses, p50 {:.0} ns, p99 {:.0} ns",
+                            round + 1,
+                            r.steps(),
+                            r.misses(),
+                            r.lat("p50"),
+                            r.lat("p99")
+                        ));
+                        sums[i].0.push(r.lat("p50"));
+                        sums[i].1.push(r.lat("p99"));
+                        sums[i].2 += r.misses();
+                        sums[i].3 += r.steps();
+                        if let Some(m) = &r.monitor {
+                            cpu.push((
+                                m["cpu_fraction"].as_f64().unwrap_or(f64::NAN),
+                                m["counts"]["states"].as_u64().unwrap_or(0),
+                                m["datagrams_sent"].as_u64().unwrap_or(0),
+                            ));
+                        }
+                    }
+                    Err(e) => {
+                        log(&format!("ERROR {name}: {e}"));
+                        errors.set(errors.get() + 1);
+                    }
+                }
+            }
+        }
+        let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let (a, b) = (&sums[0], &sums[1]);
+        monitor_lines.push(format!(
+            "  without: p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps",
+            mean(&a.0),
+            mean(&a.1),
+            a.2,
+            a.3
+        ));
+        monitor_lines.push(format!(
+            "  with:    p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps",
+            mean(&b.0),
+            mean(&b.1),
+            b.2,
+            b.3
+        ));
+        monitor_lines.push(format!(
+            "  ratio with / without: p50 x{:.3}, p99 x{:.3}",
+            mean(&b.0) / mean(&a.0),
+            mean(&b.1) / mean(&a.1)
+        ));
+        for (f, states, grams) in &cpu {
+            monitor_lines.push(format!(
+                "  the monitor: {:.2} % of a core, {states} states seen, {grams} datagrams sent",
+                f * 100.0
+            ));
         }
     }
 
@@ -418,6 +492,7 @@ fn run(opts: &Opts) -> bool {
                             rate_hz: rate,
                             steps: rate_steps,
                             pinned,
+                            monitor: false,
                         }
                     };
                     let name = format!("tick jitter {wait} {}kHz", rate / 1000);
@@ -570,6 +645,15 @@ fn run(opts: &Opts) -> bool {
             "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):"
         );
         for l in &live_lines {
+            println!("{l}");
+        }
+    }
+    if !monitor_lines.is_empty() {
+        println!();
+        println!(
+            "iox2 loop with and without `stabilizer monitor` attached (adaptive, pinned, 1 kHz, 2 runs each, alternating; UDP feed to a local socket, page served):"
+        );
+        for l in &monitor_lines {
             println!("{l}");
         }
     }

@@ -144,6 +144,10 @@ enum Command {
     Estimator(stabilizer::cli::EstimatorArgs),
     /// Run the live loop: plant, controller and estimator as three processes over iceoryx2.
     Run(RunArgs),
+    /// Watch a running loop live without slowing it: PlotJuggler's UDP
+    /// feed (JSON batches to 127.0.0.1:9870) and, with --http, a page in
+    /// the browser (||x||, latency, misses, the learner's phase and verdict).
+    Monitor(MonitorArgs),
     /// Forward one loop between this host's iceoryx2 domain and zenoh (the
     /// plant on one host, the controller and estimator on another).
     Bridge {
@@ -171,12 +175,110 @@ enum Command {
     },
 }
 
+/// `stabilizer monitor`'s arguments.
+#[derive(clap::Args)]
+struct MonitorArgs {
+    /// Loop name (as on the loop's processes).
+    #[arg(long = "loop", default_value = "default")]
+    loop_name: String,
+    /// iceoryx2 domain of the loop (as its --domain).
+    #[arg(long)]
+    domain: Option<String>,
+    /// PlotJuggler's UDP server (JSON batches; PlotJuggler 3.16 or later),
+    /// HOST:PORT, or `off`.
+    #[arg(long, default_value = stabilizer::monitor::DEFAULT_UDP)]
+    udp: String,
+    /// Serve the live page here: PORT (on 127.0.0.1) or HOST:PORT.
+    #[arg(long)]
+    http: Option<String>,
+    /// Send what arrived every this many milliseconds (1-50; 20-40 suits PlotJuggler).
+    #[arg(long, default_value_t = 25)]
+    flush_ms: u64,
+    /// Wait this long for the loop to run.
+    #[arg(long, default_value_t = 60.0)]
+    wait_s: f64,
+    /// Stop after this many seconds (default: when the run ends).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Keep watching after the run ends (for the next run on the loop).
+    #[arg(long)]
+    follow: bool,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Print the report as JSON on stdout at the end.
+    #[arg(long)]
+    json: bool,
+    /// Take the state subscriber at once (a launcher whose plant waits for
+    /// the monitor too); by default it waits for the loop's first input.
+    #[arg(long, hide = true)]
+    states_at_start: bool,
+}
+
+impl MonitorArgs {
+    fn options(&self) -> Result<stabilizer::monitor::MonitorOptions> {
+        let addr = |s: &str, what: &str| {
+            stabilizer::monitor::parse_addr(s).map_err(|e| anyhow::anyhow!("--{what}: {e}"))
+        };
+        let udp = if self.udp == "off" {
+            None
+        } else {
+            Some(addr(&self.udp, "udp")?)
+        };
+        let http = self.http.as_deref().map(|h| addr(h, "http")).transpose()?;
+        if let Some(h) = http {
+            if !h.ip().is_loopback() {
+                eprintln!(
+                    "[monitor] the page listens on {h}: reachable from other hosts (give 127.0.0.1:PORT for this host only)"
+                );
+            }
+        }
+        if self.flush_ms == 0 || self.flush_ms > 50 {
+            anyhow::bail!(
+                "--flush-ms {}: give 1 to 50 (25 suits PlotJuggler; the monitor's input buffer holds 64 steps, 64 ms at 1 kHz)",
+                self.flush_ms
+            );
+        }
+        if !(self.wait_s > 0.0 && self.wait_s.is_finite()) {
+            anyhow::bail!(
+                "--wait-s {}: give a positive number of seconds",
+                self.wait_s
+            );
+        }
+        Ok(stabilizer::monitor::MonitorOptions {
+            loop_name: self.loop_name.clone(),
+            udp,
+            http,
+            flush_every: std::time::Duration::from_millis(self.flush_ms),
+            wait: std::time::Duration::from_secs_f64(self.wait_s),
+            duration: self
+                .duration_s
+                .filter(|d| *d > 0.0 && d.is_finite())
+                .map(std::time::Duration::from_secs_f64),
+            follow: self.follow,
+            report: self.report.clone(),
+            states_at_start: self.states_at_start,
+        })
+    }
+}
+
 /// Where the bridge meets the other host's (zenoh).
 /// `stabilizer run`'s arguments.
 #[derive(clap::Args)]
 struct RunArgs {
     #[command(flatten)]
     common: LoopArgs,
+    /// Start `stabilizer monitor` with the run (PlotJuggler's UDP feed to
+    /// 127.0.0.1:9870; --monitor-http for the page).
+    #[arg(long)]
+    monitor: bool,
+    /// With --monitor: serve the live page here, PORT (on 127.0.0.1) or
+    /// HOST:PORT (implies --monitor).
+    #[arg(long)]
+    monitor_http: Option<String>,
+    /// With --monitor: PlotJuggler's UDP server, HOST:PORT or `off`.
+    #[arg(long)]
+    monitor_udp: Option<String>,
     /// Print one JSON object instead of the human report.
     #[arg(long)]
     json: bool,
@@ -347,6 +449,16 @@ fn real_main() -> Result<()> {
             ),
             _ => run_loop(args),
         },
+        Command::Monitor(args) => {
+            stabilizer::protocol::validate_loop_name(&args.loop_name)?;
+            stabilizer::transport::set_domain(args.domain.as_deref())?;
+            let opts = args.options()?;
+            let r = stabilizer::monitor::run_monitor(&opts)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(())
+        }
         Command::Bridge {
             side,
             loop_name,
@@ -430,6 +542,16 @@ fn run_loop(args: RunArgs) -> Result<()> {
         cpus: args.cpus,
         external_plant,
         restart_on_crash: args.restart_on_crash,
+        monitor: (args.monitor || args.monitor_http.is_some()).then(|| {
+            let mut m = Vec::new();
+            if let Some(h) = &args.monitor_http {
+                m.extend(["--http".to_string(), h.clone()]);
+            }
+            if let Some(u) = &args.monitor_udp {
+                m.extend(["--udp".to_string(), u.clone()]);
+            }
+            m
+        }),
     };
     // Everything that can be checked is checked before anything starts: a
     // bad configuration is one line and exit code 2, like a bad command line.

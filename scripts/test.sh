@@ -11,11 +11,24 @@ cd "$(dirname "$0")/.."
 # the package is reinstalled only when python/ changed.
 # The MuJoCo cart-pole tests need gymnasium[mujoco] (PyPI mujoco wheels
 # bundle the engine); they must run, not skip.
-if ! .venv/bin/python -c "import iceoryx2, numpy, pytest, gymnasium, mujoco" 2>/dev/null; then
-  echo "== creating .venv with iceoryx2, numpy, pytest, gymnasium[mujoco] (PyPI)"
+# The monitor's page test drives a real headless browser (Debian's
+# chromium) over its DevTools protocol (PyPI websocket-client).
+if ! .venv/bin/python -c "import iceoryx2, numpy, pytest, gymnasium, mujoco, websocket" 2>/dev/null; then
+  echo "== creating .venv with iceoryx2, numpy, pytest, gymnasium[mujoco], websocket-client (PyPI)"
   [ -x .venv/bin/python ] || python3 -m venv .venv
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy pytest "gymnasium[mujoco]>=1.0"
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check "iceoryx2==0.10.*" numpy pytest "gymnasium[mujoco]>=1.0" websocket-client
 fi
+if ! command -v chromium >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ]; then
+    echo "== apt-get install chromium (the monitor's page test)"
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null \
+      || { apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; }
+  else
+    echo "chromium is missing: install it (sudo apt-get install chromium) for the page test" >&2
+    exit 1
+  fi
+fi
+export STABILIZER_REQUIRE_BROWSER=1
 export STABILIZER_REQUIRE_MUJOCO=1
 stamp=".venv/.stabilizer-plant.stamp"
 hash="$(find python -name '*.py' -o -name '*.toml' -o -name py.typed | LC_ALL=C sort | xargs cat | sha256sum | cut -d' ' -f1)"
@@ -73,5 +86,5 @@ RUSTDOCFLAGS="-D rustdoc::broken_intra_doc_links -A rustdoc::private_intra_doc_l
 echo "== cargo test --release --features zenoh (the bridge tests need the zenoh feature)"
 cargo test --release --features zenoh -- --test-threads=1
 
-echo "== pytest python/tests (the plant package against the release build)"
-STABILIZER_BIN="$PWD/target/release/stabilizer" .venv/bin/python -m pytest -q python/tests
+echo "== pytest python/tests tests/browser (the plant package, the monitor's page, against the release build)"
+STABILIZER_BIN="$PWD/target/release/stabilizer" .venv/bin/python -m pytest -q python/tests tests/browser

@@ -16,6 +16,7 @@ pub mod latency;
 pub mod launch;
 pub mod learn;
 pub mod math;
+pub mod monitor;
 pub mod outcome;
 pub mod placement;
 pub mod plant_api;

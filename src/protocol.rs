@@ -392,6 +392,110 @@ pub struct TelemetryMsg {
     pub skipped_ticks: u64,
 }
 
+/// StatusMsg phase: no gain sent yet.
+pub const STATUS_PHASE_WAITING: u32 = 0;
+/// StatusMsg phase: an exploration episode runs.
+pub const STATUS_PHASE_EXPLORING: u32 = 1;
+/// StatusMsg phase: a recovery between episodes (bounded learner).
+pub const STATUS_PHASE_RECOVERING: u32 = 2;
+/// StatusMsg phase: the learned gain was sent.
+pub const STATUS_PHASE_LEARNED: u32 = 3;
+/// StatusMsg phase: no gain could be learned; the safe gain was sent.
+pub const STATUS_PHASE_FIT_FAILED: u32 = 4;
+
+/// StatusMsg verdict: the run has not ended (no verdict yet).
+pub const STATUS_VERDICT_NONE: u32 = 0;
+/// StatusMsg verdict: settled at the predicted level.
+pub const STATUS_VERDICT_SETTLED: u32 = 1;
+/// StatusMsg verdict: coming down, not yet at its level.
+pub const STATUS_VERDICT_NOT_YET_SETTLED: u32 = 2;
+/// StatusMsg verdict: not settled.
+pub const STATUS_VERDICT_NOT_SETTLED: u32 = 3;
+/// StatusMsg verdict: the run ended without the evidence for one.
+pub const STATUS_VERDICT_UNKNOWN: u32 = 4;
+
+/// The name of a [`StatusMsg`] phase code (`unknown` for others).
+pub fn status_phase_name(code: u32) -> &'static str {
+    match code {
+        STATUS_PHASE_WAITING => "waiting",
+        STATUS_PHASE_EXPLORING => "exploring",
+        STATUS_PHASE_RECOVERING => "recovering",
+        STATUS_PHASE_LEARNED => "learned",
+        STATUS_PHASE_FIT_FAILED => "fit_failed",
+        _ => "unknown",
+    }
+}
+
+/// The name of a [`StatusMsg`] verdict code (as the report's `settle.verdict`).
+pub fn status_verdict_name(code: u32) -> &'static str {
+    match code {
+        STATUS_VERDICT_NONE => "none",
+        STATUS_VERDICT_SETTLED => "settled",
+        STATUS_VERDICT_NOT_YET_SETTLED => "not_yet_settled",
+        STATUS_VERDICT_NOT_SETTLED => "not_settled",
+        _ => "unknown",
+    }
+}
+
+/// The verdict code of a report's `settle.verdict` name.
+pub fn status_verdict_code(name: &str) -> u32 {
+    match name {
+        "settled" => STATUS_VERDICT_SETTLED,
+        "not_yet_settled" => STATUS_VERDICT_NOT_YET_SETTLED,
+        "not_settled" => STATUS_VERDICT_NOT_SETTLED,
+        _ => STATUS_VERDICT_UNKNOWN,
+    }
+}
+
+/// Estimator -> whoever watches (a monitor): the learner's state, about
+/// every 50 ms, at each gain it sends, and once at the end with the
+/// verdict. Not part of the control path: nothing in the loop reads it.
+/// A value the learner does not have yet is NaN.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("StabilizerStatus")]
+pub struct StatusMsg {
+    /// `step`: the newest state the estimator took; `timestamp_ns`: that
+    /// state's timestamp (the loop's own clock).
+    pub header: Header,
+    /// The plant session (as in its states).
+    pub session: u64,
+    /// The newest gain sent (0: none yet).
+    pub gain_id: u64,
+    /// [`STATUS_PHASE_WAITING`] .. [`STATUS_PHASE_FIT_FAILED`].
+    pub phase: u32,
+    /// The exploration episode (0-based) while exploring or recovering.
+    pub episode: u32,
+    /// [`STATUS_VERDICT_NONE`] while the run lasts; the end's verdict.
+    pub verdict: u32,
+    /// 1: the run has ended (this is the last status of the run).
+    pub ended: u32,
+    /// Rows (state pairs) fitted so far.
+    pub rows: u64,
+    /// The confident commit's quantile of rho over the fit's error
+    /// distribution, from its latest check.
+    pub confidence_rho: f64,
+    /// rho(A_hat + B_hat L) of the learned gain under the fit.
+    pub estimated_rho: f64,
+    /// The steady-state RMS of ||x|| the fit predicts under the learned gain.
+    pub predicted_rms_norm: f64,
+    /// The largest ||x|| seen while exploring.
+    pub peak_norm: f64,
+}
+
+impl StatusMsg {
+    /// Validates the header (any version from 3; a status is new in 3).
+    pub fn validate(&self) -> Result<(), ProtocolError> {
+        self.header.validate(None)?;
+        if self.header.version < SIZED_VERSION {
+            return Err(ProtocolError::Version {
+                got: self.header.version,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// Service names of one loop, all under `stabilizer/<loop>/`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
@@ -408,6 +512,8 @@ pub struct ServiceNames {
     /// Versions 1 and 2: inputs in [`LegacyInputMsg`] (`input`).
     pub legacy_input: String,
     pub telemetry: String,
+    /// The estimator's status, for monitors (`v3/status`).
+    pub status: String,
     pub state_event: String,
     pub input_event: String,
 }
@@ -470,6 +576,7 @@ impl ServiceNames {
             legacy_state: format!("{base}/state"),
             legacy_input: format!("{base}/input"),
             telemetry: format!("{base}/telemetry"),
+            status: format!("{base}/v3/status"),
             state_event: format!("{base}/state.event"),
             input_event: format!("{base}/input.event"),
         })

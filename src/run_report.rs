@@ -218,6 +218,9 @@ pub struct RunReport {
     pub estimator: Option<EstimatorReport>,
     pub record: Option<PathBuf>,
     pub plot: Option<PathBuf>,
+    /// The monitor's report (`run --monitor`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub monitor: Option<serde_json::Value>,
     /// Children restarted by the launcher (`--restart-on-crash`).
     pub restarts: Vec<RestartRecord>,
     /// Why a safety bound stopped the run, if one did.
@@ -713,6 +716,18 @@ impl RunReport {
             100.0 * self.cpu_fraction.controller,
             100.0 * self.cpu_fraction.estimator
         ));
+        if let Some(m) = &self.monitor {
+            let n = |k: &str| m["counts"][k].as_u64().unwrap_or(0);
+            s.push_str(&format!(
+                "monitor: saw {} states from step {}, {} datagrams to {}, page {}, {:.1} % of a core\n",
+                n("states"),
+                m["counts"]["first_state_step"].as_u64().map_or("-".into(), |v| v.to_string()),
+                m["datagrams_sent"].as_u64().unwrap_or(0),
+                m["udp"].as_str().unwrap_or("no UDP feed"),
+                m["http"].as_str().unwrap_or("off"),
+                100.0 * m["cpu_fraction"].as_f64().unwrap_or(0.0)
+            ));
+        }
         let end = |code: Option<i32>, signal: Option<i32>| match (code, signal) {
             (Some(c), _) => c.to_string(),
             (None, Some(libc::SIGTERM)) => "SIGTERM (stopped by the launcher)".into(),

@@ -15,7 +15,7 @@ use iceoryx2::prelude::*;
 
 use crate::protocol::{
     GainHead, GainMsg, InputHead, InputMsg, LegacyInputMsg, LegacyStateMsg, LimitsHead, LimitsMsg,
-    ProtocolError, SIZED_VERSION, ServiceNames, StateHead, StateMsg, TelemetryMsg,
+    ProtocolError, SIZED_VERSION, ServiceNames, StateHead, StateMsg, StatusMsg, TelemetryMsg,
 };
 
 /// The iceoryx2 service flavour used everywhere (inter-process, ports are
@@ -39,6 +39,9 @@ pub const STATE_BUFFER: usize = 8192;
 pub const TELEMETRY_BUFFER: usize = 4096;
 /// Gains kept for late or restarted controllers.
 pub const GAIN_HISTORY: usize = 8;
+/// Buffer of the estimator's status service (history 1: a monitor that
+/// attaches late gets the newest at once).
+pub const STATUS_BUFFER: usize = 16;
 
 /// Errors of the transport layer.
 #[derive(Debug, thiserror::Error)]
@@ -143,6 +146,7 @@ pub struct Transport {
     legacy_state: PubSub<LegacyStateMsg>,
     legacy_input: PubSub<LegacyInputMsg>,
     telemetry: PubSub<TelemetryMsg>,
+    status: PubSub<StatusMsg>,
     state_event: EventService,
     input_event: EventService,
     cleaned: u64,
@@ -511,6 +515,7 @@ impl Transport {
             Self::pubsub::<LegacyStateMsg>(&node, &names.legacy_state, STATE_BUFFER, 0)?;
         let legacy_input = Self::pubsub::<LegacyInputMsg>(&node, &names.legacy_input, 64, 0)?;
         let telemetry = Self::pubsub::<TelemetryMsg>(&node, &names.telemetry, TELEMETRY_BUFFER, 0)?;
+        let status = Self::pubsub::<StatusMsg>(&node, &names.status, STATUS_BUFFER, 1)?;
         let state_event = Self::event(&node, &names.state_event)?;
         let input_event = Self::event(&node, &names.input_event)?;
         Ok(Transport {
@@ -525,6 +530,7 @@ impl Transport {
             legacy_state,
             legacy_input,
             telemetry,
+            status,
             state_event,
             input_event,
             cleaned,
@@ -831,6 +837,25 @@ impl Transport {
 
     pub fn telemetry_subscriber(&self) -> Result<Subscriber<TelemetryMsg>, TransportError> {
         self.subscriber(&self.telemetry, &self.names.telemetry, TELEMETRY_BUFFER)
+    }
+
+    /// The estimator's status publisher (for monitors).
+    pub fn status_publisher(&self) -> Result<Publisher<StatusMsg>, TransportError> {
+        self.publisher(&self.status, &self.names.status)
+    }
+
+    pub fn status_subscriber(&self) -> Result<Subscriber<StatusMsg>, TransportError> {
+        self.subscriber(&self.status, &self.names.status, STATUS_BUFFER)
+    }
+
+    /// A monitor's subscriber of the inputs (version 3) with its own
+    /// `buffer`: a monitor that falls behind loses its own oldest samples
+    /// (safe overflow), never the loop's.
+    pub fn input_watcher(&self, buffer: usize) -> Result<InputReader, TransportError> {
+        Ok(InputReader {
+            sized: Some(self.slice_subscriber(&self.input, &self.names.input, buffer.min(64))?),
+            legacy: None,
+        })
     }
 
     pub fn gain_subscriber(&self) -> Result<GainReader, TransportError> {

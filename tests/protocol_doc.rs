@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::mem::{offset_of, size_of};
 
 use stabilizer::protocol::*;
-use stabilizer::transport::{GAIN_HISTORY, STATE_BUFFER, TELEMETRY_BUFFER};
+use stabilizer::transport::{GAIN_HISTORY, STATE_BUFFER, STATUS_BUFFER, TELEMETRY_BUFFER};
 
 type Layout = (usize, Vec<(usize, String, String)>);
 
@@ -61,6 +61,7 @@ fn the_documented_layouts_are_the_rust_definitions() {
         ("StabilizerState", layout!(LegacyStateMsg; header: "Header", period_ns: "u64", applied_gain_id: "u64", session: "u64", x: states)),
         ("StabilizerInput", layout!(LegacyInputMsg; header: "Header", state_timestamp_ns: "u64", gain_id: "u64", episode: "u32", reserved: "u32", u: inputs)),
         ("StabilizerTelemetry", layout!(TelemetryMsg; header: "Header", session: "u64", latency_ns: "u64", status: "u32", reserved: "u32", resolved_steps: "u64", skipped_ticks: "u64")),
+        ("StabilizerStatus", layout!(StatusMsg; header: "Header", session: "u64", gain_id: "u64", phase: "u32", episode: "u32", verdict: "u32", ended: "u32", rows: "u64", confidence_rho: "f64", estimated_rho: "f64", predicted_rms_norm: "f64", peak_norm: "f64")),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -84,6 +85,7 @@ fn the_documented_dimensions_and_service_names_are_the_rust_ones() {
         &n.legacy_state,
         &n.legacy_input,
         &n.telemetry,
+        &n.status,
     ] {
         assert!(
             text.contains(&format!("| `{name}` |")),
@@ -109,13 +111,13 @@ fn the_documented_settings_and_version_are_the_rust_ones() {
             .map(|c| c.trim_matches(|c| c == '|' || c == ' ').parse().unwrap())
             .collect()
     };
-    // state, input, gain, telemetry, limits (src/transport.rs).
+    // state, input, gain, telemetry, limits, status (src/transport.rs).
     assert_eq!(
         row("subscriber_max_buffer_size"),
-        [STATE_BUFFER, 64, 64, TELEMETRY_BUFFER, 4]
+        [STATE_BUFFER, 64, 64, TELEMETRY_BUFFER, 4, STATUS_BUFFER]
     );
-    assert_eq!(row("history_size"), [0, 0, GAIN_HISTORY, 0, 1]);
-    assert_eq!(row("max_publishers"), [1, 1, 1, 1, 1]);
-    assert_eq!(row("max_subscribers"), [8, 8, 8, 8, 8]);
-    assert_eq!(row("max_nodes"), [16, 16, 16, 16, 16]);
+    assert_eq!(row("history_size"), [0, 0, GAIN_HISTORY, 0, 1, 1]);
+    assert_eq!(row("max_publishers"), [1, 1, 1, 1, 1, 1]);
+    assert_eq!(row("max_subscribers"), [8, 8, 8, 8, 8, 8]);
+    assert_eq!(row("max_nodes"), [16, 16, 16, 16, 16, 16]);
 }

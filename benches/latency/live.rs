@@ -35,6 +35,9 @@ pub struct LiveKey {
     pub pinned: bool,
     /// The plant's states p (3 inputs; [`stable_system`]).
     pub states: usize,
+    /// `stabilizer monitor` attached from step 0 (UDP feed to a local
+    /// sink, the page served, no browser open).
+    pub monitor: bool,
 }
 
 /// A stable plant of `p` states and 3 inputs (A = 0.5 I, B = the first 3
@@ -81,8 +84,10 @@ pub struct LiveResult {
     /// Stopped (SIGTERM) at a deadline miss after the start-up steps.
     pub aborted: bool,
     /// CPUs' worth of time the rest of the machine (neither the plant nor
-    /// the controller) used during the run, from /proc/stat.
+    /// the controller, nor a monitor) used during the run, from /proc/stat.
     pub foreign_cpus: f64,
+    /// The monitor's report ([`LiveKey::monitor`]).
+    pub monitor: Option<Value>,
 }
 
 impl LiveResult {
@@ -186,7 +191,9 @@ impl Live {
         Ok(r)
     }
 
-    fn run_uncached(
+    /// One run, never from the cache (`record`: read its CSV;
+    /// `abort_on_miss`: stop at its first steady miss).
+    pub fn run_uncached(
         &mut self,
         key: LiveKey,
         record: bool,
@@ -229,7 +236,7 @@ impl Live {
         let mut pargs = common(&plant_json);
         pargs.extend([
             "--min-subscribers".into(),
-            "1".into(),
+            if key.monitor { "2" } else { "1" }.into(),
             "--max-steps".into(),
             key.steps.to_string(),
         ]);
@@ -261,6 +268,50 @@ impl Live {
         if !w.is_zero() {
             wait_quiet(w);
         }
+        let mon_json = self.dir.join(format!("{name}-monitor.json"));
+        let log_m = self.dir.join(format!("{name}-monitor.log"));
+        // PlotJuggler's place: a socket that takes the datagrams.
+        let sink = std::net::UdpSocket::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+        let sink_addr = sink.local_addr().map_err(|e| e.to_string())?;
+        let sink_done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut monitor = if key.monitor {
+            let args: Vec<String> = [
+                "monitor",
+                "--loop",
+                &name,
+                "--states-at-start",
+                "--udp",
+                &sink_addr.to_string(),
+                "--http",
+                "127.0.0.1:0",
+                "--wait-s",
+                "30",
+                "--report",
+                &mon_json.display().to_string(),
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            let f = std::fs::File::create(&log_m).map_err(|e| e.to_string())?;
+            let m = Command::new(&self.launcher_bin)
+                .args(&args)
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(f)
+                .spawn()
+                .map_err(|e| format!("monitor: {e}"))?;
+            let _ = sink.set_read_timeout(Some(Duration::from_millis(100)));
+            let done = std::sync::Arc::clone(&sink_done);
+            std::thread::spawn(move || {
+                let mut buf = vec![0u8; 65_536];
+                while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = sink.recv(&mut buf);
+                }
+            });
+            Some(m)
+        } else {
+            None
+        };
         let busy0 = busy_ns();
         let wall0 = Instant::now();
         let mut ctrl = spawn(&self.controller_bin, &cargs, &log_c)?;
@@ -291,6 +342,17 @@ impl Live {
         }
         let ok_p = wait_child(&mut plant, budget);
         let ok_c = wait_child(&mut ctrl, Duration::from_secs(15));
+        let monitor_v = match monitor.as_mut() {
+            Some(m) => {
+                // It ends with the run (killed if it did not within 10 s).
+                wait_child(m, Duration::from_secs(10));
+                sink_done.store(true, std::sync::atomic::Ordering::Relaxed);
+                std::fs::read_to_string(&mon_json)
+                    .ok()
+                    .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            }
+            None => None,
+        };
         let (busy1, wall) = (busy_ns(), wall0.elapsed().as_nanos() as f64);
         let read = |p: &Path| -> Result<Value, String> {
             let t = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -319,8 +381,17 @@ impl Live {
             (None, None, None, None)
         };
         let own = |v: &Value| v["cpu_time_ns"].as_f64().unwrap_or(0.0);
-        let foreign_cpus = ((busy1 - busy0) - own(&plant_v) - own(&ctrl_v)).max(0.0) / wall;
-        for f in [&plant_json, &ctrl_json, &csv, &log_p, &log_c] {
+        let own_m = monitor_v.as_ref().map_or(0.0, own);
+        let foreign_cpus = ((busy1 - busy0) - own(&plant_v) - own(&ctrl_v) - own_m).max(0.0) / wall;
+        for f in [
+            &plant_json,
+            &ctrl_json,
+            &csv,
+            &log_p,
+            &log_c,
+            &mon_json,
+            &log_m,
+        ] {
             let _ = std::fs::remove_file(f);
         }
         Ok(LiveResult {
@@ -332,6 +403,7 @@ impl Live {
             first_steady_miss,
             aborted,
             foreign_cpus,
+            monitor: monitor_v,
         })
     }
 
@@ -540,6 +612,7 @@ pub fn highest_rate(
             rate_hz: rate,
             steps,
             pinned,
+            monitor: false,
         };
         let started = Instant::now();
         let t = match live.run_until_miss(key) {

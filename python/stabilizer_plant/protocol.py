@@ -207,10 +207,37 @@ class TelemetryMsg(ctypes.Structure):
         return "StabilizerTelemetry"
 
 
+class StatusMsg(ctypes.Structure):
+    """``StabilizerStatus``: estimator -> monitors (104 bytes). The
+    learner's phase, fit and, at the end, verdict; NaN where it has none."""
+
+    _fields_ = [
+        ("header", Header),
+        ("session", ctypes.c_uint64),
+        ("gain_id", ctypes.c_uint64),
+        ("phase", ctypes.c_uint32),
+        ("episode", ctypes.c_uint32),
+        ("verdict", ctypes.c_uint32),
+        ("ended", ctypes.c_uint32),
+        ("rows", ctypes.c_uint64),
+        ("confidence_rho", ctypes.c_double),
+        ("estimated_rho", ctypes.c_double),
+        ("predicted_rms_norm", ctypes.c_double),
+        ("peak_norm", ctypes.c_double),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "StabilizerStatus"
+
+
 #: Every payload, by its iceoryx2 type name.
 PAYLOADS: Dict[str, type] = {
     cls.type_name(): cls
-    for cls in (Header, StateHeader, InputHeader, GainHeader, LimitsHeader, LegacyStateMsg, LegacyInputMsg, TelemetryMsg)
+    for cls in (
+        Header, StateHeader, InputHeader, GainHeader, LimitsHeader, LegacyStateMsg, LegacyInputMsg, TelemetryMsg,
+        StatusMsg,
+    )
 }
 
 
@@ -233,6 +260,7 @@ SERVICE_SETTINGS: Dict[str, ServiceSettings] = {
     "gain": ServiceSettings(64, 8),
     "telemetry": ServiceSettings(4096, 0),
     "limits": ServiceSettings(4, 1),
+    "status": ServiceSettings(16, 1),
 }
 
 _LOOP_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -255,6 +283,8 @@ class ServiceNames:
     legacy_state: str
     legacy_input: str
     telemetry: str
+    #: The estimator's status, for monitors (``v3/status``).
+    status: str
     state_event: str
     input_event: str
 
@@ -274,6 +304,7 @@ class ServiceNames:
             legacy_state=f"{base}/state",
             legacy_input=f"{base}/input",
             telemetry=f"{base}/telemetry",
+            status=f"{base}/v3/status",
             state_event=f"{base}/state.event",
             input_event=f"{base}/input.event",
         )
@@ -288,5 +319,6 @@ for _cls, _size in (
     (LegacyStateMsg, 184),
     (LegacyInputMsg, 184),
     (TelemetryMsg, 72),
+    (StatusMsg, 104),
 ):
     assert ctypes.sizeof(_cls) == _size and ctypes.alignment(_cls) == 8, _cls

@@ -60,10 +60,13 @@ def test_every_payload_is_documented_with_its_exact_layout() -> None:
 def test_service_settings_match_the_document() -> None:
     text = (REPO / "docs" / "PROTOCOL.md").read_text()
     for setting in ("max_publishers", "max_subscribers", "max_nodes", "subscriber_max_buffer_size", "history_size"):
-        m = re.search(rf"^\| `{setting}` \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", text, re.M)
+        m = re.search(rf"^\| `{setting}` \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", text, re.M)
         assert m, f"docs/PROTOCOL.md has no row for {setting}"
         doc = [int(v) for v in m.groups()]
-        ours = [getattr(wire.SERVICE_SETTINGS[s], setting) for s in ("state", "input", "gain", "telemetry", "limits")]
+        ours = [
+            getattr(wire.SERVICE_SETTINGS[s], setting)
+            for s in ("state", "input", "gain", "telemetry", "limits", "status")
+        ]
         assert doc == ours, setting
 
 

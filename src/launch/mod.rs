@@ -44,6 +44,8 @@ pub enum LaunchError {
     Placement(#[from] crate::placement::PlacementError),
     #[error("refusing the run directory: {0}")]
     RunDir(#[from] crate::files::PrivateDirError),
+    #[error("the monitor: {0}")]
+    Monitor(String),
     #[error("the {role} wrote no readable report ({path}): {message}; its log above says why")]
     Report {
         role: &'static str,
@@ -76,6 +78,9 @@ pub struct RunOptions {
     /// Restart a child that died (killed by a signal or exit code 1), at
     /// most [`MAX_RESTARTS`] times per role; each restart is in the report.
     pub restart_on_crash: bool,
+    /// Start `stabilizer monitor` with the run, with these arguments
+    /// added (`--http ...`, `--udp ...`); `None`: no monitor.
+    pub monitor: Option<Vec<String>>,
 }
 
 /// Restarts per role at most with `restart_on_crash`.
@@ -157,8 +162,37 @@ pub fn run_prepared(opts: &RunOptions, prepared: Prepared) -> Result<RunReport, 
     for role in [Role::Plant, Role::Controller, Role::Estimator] {
         let _ = std::fs::remove_file(files.report(role));
     }
-    let specs = spawn::child_specs(&opts.bin_dir, &files, &placement, opts.external_plant)?;
-    let ended = supervise::supervise(specs, opts.restart_on_crash, opts.timeout)?;
+    // The monitor first: the built-in plant then waits for it too (one
+    // more state subscriber), so its feed has the run from step 0. An
+    // external plant does not know of it: then the monitor attaches to
+    // the states at the loop's first input.
+    let monitor = match &opts.monitor {
+        Some(args) => {
+            let m = crate::monitor::MonitorChild::spawn(
+                &opts.bin_dir,
+                &cfg.loop_name,
+                crate::transport::domain(),
+                !opts.external_plant,
+                args,
+                &opts.run_dir.join("monitor.json"),
+            )
+            .map_err(|e| LaunchError::Monitor(e.to_string()))?;
+            eprintln!("[run] monitor started (pid {})", m.pid());
+            Some(m)
+        }
+        None => None,
+    };
+    let extra_subscribers = usize::from(monitor.is_some() && !opts.external_plant);
+    let specs = spawn::child_specs(
+        &opts.bin_dir,
+        &files,
+        &placement,
+        opts.external_plant,
+        extra_subscribers,
+    )?;
+    let ended = supervise::supervise(specs, opts.restart_on_crash, opts.timeout);
+    let monitor = monitor.map(|m| m.finish(Duration::from_secs(5)));
+    let ended = ended?;
     let plant = if opts.external_plant {
         None
     } else {
@@ -182,6 +216,7 @@ pub fn run_prepared(opts: &RunOptions, prepared: Prepared) -> Result<RunReport, 
         external_plant: opts.external_plant,
     });
     let mut rep = rep;
+    rep.monitor = monitor.flatten();
     if let (Some(plot), Some(record)) = (&opts.plot, &files.record) {
         match crate::plots::write_run_plot(&rep, record, plot) {
             Ok(()) => rep.plot = Some(plot.clone()),

@@ -139,6 +139,7 @@ pub fn child_specs(
     files: &RunFiles,
     placement: &Placement,
     external_plant: bool,
+    extra_subscribers: usize,
 ) -> Result<Vec<ChildSpec>, LaunchError> {
     let mut roles = vec![Role::Estimator, Role::Controller];
     if !external_plant {
@@ -173,6 +174,14 @@ pub fn child_specs(
                     if let Some(r) = &files.record {
                         args.extend(["--record".to_string(), r.display().to_string()]);
                     }
+                    if extra_subscribers > 0 {
+                        // The controller, the estimator and the others
+                        // (a monitor) before the first tick.
+                        args.extend([
+                            "--min-subscribers".to_string(),
+                            (2 + extra_subscribers).to_string(),
+                        ]);
+                    }
                 }
                 Role::Controller => {}
             }
@@ -204,7 +213,7 @@ mod tests {
             estimator: None,
             description: String::new(),
         };
-        let specs = child_specs(dir.path(), &files, &placement, false).unwrap();
+        let specs = child_specs(dir.path(), &files, &placement, false, 0).unwrap();
         let roles: Vec<Role> = specs.iter().map(|s| s.role).collect();
         assert_eq!(roles, [Role::Estimator, Role::Controller, Role::Plant]);
         let plant = &specs[2];
@@ -217,7 +226,7 @@ mod tests {
         let estimator = specs[0].args.join(" ");
         assert!(estimator.contains("--state-file /run/x/estimator.state.json"));
         assert!(!estimator.contains("--cpu"), "{estimator}");
-        let external = child_specs(dir.path(), &files, &placement, true).unwrap();
+        let external = child_specs(dir.path(), &files, &placement, true, 0).unwrap();
         assert_eq!(external.len(), 2, "no plant child for an external plant");
     }
 

@@ -688,6 +688,30 @@ impl EstimatorCore for BoundedCore {
         self.clone()
     }
 
+    fn live(&self) -> super::core::LiveStatus {
+        use crate::protocol::*;
+        let l = &self.learner;
+        let (phase, episode) = match l.phase() {
+            crate::learn::Phase::Exploring { episode } => (STATUS_PHASE_EXPLORING, episode as u32),
+            crate::learn::Phase::Recovering => {
+                (STATUS_PHASE_RECOVERING, l.counts().episodes as u32)
+            }
+            crate::learn::Phase::Learned => (STATUS_PHASE_LEARNED, 0),
+            crate::learn::Phase::FitFailed => (STATUS_PHASE_FIT_FAILED, 0),
+        };
+        let c = l.commitment();
+        super::core::LiveStatus {
+            phase,
+            episode,
+            rows: l.rows() as u64,
+            confidence_rho: c.and_then(|c| c.confidence_rho).or(l.last_confidence()),
+            estimated_rho: c.map(|c| c.estimated_rho),
+            predicted_rms_norm: c.and_then(|c| {
+                crate::settle::predicted_rms(&c.theta_hat, &c.lqr.l, l.noise_variance())
+            }),
+        }
+    }
+
     fn fill_report(&self, report: &mut EstimatorReport) -> Option<f64> {
         let l = &self.learner;
         let counts = l.counts();

@@ -245,6 +245,18 @@ pub struct Start<'a> {
     pub limits: crate::learn::Limits,
 }
 
+/// What a learner tells a monitor while it runs ([`EstimatorCore::live`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LiveStatus {
+    /// A [`crate::protocol::StatusMsg`] phase code.
+    pub phase: u32,
+    pub episode: u32,
+    pub rows: u64,
+    pub confidence_rho: Option<f64>,
+    pub estimated_rho: Option<f64>,
+    pub predicted_rms_norm: Option<f64>,
+}
+
 /// The pure core of one learner, as the loop drives it: no I/O, no
 /// sleeping; it may log and read the clock for the report's timestamps.
 pub trait EstimatorCore: Sized {
@@ -287,6 +299,10 @@ pub trait EstimatorCore: Sized {
 
     /// Rows fitted so far (a resumed core's: the report's `resumed_rows`).
     fn fitted_rows(&self) -> usize;
+
+    /// The learner's state as a monitor sees it (the status service):
+    /// phase, episode, rows and the fit's figures so far.
+    fn live(&self) -> LiveStatus;
 
     /// The learner's part of the report (phase, gains, fit), at the end;
     /// returns the steady-state RMS norm the fit predicts, if it has one.

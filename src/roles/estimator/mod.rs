@@ -34,10 +34,12 @@ use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::learn::Exploration;
 use crate::math::norm2 as norm;
 use crate::outcome::Outcome;
-use crate::protocol::{STATE_FLAG_STOP, StateMsg};
+use crate::protocol::{STATE_FLAG_STOP, StateMsg, StatusMsg};
 use crate::roles::telemetry::TelemetryWatch;
 use crate::roles::{RateLimitedLog, RoleError, log};
-use crate::transport::{GainWriter, LimitsReader, Role, STATE_BUFFER, StateReader, Transport};
+use crate::transport::{
+    GainWriter, LimitsReader, Publisher, Role, STATE_BUFFER, StateReader, Transport,
+};
 
 /// Runs until the plant's final state or a signal.
 pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleError> {
@@ -50,6 +52,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
     // Room for a 16-state, 16-input gain; a larger one grows the segment once.
     let gain_pub = transport.gain_publisher(16 * 16 + 16)?;
     let limits_sub = transport.limits_subscriber()?;
+    let status_pub = transport.status_publisher()?;
     let state_sub = transport.state_subscriber(STATE_BUFFER)?;
     let mut report = EstimatorReport {
         pid: std::process::id(),
@@ -69,6 +72,7 @@ pub fn run_estimator(opts: &EstimatorOptions) -> Result<EstimatorReport, RoleErr
         state_sub: &state_sub,
         gain_pub: &gain_pub,
         limits_sub: &limits_sub,
+        status_pub: &status_pub,
         telemetry,
     };
     let result = estimate(&mut io, &mut report);
@@ -92,6 +96,8 @@ struct Io<'a> {
     state_sub: &'a StateReader,
     gain_pub: &'a GainWriter,
     limits_sub: &'a LimitsReader,
+    /// The learner's status for monitors ([`StatusMsg`]).
+    status_pub: &'a Publisher<StatusMsg>,
     telemetry: TelemetryWatch,
 }
 
@@ -276,6 +282,51 @@ struct LoopState {
     last_checkpoint: u64,
     /// The plant's limits ([`Start::limits`]).
     limits: crate::learn::Limits,
+    /// The plant session of the latest state.
+    session: u64,
+    /// The newest gain sent (0: none).
+    last_gain: u64,
+    /// When the last status went out; one is due (a gain was sent).
+    status_at: u64,
+    status_due: bool,
+}
+
+/// The status goes out at least this often while the run lasts.
+const STATUS_EVERY_NS: u64 = 50_000_000;
+
+/// Publishes the learner's status (a monitor's view; best effort: a
+/// failure here never touches the loop). `verdict`: the end's, with
+/// `ended` set.
+fn publish_status<C: EstimatorCore>(
+    io: &Io<'_>,
+    core: &C,
+    ls: &mut LoopState,
+    (p, r): (usize, usize),
+    end: Option<u32>,
+) {
+    let live = core.live();
+    let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
+    let msg = StatusMsg {
+        header: crate::protocol::Header::new(p, r, ls.latest.1, ls.latest.0, 0),
+        session: ls.session,
+        gain_id: ls.last_gain,
+        phase: if ls.last_gain == 0 {
+            crate::protocol::STATUS_PHASE_WAITING
+        } else {
+            live.phase
+        },
+        episode: live.episode,
+        verdict: end.unwrap_or(crate::protocol::STATUS_VERDICT_NONE),
+        ended: u32::from(end.is_some()),
+        rows: live.rows,
+        confidence_rho: nan(live.confidence_rho),
+        estimated_rho: nan(live.estimated_rho),
+        predicted_rms_norm: nan(live.predicted_rms_norm),
+        peak_norm: ls.counters.peak,
+    };
+    let _ = io.status_pub.send(&msg);
+    ls.status_at = now_ns();
+    ls.status_due = false;
 }
 
 /// The one estimator loop, over either learner's core: receive each state,
@@ -299,6 +350,10 @@ fn drive<C: EstimatorCore>(
         latest: (first.header.timestamp_ns, first.header.step),
         last_checkpoint: now_ns(),
         limits: start.limits.clone(),
+        session: first.session,
+        last_gain: 0,
+        status_at: 0,
+        status_due: true,
     };
     let resumed = load_checkpoint::<C>(opts, &id, report);
     report.resumed_from_checkpoint = resumed.is_some();
@@ -307,11 +362,18 @@ fn drive<C: EstimatorCore>(
         report.resumed_rows = core.fitted_rows();
     }
     for g in &send {
-        io.gain_pub.send(&g.msg(p, r))?;
+        let m = g.msg(p, r);
+        ls.last_gain = ls.last_gain.max(m.gain_id);
+        io.gain_pub.send(&m)?;
     }
     save_checkpoint(opts, &id, &core, &mut ls);
+    publish_status(io, &core, &mut ls, (p, r), None);
     let outcome = loop {
-        if let Some(outcome) = take_states(io, &mut core, &mut ls, &id)? {
+        let taken = take_states(io, &mut core, &mut ls, &id)?;
+        if ls.status_due || now_ns().saturating_sub(ls.status_at) >= STATUS_EVERY_NS {
+            publish_status(io, &core, &mut ls, (p, r), None);
+        }
+        if let Some(outcome) = taken {
             break outcome;
         }
         if io.transport.stop_requested() {
@@ -340,6 +402,13 @@ fn drive<C: EstimatorCore>(
     report.rejections = ls.rejects.counts();
     let predicted = core.fill_report(report);
     record_settle(report, &ls.decay, predicted, &ls.counters);
+    let verdict = report
+        .settle
+        .as_ref()
+        .map_or(crate::protocol::STATUS_VERDICT_UNKNOWN, |v| {
+            crate::protocol::status_verdict_code(&v.verdict)
+        });
+    publish_status(io, &core, &mut ls, (p, r), Some(verdict));
     if let Some(path) = &opts.state_file {
         // The run is over: nothing to resume.
         if matches!(
@@ -397,9 +466,13 @@ fn take_states<C: EstimatorCore>(
             stop = Some(Some(Outcome::Diverged));
             break;
         }
+        ls.session = msg.session;
         let reaction = core.on_state(&msg, &mut ls.counters, &mut ls.rejects);
         for g in &reaction.send {
-            io.gain_pub.send(&g.msg(p, r))?;
+            let m = g.msg(p, r);
+            ls.last_gain = ls.last_gain.max(m.gain_id);
+            ls.status_due = true;
+            io.gain_pub.send(&m)?;
         }
         if reaction.ignored {
             continue;

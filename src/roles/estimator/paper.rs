@@ -803,6 +803,29 @@ impl EstimatorCore for PaperCore {
         self.state()
     }
 
+    fn live(&self) -> super::core::LiveStatus {
+        use crate::protocol::*;
+        let episode = self
+            .last
+            .as_ref()
+            .and_then(|l| self.session.t_of(l.step))
+            .map_or(0, |t| (t / self.n).min(self.k.saturating_sub(1)) as u32);
+        let (phase, fit) = match &self.phase {
+            Phase::Exploring if self.session.sent == 0 => (STATUS_PHASE_WAITING, None),
+            Phase::Exploring => (STATUS_PHASE_EXPLORING, None),
+            Phase::Learned(fit) => (STATUS_PHASE_LEARNED, Some(fit)),
+            Phase::FitFailed { .. } => (STATUS_PHASE_FIT_FAILED, None),
+        };
+        super::core::LiveStatus {
+            phase,
+            episode,
+            rows: self.rows() as u64,
+            confidence_rho: None,
+            estimated_rho: fit.map(|f| f.estimated_rho),
+            predicted_rms_norm: fit.and_then(|f| f.predicted_rms_norm),
+        }
+    }
+
     fn fill_report(&self, report: &mut EstimatorReport) -> Option<f64> {
         report.episode_len = self.episode_len() as usize;
         report.sp_redraws = self.learner.redraws();
