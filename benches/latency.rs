@@ -360,9 +360,13 @@ fn run(opts: &Opts) -> bool {
     let mut monitor_lines: Vec<String> = Vec::new();
     if opts.wants("monitor") {
         let steps: u64 = if quick { 4_000 } else { 30_000 };
+        // Misses are rare events set by the machine's other work: more
+        // rounds in full mode, and each round's count printed.
+        let rounds = if quick { 2 } else { 4 };
         let mut sums: [(Vec<f64>, Vec<f64>, u64, u64); 2] = Default::default();
+        let mut per_round: [Vec<u64>; 2] = Default::default();
         let mut cpu = Vec::new();
-        for round in 0..2 {
+        for round in 0..rounds {
             for (i, with) in [false, true].into_iter().enumerate() {
                 let key = LiveKey {
                     steps,
@@ -383,6 +387,7 @@ fn run(opts: &Opts) -> bool {
                         sums[i].0.push(r.lat("p50"));
                         sums[i].1.push(r.lat("p99"));
                         sums[i].2 += r.misses();
+                        per_round[i].push(r.misses());
                         sums[i].3 += r.steps();
                         if let Some(m) = &r.monitor {
                             cpu.push((
@@ -402,18 +407,20 @@ fn run(opts: &Opts) -> bool {
         let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
         let (a, b) = (&sums[0], &sums[1]);
         monitor_lines.push(format!(
-            "  without: p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps",
+            "  without: p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps (per run {:?})",
             mean(&a.0),
             mean(&a.1),
             a.2,
-            a.3
+            a.3,
+            per_round[0]
         ));
         monitor_lines.push(format!(
-            "  with:    p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps",
+            "  with:    p50 {:>6.0} ns  p99 {:>7.0} ns  {} misses in {} steps (per run {:?})",
             mean(&b.0),
             mean(&b.1),
             b.2,
-            b.3
+            b.3,
+            per_round[1]
         ));
         monitor_lines.push(format!(
             "  ratio with / without: p50 x{:.3}, p99 x{:.3}",
@@ -651,7 +658,7 @@ fn run(opts: &Opts) -> bool {
     if !monitor_lines.is_empty() {
         println!();
         println!(
-            "iox2 loop with and without `stabilizer monitor` attached (adaptive, pinned, 1 kHz, 2 runs each, alternating; UDP feed to a local socket, page served):"
+            "iox2 loop with and without `stabilizer monitor` attached (adaptive, pinned, 1 kHz, alternating runs, 2 each quick, 4 full; UDP feed to a local socket, page served):"
         );
         for l in &monitor_lines {
             println!("{l}");
