@@ -103,6 +103,42 @@ fn bridged(rate: u32, wait: &str, port: u16) -> Option<Row> {
     row(&plant, Some(&plant["bridge"]))
 }
 
+/// Bare zenoh's round trip with the bridge's settings (`stabilizer
+/// zenoh-ping`, two processes over the same loopback TCP), paced at
+/// `rate` (0: back to back): (p50, p99, fraction over 1 ms).
+fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
+    let bin = bin_dir().join("stabilizer");
+    let key = format!("zp{}-{rate}", std::process::id());
+    let mut pong = Command::new(&bin)
+        .args(["zenoh-ping", "--side", "pong", "--loop", &key])
+        .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .ok()?;
+    let out = Command::new(&bin)
+        .args(["zenoh-ping", "--side", "ping", "--loop", &key])
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+        .args([
+            "--count",
+            &count.to_string(),
+            "--rate-hz",
+            &rate.to_string(),
+        ])
+        .stderr(Stdio::null())
+        .output()
+        .ok();
+    let _ = pong.kill();
+    let _ = pong.wait();
+    let v: Value = serde_json::from_slice(&out?.stdout).ok()?;
+    let n = v["count"].as_u64()?.max(1) as f64;
+    Some((
+        v["p50_ns"].as_u64()?,
+        v["p99_ns"].as_u64()?,
+        v["over_1ms"].as_u64()? as f64 / n,
+    ))
+}
+
 fn us(ns: u64) -> String {
     format!("{:.1}", ns as f64 / 1e3)
 }
@@ -129,10 +165,23 @@ fn main() {
     );
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     let mut best = (None, None);
+    let mut zenoh_rows = Vec::new();
+    let base_port = 27000 + (std::process::id() % 1000) as u16 * 16;
+    let b2b = bare_zenoh(0, 3000, base_port + 15);
     for (i, &rate) in rates.iter().enumerate() {
         let one = one_domain(rate, &wait);
-        let port = 27000 + (std::process::id() % 1000) as u16 * 8 + i as u16;
+        let port = base_port + i as u16;
         let two = bridged(rate, &wait, port);
+        // Bare zenoh paced at the same rate, as many round trips as the
+        // bridged run had steps, right after it.
+        let steps = two.as_ref().map_or(3000, |r| r.steps as usize);
+        let zen = bare_zenoh(rate, steps, base_port + 8 + i as u16);
+        zenoh_rows.push((
+            rate,
+            one.as_ref().map(|r| r.p50),
+            two.as_ref().map(|r| (r.p50, r.misses, r.steps)),
+            zen,
+        ));
         let cell = |r: &Option<Row>| match r {
             Some(r) => (
                 format!("{} / {} / {}", us(r.p50), us(r.p99), us(r.p999)),
@@ -164,6 +213,38 @@ fn main() {
         if ok(&two) {
             best.1 = Some(rate);
         }
+    }
+    println!();
+    match b2b {
+        Some((p50, p99, _)) => println!(
+            "# bare zenoh (stabilizer zenoh-ping: the bridge's session and publisher settings, two processes, 127.0.0.1 TCP, 80-byte payload), back to back: p50 {} us, p99 {} us",
+            us(p50),
+            us(p99)
+        ),
+        None => println!("# bare zenoh back to back: failed"),
+    }
+    println!(
+        "| rate Hz | bare zenoh paced RTT p50 / p99 us | zenoh RTTs over 1 ms | one domain p50 + zenoh p50 us | bridged p50 us | bridged / (one domain + zenoh) (target <= 1.3) | bridged misses | misses - zenoh over 1 ms (target <= 0.5 %) |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    for (rate, one, two, zen) in zenoh_rows {
+        let (Some(one), Some((b50, misses, steps)), Some((z50, z99, over))) = (one, two, zen)
+        else {
+            println!("| {rate} | failed | - | - | - | - | - | - |");
+            continue;
+        };
+        let miss = misses as f64 / steps.max(1) as f64;
+        println!(
+            "| {rate} | {} / {} | {:.2} % | {} | {} | {:.2}x | {:.2} % | {:+.2} % |",
+            us(z50),
+            us(z99),
+            100.0 * over,
+            us(one + z50),
+            us(b50),
+            b50 as f64 / (one + z50).max(1) as f64,
+            100.0 * miss,
+            100.0 * (miss - over)
+        );
     }
     let show = |b: Option<u32>| b.map_or("none of those tried".to_string(), |r| format!("{r} Hz"));
     println!(

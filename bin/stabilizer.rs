@@ -65,7 +65,12 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Monte Carlo study of SF and SP (the paper's section IV): CSVs, summary and figures.
+    /// `--shard I/N` runs one of N parts (on as many machines);
+    /// `sweep merge DIR` makes the whole study's output from the parts.
+    #[command(args_conflicts_with_subcommands = true)]
     Sweep {
+        #[command(subcommand)]
+        action: Option<SweepAction>,
         /// System file (TOML); the paper's system when omitted.
         #[arg(long, conflicts_with = "random_plants")]
         system: Option<PathBuf>,
@@ -113,12 +118,20 @@ enum Command {
         /// Seed of the whole study (results do not depend on the thread count).
         #[arg(long, default_value_t = 2019)]
         seed: u64,
-        /// Output directory for replications.csv, summary.csv and the figures.
+        /// Output directory for replications.csv, summary.csv and the
+        /// figures (with --shard: for the shard's file, shard-I-of-N.shard).
         #[arg(long, default_value = "results")]
         out: PathBuf,
         /// Skip the figures.
         #[arg(long)]
         no_plots: bool,
+        /// Run only part I of N (0 <= I < N; every N-th replication from
+        /// the I-th) and write it to OUT/shard-I-of-N.shard; `stabilizer
+        /// sweep merge` combines the N parts. For job arrays: Slurm
+        /// `--shard $SLURM_ARRAY_TASK_ID/N`, Kubernetes `--shard
+        /// $JOB_COMPLETION_INDEX/N`.
+        #[arg(long)]
+        shard: Option<sweep::shard::Shard>,
     },
     /// Feed a recorded live run (`run --record FILE.csv`) through the same
     /// bounded learner and print what it learned: the live theta_hat and
@@ -148,6 +161,36 @@ enum Command {
     /// feed (JSON batches to 127.0.0.1:9870) and, with --http, a page in
     /// the browser (||x||, latency, misses, the learner's phase and verdict).
     Monitor(MonitorArgs),
+    /// Bare zenoh with the bridge's session and publisher settings: a
+    /// ping-pong between two processes, back to back or paced (the
+    /// latency bench's baseline for the bridge pair). Needs the `zenoh` feature.
+    #[cfg(feature = "zenoh")]
+    #[command(hide = true)]
+    ZenohPing {
+        /// ping (measures, prints a JSON report) or pong (answers until the ping side stops).
+        #[arg(long)]
+        side: String,
+        /// Names the keys (stabilizer/LOOP/ping, .../pong).
+        #[arg(long = "loop", default_value = "zping")]
+        loop_name: String,
+        #[command(flatten)]
+        net: NetArgs,
+        /// Round trips to measure.
+        #[arg(long, default_value_t = 3000)]
+        count: usize,
+        /// Round trips before measuring.
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
+        /// Pace the pings at this rate; 0: back to back.
+        #[arg(long, default_value_t = 0.0)]
+        rate_hz: f64,
+        /// Payload bytes.
+        #[arg(long, default_value_t = 80)]
+        payload: usize,
+        /// Pin this process to a CPU.
+        #[arg(long)]
+        cpu: Option<usize>,
+    },
     /// Forward one loop between this host's iceoryx2 domain and zenoh (the
     /// plant on one host, the controller and estimator on another).
     Bridge {
@@ -176,6 +219,23 @@ enum Command {
 }
 
 /// `stabilizer monitor`'s arguments.
+#[derive(Subcommand)]
+enum SweepAction {
+    /// Combine the shards of one study (`sweep --shard I/N`) into exactly
+    /// the replications.csv, summary.csv and figures one machine makes.
+    Merge {
+        /// Shard files, or directories holding them (shard-I-of-N.shard).
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Output directory for replications.csv, summary.csv and the figures.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Skip the figures.
+        #[arg(long)]
+        no_plots: bool,
+    },
+}
+
 #[derive(clap::Args)]
 struct MonitorArgs {
     /// Loop name (as on the loop's processes).
@@ -399,6 +459,16 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Command::Sweep {
+            action:
+                Some(SweepAction::Merge {
+                    shards,
+                    out,
+                    no_plots,
+                }),
+            ..
+        } => merge_sweep(&shards, out, !no_plots),
+        Command::Sweep {
+            action: None,
             system,
             random_plants,
             methods,
@@ -413,6 +483,7 @@ fn real_main() -> Result<()> {
             seed,
             out,
             no_plots,
+            shard,
         } => {
             let strategies = stabilizer::learn::Strategy::combinations(
                 &exploration,
@@ -431,7 +502,10 @@ fn real_main() -> Result<()> {
                 seed,
                 random_plants,
             };
-            run_sweep(system, cfg, out, !no_plots)
+            match shard {
+                Some(part) => run_sweep_shard(system, cfg, part, out),
+                None => run_sweep(system, cfg, out, !no_plots),
+            }
         }
         Command::Replay {
             file,
@@ -455,6 +529,46 @@ fn real_main() -> Result<()> {
             let opts = args.options()?;
             let r = stabilizer::monitor::run_monitor(&opts)?;
             if args.json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(())
+        }
+        #[cfg(feature = "zenoh")]
+        Command::ZenohPing {
+            side,
+            loop_name,
+            net,
+            count,
+            warmup,
+            rate_hz,
+            payload,
+            cpu,
+        } => {
+            let ping = match side.as_str() {
+                "ping" => true,
+                "pong" => false,
+                other => anyhow::bail!("--side {other}: give ping or pong"),
+            };
+            let e = net.endpoints();
+            let opts = stabilizer::bridge::ping::PingOptions {
+                net: stabilizer::bridge::BridgeOptions {
+                    loop_name,
+                    side: stabilizer::bridge::Side::Plant,
+                    connect: e.connect,
+                    listen: e.listen,
+                    zenoh_config: e.zenoh_config,
+                    multicast_scouting: e.multicast_scouting,
+                    min_subscribers: 0,
+                    report: None,
+                },
+                ping,
+                count,
+                warmup,
+                rate_hz: (rate_hz > 0.0).then_some(rate_hz),
+                payload,
+                cpu,
+            };
+            if let Some(r) = stabilizer::bridge::ping::run_ping(&opts)? {
                 println!("{}", serde_json::to_string(&r)?);
             }
             Ok(())
@@ -721,16 +835,103 @@ fn lqr(system: Option<PathBuf>, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// The sweep's system: a random family's first plant, or the file (the
+/// paper's when none), and where it came from in words.
+fn sweep_system(system: Option<PathBuf>, cfg: &sweep::SweepConfig) -> Result<(System, String)> {
+    Ok(match &cfg.random_plants {
+        Some(f) => (
+            f.draw(sweep::plant_seed(cfg.seed, 0)),
+            format!("random plants {f}"),
+        ),
+        None => {
+            let what = system.as_ref().map_or_else(
+                || "the paper's system".to_string(),
+                |p| p.display().to_string(),
+            );
+            (load_system(system)?, what)
+        }
+    })
+}
+
+/// Progress on stderr: a bar on a terminal; elsewhere (a batch job's log)
+/// a line at every tenth of the work and at most every 30 s otherwise.
+struct Progress {
+    bar: Option<ProgressBar>,
+    label: String,
+    total: u64,
+    done: std::sync::atomic::AtomicU64,
+    start: Instant,
+    last: std::sync::Mutex<(Instant, u64)>,
+}
+
+impl Progress {
+    fn new(label: &str, total: u64) -> Result<Self> {
+        use std::io::IsTerminal;
+        let bar = if std::io::stderr().is_terminal() {
+            let bar = ProgressBar::new(total);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} replications  {per_sec}  eta {eta}",
+                )
+                .context("progress bar template")?,
+            );
+            Some(bar)
+        } else {
+            None
+        };
+        let now = Instant::now();
+        Ok(Progress {
+            bar,
+            label: label.to_string(),
+            total,
+            done: 0.into(),
+            start: now,
+            last: std::sync::Mutex::new((now, 0)),
+        })
+    }
+
+    fn inc(&self) {
+        if let Some(b) = &self.bar {
+            b.inc(1);
+            return;
+        }
+        let done = self.done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        let Ok(mut last) = self.last.lock() else {
+            return;
+        };
+        let tenth = (self.total / 10).max(1);
+        let now = Instant::now();
+        if done / tenth > last.1 / tenth
+            || done == self.total
+            || now.duration_since(last.0).as_secs() >= 30
+        {
+            *last = (now, done);
+            let secs = now.duration_since(self.start).as_secs_f64();
+            let rate = done as f64 / secs.max(1e-9);
+            eprintln!(
+                "{}: {done}/{} replications ({:.0} %), {rate:.0} per second, eta {:.0} s",
+                self.label,
+                self.total,
+                100.0 * done as f64 / self.total.max(1) as f64,
+                (self.total - done) as f64 / rate.max(1e-9)
+            );
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
 fn run_sweep(
     system: Option<PathBuf>,
     cfg: sweep::SweepConfig,
     out: PathBuf,
     plots_on: bool,
 ) -> Result<()> {
-    let sys = match &cfg.random_plants {
-        Some(f) => f.draw(sweep::plant_seed(cfg.seed, 0)),
-        None => load_system(system)?,
-    };
+    let (sys, _) = sweep_system(system, &cfg)?;
     cfg.validate(&sys)?;
     let total = cfg.total() as u64;
     eprintln!(
@@ -739,18 +940,89 @@ fn run_sweep(
         cfg.reps,
         rayon::current_num_threads()
     );
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} replications  {per_sec}  eta {eta}")
-            .context("progress bar template")?,
-    );
+    let progress = Progress::new("sweep", total)?;
     let start = Instant::now();
-    let result = sweep::run_sweep(&sys, &cfg, &|| bar.inc(1))?;
-    bar.finish_and_clear();
+    let result = sweep::run_sweep(&sys, &cfg, &|| progress.inc())?;
+    progress.finish();
     let secs = start.elapsed().as_secs_f64();
-    result.write_csv(&out)?;
+    write_sweep(&result, &out, plots_on)?;
+    println!(
+        "{total} replications in {secs:.2} s ({:.0} per second)",
+        total as f64 / secs.max(1e-9)
+    );
+    Ok(())
+}
+
+/// One shard of a study: its part, to OUT/shard-I-of-N.shard.
+fn run_sweep_shard(
+    system: Option<PathBuf>,
+    cfg: sweep::SweepConfig,
+    part: sweep::shard::Shard,
+    out: PathBuf,
+) -> Result<()> {
+    let (sys, what) = sweep_system(system, &cfg)?;
+    cfg.validate(&sys)?;
+    let total = cfg.total();
+    let mine = part.tasks(total);
+    let label = format!("sweep shard {part}");
+    eprintln!(
+        "{label}: {mine} of the study's {total} replications ({} combinations x {}) on {} threads",
+        cfg.combos().len(),
+        cfg.reps,
+        rayon::current_num_threads()
+    );
+    let progress = Progress::new(&label, mine as u64)?;
+    let start = Instant::now();
+    let records = sweep::run_part(&sys, &cfg, part, &|| progress.inc())?;
+    progress.finish();
+    let secs = start.elapsed().as_secs_f64();
+    let header = sweep::shard::ShardHeader {
+        format: sweep::shard::FORMAT.into(),
+        version: sweep::shard::VERSION,
+        stabilizer: env!("CARGO_PKG_VERSION").into(),
+        shard: part.index,
+        shards: part.count,
+        study_id: sweep::shard::study_id(&cfg, &sys),
+        system: what,
+        config: cfg,
+        tasks: records.len(),
+        total,
+        seconds: secs,
+    };
+    let path = sweep::shard::write(&out, &header, &records)?;
+    println!(
+        "shard {part}: {} replications in {secs:.2} s; wrote {}",
+        records.len(),
+        path.display()
+    );
+    println!(
+        "when all {} shards are done: stabilizer sweep merge {} --out DIR",
+        part.count,
+        out.display()
+    );
+    Ok(())
+}
+
+/// `sweep merge`: the shards' study, written as one machine writes it.
+fn merge_sweep(shards: &[PathBuf], out: PathBuf, plots_on: bool) -> Result<()> {
+    let (result, files) = sweep::shard::merge(shards)?;
+    let h = &files[0].header;
+    let secs: f64 = files.iter().map(|f| f.header.seconds).sum();
+    eprintln!(
+        "sweep merge: {} shards of study {} ({}), {} replications, {secs:.1} s of shard time",
+        files.len(),
+        h.study_id,
+        h.system,
+        result.records.len()
+    );
+    write_sweep(&result, &out, plots_on)
+}
+
+/// The study's files and summary (the same for a sweep and a merge).
+fn write_sweep(result: &sweep::SweepResult, out: &std::path::Path, plots_on: bool) -> Result<()> {
+    result.write_csv(out)?;
     let figures = if plots_on {
-        plots::write_figures(&result, &out)?
+        plots::write_figures(result, out)?
     } else {
         Vec::new()
     };
@@ -763,10 +1035,6 @@ fn run_sweep(
             out.display()
         );
     }
-    println!(
-        "{total} replications in {secs:.2} s ({:.0} per second)",
-        total as f64 / secs.max(1e-9)
-    );
     println!(
         "wrote {}/replications.csv and {}/summary.csv",
         out.display(),

@@ -24,7 +24,7 @@ pub const UNSTABLE_MAX: f64 = 1.35;
 pub const STABLE_MAX: f64 = 0.9;
 
 /// A family of random plants: `n` states, `r` inputs, `unstable` unstable modes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct RandomFamily {
     pub n: usize,
     pub r: usize,

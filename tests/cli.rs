@@ -304,3 +304,89 @@ fn sweep_compares_strategies_and_the_baseline() {
         text(&out.stderr)
     );
 }
+
+/// `sweep --shard I/N` on (here) one machine, then `sweep merge`: the
+/// paper's whole study (28 800 replications, the default options) split
+/// 4 ways gives the same replications.csv, summary.csv and figures as the
+/// unsharded sweep, byte for byte; each shard reports its progress on
+/// stderr; the merge refuses an incomplete set by name.
+#[test]
+fn the_default_sweep_sharded_four_ways_and_merged_is_the_whole_sweep_byte_for_byte() {
+    let study = ["sweep"];
+    let whole = tempfile::tempdir().unwrap();
+    let mut args = study.to_vec();
+    args.extend(["--out", whole.path().to_str().unwrap()]);
+    let out = stabilizer(&args, Some("2"));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+
+    let shards = tempfile::tempdir().unwrap();
+    for i in 0..4 {
+        let part = format!("{i}/4");
+        let mut args = study.to_vec();
+        args.extend(["--shard", &part, "--out", shards.path().to_str().unwrap()]);
+        let out = stabilizer(&args, Some("1"));
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let err = text(&out.stderr);
+        assert!(
+            err.contains(&format!("sweep shard {part}: ")) && err.contains("(100 %)"),
+            "progress on stderr: {err}"
+        );
+        assert!(shards.path().join(format!("shard-{i}-of-4.shard")).exists());
+        if i == 2 {
+            // Three of four: the merge says which one is missing.
+            let merged = tempfile::tempdir().unwrap();
+            let out = stabilizer(
+                &[
+                    "sweep",
+                    "merge",
+                    shards.path().to_str().unwrap(),
+                    "--out",
+                    merged.path().to_str().unwrap(),
+                ],
+                None,
+            );
+            assert!(!out.status.success());
+            assert!(
+                text(&out.stderr).contains("shard 3/4 is missing"),
+                "{}",
+                text(&out.stderr)
+            );
+        }
+    }
+    let merged = tempfile::tempdir().unwrap();
+    let out = stabilizer(
+        &[
+            "sweep",
+            "merge",
+            shards.path().to_str().unwrap(),
+            "--out",
+            merged.path().to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let mut names: Vec<String> = std::fs::read_dir(whole.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert!(names.len() >= 7, "CSVs and figures: {names:?}");
+    for name in &names {
+        let a = std::fs::read(whole.path().join(name)).unwrap();
+        let b = std::fs::read(merged.path().join(name))
+            .unwrap_or_else(|e| panic!("the merge wrote no {name}: {e}"));
+        assert!(
+            a == b,
+            "{name} differs between the whole sweep and the merge"
+        );
+    }
+    let rows = std::fs::read_to_string(merged.path().join("replications.csv")).unwrap();
+    assert_eq!(rows.lines().count(), 1 + 28_800);
+    let bad = stabilizer(&["sweep", "--shard", "4/4", "--reps", "1"], None);
+    assert!(!bad.status.success());
+    assert!(
+        text(&bad.stderr).contains("0 <= I < N"),
+        "{}",
+        text(&bad.stderr)
+    );
+}

@@ -37,6 +37,8 @@ pub use report::{BridgeCounters, BridgeHops, BridgeReport};
 mod run;
 #[cfg(feature = "zenoh")]
 pub use run::run_bridge;
+#[cfg(feature = "zenoh")]
+pub mod ping;
 
 use std::path::PathBuf;
 

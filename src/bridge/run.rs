@@ -69,7 +69,7 @@ fn zerr(what: &str) -> impl Fn(zenoh::Error) -> BridgeError + '_ {
 
 /// The zenoh configuration: the file (if any), peer mode, the endpoints of
 /// the flags, multicast scouting off unless asked or set in the file.
-fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, BridgeError> {
+pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, BridgeError> {
     let mut config = match &opts.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| BridgeError::Config(format!("cannot read {}: {e}", path.display())))?,

@@ -5,6 +5,8 @@
 //! and the replication's coordinates, so results are identical for a given
 //! seed whatever the number of threads or the order of execution.
 
+pub mod shard;
+
 use std::io::Write;
 use std::path::Path;
 
@@ -19,7 +21,7 @@ use crate::sim::{Replication, run_learning};
 use crate::system::System;
 
 /// What to sweep over.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SweepConfig {
     pub methods: Vec<Method>,
     /// Exploration / estimator / commit combinations to run each method
@@ -67,6 +69,8 @@ pub enum SweepError {
     },
     #[error("cannot draw {path}: {message}")]
     Plot { path: String, message: String },
+    #[error(transparent)]
+    Shard(#[from] shard::ShardError),
 }
 
 /// One combination of parameters.
@@ -244,23 +248,54 @@ pub fn run_sweep(
     config: &SweepConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<SweepResult, SweepError> {
-    let first;
-    let system = match &config.random_plants {
+    let records = run_tasks(system, config, None, progress)?;
+    Ok(assemble(
+        config,
+        records.into_iter().map(|(_, r)| r).collect(),
+    ))
+}
+
+/// The replications of one shard ([`shard::Shard`]: every task whose index
+/// is `index` modulo `count`), each with its task index
+/// (`combination * reps + rep`).
+pub fn run_part(
+    system: &System,
+    config: &SweepConfig,
+    part: shard::Shard,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<(usize, Record)>, SweepError> {
+    run_tasks(system, config, Some(part), progress)
+}
+
+/// The system the study's validation uses: the family's first plant, or
+/// `system`.
+fn study_system(system: &System, config: &SweepConfig) -> Result<System, SweepError> {
+    let s = match &config.random_plants {
         Some(f) => {
             f.validate().map_err(SweepError::Config)?;
-            first = f.draw(plant_seed(config.seed, 0));
-            &first
+            f.draw(plant_seed(config.seed, 0))
         }
-        None => system,
+        None => system.clone(),
     };
-    config.validate(system)?;
+    config.validate(&s)?;
+    Ok(s)
+}
+
+fn run_tasks(
+    system: &System,
+    config: &SweepConfig,
+    part: Option<shard::Shard>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<(usize, Record)>, SweepError> {
+    let system = &study_system(system, config)?;
     let combos = config.combos();
-    let tasks: Vec<(usize, usize)> = (0..combos.len())
-        .flat_map(|c| (0..config.reps).map(move |rep| (c, rep)))
+    let tasks: Vec<(usize, usize, usize)> = (0..combos.len())
+        .flat_map(|c| (0..config.reps).map(move |rep| (c * config.reps + rep, c, rep)))
+        .filter(|&(t, _, _)| part.is_none_or(|p| p.takes(t)))
         .collect();
-    let records: Result<Vec<Record>, AlgorithmError> = tasks
+    let records: Result<Vec<(usize, Record)>, AlgorithmError> = tasks
         .par_iter()
-        .map(|&(c, rep)| {
+        .map(|&(t, c, rep)| {
             let combo = combos[c];
             let drawn;
             let system = match &config.random_plants {
@@ -280,24 +315,33 @@ pub fn run_sweep(
             };
             let outcome = run_learning(system, cfg, &combo.strategy, &mut rng)?;
             progress();
-            Ok(Record {
-                combo,
-                rep,
-                outcome,
-            })
+            Ok((
+                t,
+                Record {
+                    combo,
+                    rep,
+                    outcome,
+                },
+            ))
         })
         .collect();
-    let records = records?;
-    let summaries = combos
+    Ok(records?)
+}
+
+/// The study's result from all of its records, in task order
+/// (combination-major, then rep): the summaries of each combination.
+fn assemble(config: &SweepConfig, records: Vec<Record>) -> SweepResult {
+    let summaries = config
+        .combos()
         .iter()
         .enumerate()
         .map(|(c, combo)| summarize(*combo, &records[c * config.reps..(c + 1) * config.reps]))
         .collect();
-    Ok(SweepResult {
+    SweepResult {
         config: config.clone(),
         records,
         summaries,
-    })
+    }
 }
 
 fn summarize(combo: Combo, records: &[Record]) -> Summary {
