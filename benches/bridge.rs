@@ -111,6 +111,8 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
     let key = format!("zp{}-{rate}", std::process::id());
     let mut pong = Command::new(&bin)
         .args(["zenoh-ping", "--side", "pong", "--loop", &key])
+        // The bridges' priority under `--rt` (the default where permitted).
+        .args(["--rt-priority", "81"])
         .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -118,6 +120,7 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
         .ok()?;
     let out = Command::new(&bin)
         .args(["zenoh-ping", "--side", "ping", "--loop", &key])
+        .args(["--rt-priority", "81"])
         .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
         .args([
             "--count",
@@ -217,7 +220,7 @@ fn main() {
     println!();
     match b2b {
         Some((p50, p99, _)) => println!(
-            "# bare zenoh (stabilizer zenoh-ping: the bridge's session and publisher settings, two processes, 127.0.0.1 TCP, 80-byte payload), back to back: p50 {} us, p99 {} us",
+            "# bare zenoh (stabilizer zenoh-ping: the bridge's session, publisher settings and SCHED_FIFO priority 81, two processes, 127.0.0.1 TCP, 80-byte payload), back to back: p50 {} us, p99 {} us",
             us(p50),
             us(p99)
         ),

@@ -190,6 +190,9 @@ enum Command {
         /// Pin this process to a CPU.
         #[arg(long)]
         cpu: Option<usize>,
+        /// SCHED_FIFO at this priority (as the bridge's --rt-priority); 0: normal.
+        #[arg(long, default_value_t = 0)]
+        rt_priority: i32,
     },
     /// Forward one loop between this host's iceoryx2 domain and zenoh (the
     /// plant on one host, the controller and estimator on another).
@@ -215,6 +218,11 @@ enum Command {
         /// Do not print the summary at the end (a launcher prints it).
         #[arg(long)]
         quiet: bool,
+        /// Run at SCHED_FIFO at this priority, zenoh's threads included
+        /// (`run --rt`, the default where permitted, gives 81: above the
+        /// plant's 80 and the controller's 79); 0: normal scheduling.
+        #[arg(long, default_value_t = 0)]
+        rt_priority: i32,
     },
 }
 
@@ -543,6 +551,7 @@ fn real_main() -> Result<()> {
             rate_hz,
             payload,
             cpu,
+            rt_priority,
         } => {
             let ping = match side.as_str() {
                 "ping" => true,
@@ -560,6 +569,7 @@ fn real_main() -> Result<()> {
                     multicast_scouting: e.multicast_scouting,
                     min_subscribers: 0,
                     report: None,
+                    rt_priority: (rt_priority > 0).then_some(rt_priority),
                 },
                 ping,
                 count,
@@ -581,6 +591,7 @@ fn real_main() -> Result<()> {
             min_subscribers,
             report,
             quiet,
+            rt_priority,
         } => {
             stabilizer::transport::set_domain(domain.as_deref())?;
             let e = net.endpoints();
@@ -593,6 +604,7 @@ fn real_main() -> Result<()> {
                 multicast_scouting: e.multicast_scouting,
                 min_subscribers,
                 report,
+                rt_priority: (rt_priority > 0).then_some(rt_priority),
             };
             let r = stabilizer::bridge::run_bridge(&opts)?;
             if !quiet {

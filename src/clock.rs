@@ -188,21 +188,30 @@ pub fn realtime_setup(priority: i32, busy_polls: bool) -> RtSetup {
         );
         return rt;
     }
+    match set_fifo(priority) {
+        Ok(applied) => rt.applied.push(applied),
+        Err(refused) => rt.refused.push(refused),
+    }
+    rt
+}
+
+/// Moves the calling thread (and the threads it starts later, which
+/// inherit its policy) to `SCHED_FIFO` at `priority` (1..=99): what was
+/// applied, or what was refused and why.
+pub fn set_fifo(priority: i32) -> Result<String, String> {
     let param = libc::sched_param {
         sched_priority: priority.clamp(1, 99),
     };
     // SAFETY: a valid sched_param; pid 0 is the calling thread.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
-        rt.applied
-            .push(format!("SCHED_FIFO priority {}", param.sched_priority));
+        Ok(format!("SCHED_FIFO priority {}", param.sched_priority))
     } else {
-        rt.refused.push(format!(
+        Err(format!(
             "SCHED_FIFO priority {}: {} (needs root or CAP_SYS_NICE, or an rtprio limit: `ulimit -r`)",
             param.sched_priority,
             std::io::Error::last_os_error()
-        ));
+        ))
     }
-    rt
 }
 
 /// This process's memory as the memory-lock rules see it

@@ -102,6 +102,12 @@ impl BridgeChild {
         if endpoints.multicast_scouting {
             cmd.arg("--multicast-scouting");
         }
+        if cfg.rt {
+            cmd.args([
+                "--rt-priority",
+                &crate::bridge::BRIDGE_RT_PRIORITY.to_string(),
+            ]);
+        }
         cmd.arg("--quiet").arg("--report").arg(report);
         let _ = std::fs::remove_file(report);
         let mut child = cmd

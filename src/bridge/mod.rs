@@ -95,7 +95,18 @@ pub struct BridgeOptions {
     /// Where to write the JSON report (also rewritten every 500 ms, so a
     /// bridge killed with SIGKILL leaves its counters up to then).
     pub report: Option<PathBuf>,
+    /// Run the bridge, zenoh's threads included, at `SCHED_FIFO` at this
+    /// priority ([`BRIDGE_RT_PRIORITY`] under `--rt`); `None`: normal.
+    pub rt_priority: Option<i32>,
 }
+
+/// The bridges' `SCHED_FIFO` priority under `--rt`: above the plant (80)
+/// and the controller (79). A bridge is on the loop's critical path and
+/// blocks between samples; at a lower priority than the roles, or at
+/// none, it waited for them: with two domains on 2 CPUs the spinning
+/// plant and controller kept it off both, and the plant -> zenoh hop took
+/// 130 us at the median (3 us at this priority).
+pub const BRIDGE_RT_PRIORITY: i32 = 81;
 
 /// zenoh key of loop `loop_name`'s service `what` (`state`, `input`,
 /// `telemetry`, `gain`): `stabilizer/LOOP/what`, the iceoryx2 service name.

@@ -73,6 +73,12 @@ pub fn run_ping(opts: &PingOptions) -> Result<Option<PingReport>, BridgeError> {
     if let Some(c) = opts.cpu {
         crate::clock::pin_to_cpu(c).map_err(BridgeError::Config)?;
     }
+    if let Some(p) = opts.net.rt_priority {
+        // Before zenoh starts its threads: they inherit the policy.
+        if let Err(e) = crate::clock::set_fifo(p) {
+            eprintln!("[zenoh-ping] {e}: measuring at normal priority");
+        }
+    }
     let config = super::run::zenoh_config(&opts.net)?;
     let session = zenoh::open(config).wait().map_err(zerr(
         "cannot open the zenoh session (is the --listen port free?)",

@@ -71,6 +71,9 @@ pub struct BridgeReport {
     pub remote_seen_after_ms: Option<u64>,
     pub counters: BridgeCounters,
     pub hops: BridgeHops,
+    /// Its real-time setup: what was applied or refused (`None`: not asked).
+    #[serde(default)]
+    pub realtime: Option<String>,
 }
 
 impl BridgeReport {
@@ -107,6 +110,9 @@ impl BridgeReport {
             if v.count > 0 {
                 s.push_str(&format!("  {name}: {}\n", v.render()));
             }
+        }
+        if let Some(rt) = &self.realtime {
+            s.push_str(&format!("  real time: {rt}\n"));
         }
         s
     }

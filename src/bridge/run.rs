@@ -12,9 +12,11 @@ use zenoh::sample::SampleKind;
 
 use super::{BridgeError, BridgeOptions, BridgeReport, Side, key, liveliness_key};
 use crate::clock::now_ns;
+use crate::config::WaitStrategy;
 use crate::protocol::{GainMsg, InputMsg, StateMsg, TelemetryMsg};
 use crate::report::LatencyHistogram;
 use crate::transport::{STATE_BUFFER, Transport};
+use crate::wait::{StateWait, StateWaiter};
 
 /// Steps remembered for matching an input to its state (a power of two).
 const RING: usize = 4096;
@@ -131,6 +133,16 @@ pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, Bridge
 pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
     crate::protocol::validate_loop_name(&opts.loop_name)?;
     let config = zenoh_config(opts)?;
+    // Before zenoh starts its threads: they inherit the policy.
+    let realtime = opts.rt_priority.map(|p| {
+        let r = crate::clock::set_fifo(p);
+        let text = match &r {
+            Ok(a) => format!("applied {a}"),
+            Err(e) => format!("refused {e}"),
+        };
+        eprintln!("[bridge] --rt-priority: {text}");
+        text
+    });
     // The downlink thread's node first: it also removes what a killed
     // predecessor left behind, before this bridge takes the publishers.
     let local = Transport::open_as(&opts.loop_name, "bridge")?;
@@ -146,6 +158,7 @@ pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
             pid: std::process::id(),
             zenoh_id: session.zid().to_string(),
             status: "running".into(),
+            realtime,
             ..BridgeReport::default()
         },
         ring: vec![Slot::default(); RING],
@@ -276,6 +289,13 @@ fn gain_put_publisher<'a>(
         .map_err(|e| BridgeError::Zenoh(format!("cannot declare the publisher on {k}: {e}")))
 }
 
+/// The plant-side bridge wakes this long before a state is due (the
+/// controller's default `--wake-margin-us`).
+const UPLINK_WAKE_MARGIN_NS: u64 = 150_000;
+/// ... and spins this long past its due time before blocking (the
+/// controller's default `--late-budget-us`).
+const UPLINK_LATE_BUDGET_NS: u64 = 100_000;
+
 /// The service side puts its newest [`GAINS_KEPT`] gains again this often.
 const GAIN_REPEAT: Duration = Duration::from_millis(200);
 /// Gains the service side keeps to put again (the gain service's history).
@@ -325,6 +345,17 @@ fn plant_side(
         opts.loop_name
     );
     let mut batch: Vec<StateMsg> = Vec::with_capacity(64);
+    // Wait for the plant's states as the controller does (adaptive, on the
+    // plant's tick grid): asleep until shortly before the next state is
+    // due, spinning through its due time, then blocking on `state.event`.
+    // A built-in plant under `adaptive` notifies only before its tick (not
+    // after each state), so a bridge that only blocked found each state
+    // at its next timeout: plant -> zenoh p50 130 us at 1 kHz.
+    let mut waiter = StateWaiter::new(
+        WaitStrategy::Adaptive,
+        UPLINK_WAKE_MARGIN_NS,
+        UPLINK_LATE_BUDGET_NS,
+    );
     while !(local.stop_requested() || stop.load(Ordering::SeqCst)) {
         // States first, then telemetry, then send telemetry before states:
         // the plant publishes a step's telemetry before the next state and
@@ -351,12 +382,23 @@ fn plant_side(
         }
         for s in &batch {
             put_state(s, &state_pub, shared, remote_up.load(Ordering::SeqCst));
+            waiter.on_state(s.header.step, s.header.timestamp_ns, s.period_ns);
         }
         if ticker.due() {
             write_report(opts, shared);
         }
         if batch.is_empty() {
-            let _ = listener.wait_until(now_ns() + 500_000);
+            match waiter.action(now_ns()) {
+                StateWait::Spin => std::hint::spin_loop(),
+                StateWait::SleepUntil(t) => {
+                    let _ = listener.wait_until(t);
+                }
+                // A plant that does not notify each state (spin) is
+                // polled every 500 us at worst.
+                StateWait::Block(_) => {
+                    let _ = listener.wait_until(now_ns() + 500_000);
+                }
+            }
         }
     }
     stop.store(true, Ordering::SeqCst);
