@@ -45,7 +45,17 @@ pub struct StateWaiter {
     /// after their tick, never before, so the earliest phase seen is the grid.
     grid: Option<(u64, u64)>,
     expected_next: Option<u64>,
+    /// The last [`DELAY_WINDOW`] arrival delays (arrival here minus the
+    /// state's timestamp, in this process's clock minus the plant's), and
+    /// their median: where on this side the grid's states really arrive.
+    delays: [i64; DELAY_WINDOW],
+    delays_seen: usize,
+    delay: i64,
 }
+
+/// Arrival delays the controller's wait keeps; their median is refreshed
+/// once per window.
+pub const DELAY_WINDOW: usize = 16;
 
 impl StateWaiter {
     /// Adaptive: wake `wake_margin_ns` before the next state is due and
@@ -57,6 +67,9 @@ impl StateWaiter {
             late_budget_ns,
             grid: None,
             expected_next: None,
+            delays: [0; DELAY_WINDOW],
+            delays_seen: 0,
+            delay: 0,
         }
     }
 
@@ -66,20 +79,46 @@ impl StateWaiter {
         self.strategy != WaitStrategy::Spin || idle % 64 == 1
     }
 
-    /// A state of `step` published at `ts`, period `period_ns`: updates the
-    /// grid and the time the next state is due.
-    pub fn on_state(&mut self, step: u64, ts: u64, period_ns: u64) {
+    /// A state of `step` published at `ts` (the plant's clock), period
+    /// `period_ns`, that arrived here at `arrived` (this clock): updates the
+    /// grid, the arrival delay and the time the next state is due here.
+    ///
+    /// The delay is the median of the last [`DELAY_WINDOW`] arrivals
+    /// relative to their timestamps, refreshed once per window: a few
+    /// microseconds in one domain, a zenoh leg (and the two hosts' clock
+    /// offset) across a bridge, where a wait on the plant's grid alone
+    /// spun before the state could arrive and then blocked.
+    pub fn on_state(&mut self, step: u64, ts: u64, period_ns: u64, arrived: u64) {
         let period = period_ns.max(1);
         self.grid = match self.grid {
             Some((gs, gt)) if step > gs => Some((step, (gt + (step - gs) * period).min(ts))),
             _ => Some((step, ts)),
         };
-        self.expected_next = self.grid.map(|(_, t)| t + period);
+        self.delays[self.delays_seen % DELAY_WINDOW] = arrived as i64 - ts as i64;
+        self.delays_seen += 1;
+        if self.delays_seen % DELAY_WINDOW == 0 || self.delays_seen < DELAY_WINDOW {
+            let n = self.delays_seen.min(DELAY_WINDOW);
+            let mut d = self.delays;
+            let d = &mut d[..n];
+            d.sort_unstable();
+            self.delay = d[n / 2];
+        }
+        let delay = self.delay;
+        self.expected_next = self
+            .grid
+            .map(|(_, t)| (t as i64 + period as i64 + delay).max(0) as u64);
     }
 
-    /// A new plant session has its own grid.
+    /// A new plant session has its own grid (and perhaps its own host).
     pub fn forget_grid(&mut self) {
         self.grid = None;
+        self.delays_seen = 0;
+        self.delay = 0;
+    }
+
+    /// The arrival delay in use (ns; this clock minus the plant's).
+    pub fn arrival_delay_ns(&self) -> i64 {
+        self.delay
     }
 
     /// When the next state is due, if known.
@@ -245,7 +284,7 @@ mod tests {
     fn adaptive_sleeps_to_the_due_time_spins_through_it_then_blocks() {
         let mut w = StateWaiter::new(WaitStrategy::Adaptive, 150 * US, 300 * US);
         assert_eq!(w.action(0), StateWait::Block(EVENT_WAIT), "no grid yet");
-        w.on_state(10, 1_000 * US, 1_000 * US);
+        w.on_state(10, 1_000 * US, 1_000 * US, 1_000 * US);
         assert_eq!(w.expected_next(), Some(2_000 * US));
         assert_eq!(w.action(1_100 * US), StateWait::SleepUntil(1_850 * US));
         assert_eq!(w.action(1_900 * US), StateWait::Spin);
@@ -256,14 +295,47 @@ mod tests {
     #[test]
     fn the_grid_keeps_the_earliest_phase_seen() {
         let mut w = StateWaiter::new(WaitStrategy::Adaptive, 0, 0);
-        w.on_state(1, 1_050 * US, 1_000 * US); // published 50 us late
-        w.on_state(2, 2_010 * US, 1_000 * US); // 10 us late: the better phase
+        w.on_state(1, 1_050 * US, 1_000 * US, 1_050 * US); // published 50 us late
+        w.on_state(2, 2_010 * US, 1_000 * US, 2_010 * US); // 10 us late: the better phase
         assert_eq!(w.expected_next(), Some(3_010 * US));
-        w.on_state(3, 3_200 * US, 1_000 * US); // late again: grid stays
+        w.on_state(3, 3_200 * US, 1_000 * US, 3_200 * US); // late again: grid stays
         assert_eq!(w.expected_next(), Some(4_010 * US));
         w.forget_grid();
-        w.on_state(0, 7_000 * US, 1_000 * US);
+        w.on_state(0, 7_000 * US, 1_000 * US, 7_000 * US);
         assert_eq!(w.expected_next(), Some(8_000 * US), "a new session's grid");
+    }
+
+    /// Across a bridge the states arrive a zenoh leg after their
+    /// timestamps (and in another host's clock): the wait moves to where
+    /// they arrive, by the median of the recent delays, so one outlier
+    /// does not move it.
+    #[test]
+    fn adaptive_waits_where_the_states_arrive_not_where_they_were_published() {
+        let mut w = StateWaiter::new(WaitStrategy::Adaptive, 150 * US, 100 * US);
+        for step in 0..20u64 {
+            let ts = 1_000 * US * (step + 1);
+            let late = if step == 7 { 5_000 * US } else { 130 * US };
+            w.on_state(step, ts, 1_000 * US, ts + late);
+        }
+        assert_eq!(w.arrival_delay_ns(), (130 * US) as i64);
+        // The next state is published at 21 ms and arrives at 21.13 ms.
+        assert_eq!(w.expected_next(), Some(21_130 * US));
+        assert_eq!(w.action(20_500 * US), StateWait::SleepUntil(20_980 * US));
+        assert_eq!(w.action(21_200 * US), StateWait::Spin);
+        // A clock 1 s behind the plant's: the same wait in this clock.
+        let mut b = StateWaiter::new(WaitStrategy::Adaptive, 150 * US, 100 * US);
+        let offset = 1_000_000 * US;
+        for step in 0..16u64 {
+            let ts = offset + 1_000 * US * (step + 1);
+            b.on_state(step, ts, 1_000 * US, ts + 130 * US - offset);
+        }
+        assert_eq!(b.expected_next(), Some(17_130 * US));
+        b.forget_grid();
+        assert_eq!(
+            b.arrival_delay_ns(),
+            0,
+            "a new session learns its delay again"
+        );
     }
 
     #[test]
@@ -319,7 +391,7 @@ mod tests {
         // the controller spins; an older notification (one left from a
         // late step) ends the sleep early, and it sleeps again.
         let mut w = StateWaiter::new(WaitStrategy::Adaptive, 150 * US, 300 * US);
-        w.on_state(1, 1_000 * US, 1_000 * US);
+        w.on_state(1, 1_000 * US, 1_000 * US, 1_000 * US);
         assert_eq!(w.action(1_200 * US), StateWait::SleepUntil(1_850 * US));
         assert_eq!(w.action(1_850 * US), StateWait::Spin);
         assert_eq!(w.action(1_990 * US), StateWait::Spin);

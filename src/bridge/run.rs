@@ -361,6 +361,7 @@ fn plant_side(
         // the plant publishes a step's telemetry before the next state and
         // all pending telemetry before its STOP state, and so it arrives.
         batch.clear();
+        let arrived = now_ns();
         while let Some(s) = states.receive()? {
             batch.push(s);
             if batch.len() >= 1024 {
@@ -382,7 +383,7 @@ fn plant_side(
         }
         for s in &batch {
             put_state(s, &state_pub, shared, remote_up.load(Ordering::SeqCst));
-            waiter.on_state(s.header.step, s.header.timestamp_ns, s.period_ns);
+            waiter.on_state(s.header.step, s.header.timestamp_ns, s.period_ns, arrived);
         }
         if ticker.due() {
             write_report(opts, shared);

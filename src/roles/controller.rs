@@ -928,6 +928,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
             state.header.step,
             state.header.timestamp_ns,
             state.period_ns,
+            recv,
         );
         if let Some(sw) = c.core.learned_switch_at(reply.step) {
             log(
