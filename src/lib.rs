@@ -6,6 +6,7 @@
 
 pub mod algorithm;
 pub mod bridge;
+pub mod child;
 pub mod cli;
 pub mod clock;
 pub mod config;

@@ -135,22 +135,8 @@ impl BridgeChild {
 
     /// SIGTERM, up to 5 s for a clean exit (then SIGKILL); its last report.
     pub fn stop(mut self) -> Option<BridgeReport> {
-        // SAFETY: a signal to our own child.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        let end = Instant::now() + Duration::from_secs(5);
-        loop {
-            match self.child.try_wait() {
-                Ok(Some(_)) => break,
-                Ok(None) if Instant::now() < end => std::thread::sleep(Duration::from_millis(20)),
-                _ => {
-                    let _ = self.child.kill();
-                    let _ = self.child.wait();
-                    break;
-                }
-            }
-        }
-        let text = std::fs::read_to_string(&self.report).ok()?;
-        serde_json::from_str(&text).ok()
+        crate::child::stop(&mut self.child, Duration::from_secs(5));
+        crate::child::read_report(&self.report)
     }
 }
 

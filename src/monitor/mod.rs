@@ -378,29 +378,10 @@ impl MonitorChild {
     /// plant's STOP and the estimator's last status), else stops it
     /// (SIGTERM); returns its report, if it wrote one.
     pub fn finish(mut self, grace: Duration) -> Option<serde_json::Value> {
-        let end = std::time::Instant::now() + grace;
-        let mut signalled = false;
-        loop {
-            match self.child.try_wait() {
-                Ok(Some(_)) => break,
-                Ok(None) if std::time::Instant::now() < end => {
-                    std::thread::sleep(Duration::from_millis(20))
-                }
-                Ok(None) if !signalled => {
-                    // SAFETY: a signal to our own child.
-                    unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-                    signalled = true;
-                    std::thread::sleep(Duration::from_millis(200));
-                }
-                _ => {
-                    let _ = self.child.kill();
-                    let _ = self.child.wait();
-                    break;
-                }
-            }
+        if !crate::child::wait_until(&mut self.child, std::time::Instant::now() + grace) {
+            crate::child::stop(&mut self.child, Duration::from_millis(200));
         }
-        let text = std::fs::read_to_string(&self.report).ok()?;
-        serde_json::from_str(&text).ok()
+        crate::child::read_report(&self.report)
     }
 }
 
