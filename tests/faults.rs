@@ -350,3 +350,57 @@ fn suspending_and_resuming_each_process_is_no_request_to_stop() {
     );
     assert_eq!(v["stabilized"], true, "{stderr}");
 }
+
+/// A controller that joins an estimator before the estimator has published
+/// any gain (the launcher starts the estimator first; a loaded machine
+/// makes its first gain late) answers the plant from the plant's first
+/// state: it waits for a gain history only for a plant already running.
+/// The estimator here is a gain publisher that never publishes; the plant
+/// a stable one, so u = 0 is harmless.
+#[test]
+fn a_controller_joining_a_silent_estimator_answers_the_plant_from_its_first_state() {
+    let l = Loop::new("f", "silent");
+    let system = l.dir.path().join("stable.toml");
+    std::fs::write(
+        &system,
+        "a = [[0.5, 0.0], [0.0, 0.5]]\nb = [[1.0], [0.0]]\nq = [[1.0, 0.0], [0.0, 1.0]]\nr = [[1.0]]\nnoise_std = 1.0\n",
+    )
+    .unwrap();
+    let transport =
+        stabilizer::transport::Transport::open(&l.name, stabilizer::transport::Role::Estimator)
+            .unwrap();
+    let _silent = transport.gain_publisher(4).unwrap();
+    let start = |role: &str, extra: &[&str]| {
+        Command::new(support::hand_loop::bin(&format!("stabilizer-{role}")))
+            .args(["--loop", &l.name, "--rate-hz", "200", "--wait", "event"])
+            .args(extra)
+            .arg("--report")
+            .arg(l.report_path(role, 0))
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let mut ctl = start("controller", &[]);
+    let system = system.to_str().unwrap();
+    let plant_args = [
+        "--min-subscribers",
+        "1",
+        "--max-steps",
+        "100",
+        "--system",
+        system,
+    ];
+    let mut plant = start("plant", &plant_args);
+    wait_ok(&mut plant, "plant");
+    wait_ok(&mut ctl, "controller");
+    let p = l.report("plant", 0);
+    let c = l.report("controller", 0);
+    // Waiting for the history (200 ms) would leave the first 40 states at
+    // 200 Hz unanswered; a loaded machine may miss a few of any.
+    let misses = p["deadline_misses"].as_u64().unwrap();
+    assert!(
+        misses < 20,
+        "{misses} of the plant's 100 inputs missed: {p}\n{c}"
+    );
+    assert!(c["steps"].as_u64().unwrap() >= 80, "{c}");
+}

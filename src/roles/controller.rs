@@ -664,6 +664,9 @@ struct ControllerLoop<'o> {
     bufs: StateBuffers,
     /// The plant session whose announced limits were looked for.
     limits_session: Option<u64>,
+    /// The plant's first state, taken while waiting for the gain history
+    /// ([`await_gain_history`]): answered before any other.
+    held: Option<StateMsg>,
 }
 
 impl ControllerLoop<'_> {
@@ -672,6 +675,9 @@ impl ControllerLoop<'_> {
     /// set).
     fn next_state(&mut self) -> Result<Option<StateMsg>, RoleError> {
         let opts = self.opts;
+        if let Some(first) = self.held.take() {
+            return Ok(Some(first));
+        }
         let mut idle: u32 = 0;
         loop {
             let got = latest_state(
@@ -861,7 +867,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         // limit) covers them, never a later mapping.
         crate::clock::finish_memory_lock(rt);
     }
-    let report = ControllerReport {
+    let mut report = ControllerReport {
         pid: std::process::id(),
         wait: opts.wait.name().into(),
         cleaned_dead_nodes: ports.transport.cleaned_dead_nodes(),
@@ -879,18 +885,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let mut core = ControllerCore::new(opts.safety_bound, opts.input_bound);
     core.set_input_limits(opts.input_limits.clone());
     let mut rejects = RateLimitedLog::default();
-    // A controller (re)started while an estimator runs takes the gain
-    // schedule from the gain history before it answers its first state, so
-    // it never applies none or a stale one.
-    if ports.transport.gain_publishers() > 0 {
-        let until = now_ns() + 200_000_000;
-        while core.pending_gains() == 0 && now_ns() < until {
-            ports.poll_gains(&mut core, &mut rejects)?;
-            if !ports.transport.sleep(Duration::from_millis(1)) {
-                break;
-            }
-        }
-    }
+    let held = await_gain_history(&ports, &mut core, &mut rejects, &mut report)?;
     let start = now_ns();
     let cpu0 = crate::clock::cpu_time_ns();
     let mut c = ControllerLoop {
@@ -903,6 +898,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         liveness: Liveness::new(opts.silence, opts.plant_timeout, start),
         bufs: StateBuffers::default(),
         limits_session: None,
+        held,
     };
     let mut compute = LatencyHistogram::new();
     // 1. Wait for the next state according to the strategy.
@@ -966,6 +962,54 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
     let report = c.into_report(&compute, start, cpu0);
     super::write_report(opts.report.as_deref(), &report)?;
     Ok(report)
+}
+
+/// How long a controller started while an estimator runs waits for the
+/// estimator's gain history.
+const GAIN_HISTORY_WAIT_NS: u64 = 200_000_000;
+
+/// A controller (re)started while an estimator runs takes the gain schedule
+/// from the gain history before it answers a state, so it never applies
+/// none or a stale one (the plant's miss policy serves the steps meanwhile).
+/// A plant at its very first state (step 0) has no schedule yet to wait
+/// for: the estimator sees that state at the same moment, so the wait ends
+/// there and that state is returned, to be answered first. (Waiting on
+/// would leave the plant's first steps unanswered for as long as the
+/// estimator takes to publish its first gain: 7 steps at 1 kHz on an idle
+/// machine, 125 in a loaded one.) States of a plant already running are
+/// skipped while waiting (their deadlines pass; counted as skipped).
+fn await_gain_history(
+    ports: &ControllerPorts,
+    core: &mut ControllerCore,
+    rejects: &mut RateLimitedLog,
+    report: &mut ControllerReport,
+) -> Result<Option<StateMsg>, RoleError> {
+    if ports.transport.gain_publishers() == 0 {
+        return Ok(None);
+    }
+    let until = now_ns() + GAIN_HISTORY_WAIT_NS;
+    let mut scratch = StateMsg::default();
+    while core.pending_gains() == 0 && now_ns() < until {
+        ports.poll_gains(core, rejects)?;
+        let mut first: Option<StateMsg> = None;
+        while ports.states.receive_into(&mut scratch)? {
+            match first.as_mut() {
+                Some(held) => {
+                    report.skipped_states += 1;
+                    std::mem::swap(held, &mut scratch);
+                }
+                None if scratch.header.step == 0 => first = Some(scratch.clone()),
+                None => report.skipped_states += 1,
+            }
+        }
+        if first.is_some() {
+            return Ok(first);
+        }
+        if !ports.transport.sleep(Duration::from_micros(100)) {
+            break;
+        }
+    }
+    Ok(None)
 }
 
 /// The newest waiting state (older ones are skipped: their deadline is
