@@ -5,7 +5,7 @@
 //! `cargo bench --bench latency -- --quick` (or STABILIZER_BENCH_QUICK=1;
 //! under a minute). Other flags: `--no-plot`, `--out DIR` (default
 //! target/latency), `--only a,b` (sections: noise, floor, sockets, live,
-//! sizes, rates, compute, gain). Results and the targets: BENCHMARKS.md, "## Latency".
+//! attribution, trials, monitor, sizes, rates, compute, gain). Results and the targets: BENCHMARKS.md, "## Latency".
 //!
 //! Rows (each pinned, two processes on CPUs 0 and 1, and unpinned):
 //! - shm floor: two processes ping-pong a sequence number through one cache
@@ -26,6 +26,8 @@
 //! miss, and the targets (full mode) as PASS / MISS lines.
 //! Writes target/latency/latency.csv, rates.csv and latency_cdf.png.
 
+#[path = "latency/attribution.rs"]
+mod attribution;
 #[path = "latency/common.rs"]
 mod common;
 #[path = "latency/compute.rs"]
@@ -86,7 +88,7 @@ fn parse_args(args: &[String]) -> Result<Opts, String> {
             }
             "-h" | "--help" => {
                 println!(
-                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,monitor,sizes,rates,compute,gain]"
+                    "cargo bench --bench latency [-- --quick] [--no-plot] [--out DIR] [--only noise,floor,sockets,live,attribution,trials,monitor,sizes,rates,compute,gain]"
                 );
                 std::process::exit(0);
             }
@@ -313,6 +315,9 @@ fn run(opts: &Opts) -> bool {
     };
     let mut live_rows: Vec<Row> = Vec::new();
     let mut live_lines: Vec<String> = Vec::new();
+    // A bare sleeper beside every 1 kHz row, waking at mid-period with the
+    // plant's margin: the misses the machine caused in the same window.
+    live.sleeper = Some((1_000_000, 150_000));
     if opts.wants("live") {
         for wait in STRATEGIES {
             for pinned in [true, false] {
@@ -331,8 +336,9 @@ fn run(opts: &Opts) -> bool {
                             t.elapsed().as_secs_f64()
                         ));
                         let (cp, cc) = r.cpu();
+                        let (wakes, late, worst) = r.sleeper.unwrap_or((0, 0, 0));
                         live_lines.push(format!(
-                            "  {wait:<8} {:<8} {:>6} steps  {:>6} misses ({} in the first {} steps)  plant {:>5.1}% ctrl {:>5.1}% of a core  other load {:.2} CPUs",
+                            "  {wait:<8} {:<8} {:>6} steps  {:>6} misses ({} in the first {} steps)  plant {:>5.1}% ctrl {:>5.1}% of a core  other load {:.2} CPUs  bare sleeper late {late} of {wakes} (latest {} us)",
                             if pinned { "pinned" } else { "unpinned" },
                             r.steps(),
                             r.misses(),
@@ -340,7 +346,8 @@ fn run(opts: &Opts) -> bool {
                             live::STARTUP_STEPS,
                             cp * 100.0,
                             cc * 100.0,
-                            r.foreign_cpus
+                            r.foreign_cpus,
+                            common::fmt_us(worst as f64)
                         ));
                         if pinned {
                             if let Some(h) = &r.record {
@@ -353,6 +360,187 @@ fn run(opts: &Opts) -> bool {
                 }
             }
         }
+    }
+
+    live.sleeper = None;
+
+    // 3b. Where the step's time goes: the loop with its probes (adaptive
+    // and spin, pinned, 1 kHz), then a run of each under `perf stat`
+    // (perf's own hooks slow every context switch, so the probes' run
+    // goes without it); bare iceoryx2 paced, stage by stage, beside them.
+    let mut attribution_lines: Vec<String> = Vec::new();
+    if opts.wants("attribution") {
+        let steps: u64 = if quick { 4_000 } else { 30_000 };
+        let window = std::time::Duration::from_millis(if quick { 2_000 } else { 20_000 });
+        let probe_dir = dir.join("probe");
+        for wait in ["adaptive", "spin"] {
+            let _ = std::fs::remove_dir_all(&probe_dir);
+            if let Err(e) = std::fs::create_dir_all(&probe_dir) {
+                log(&format!("ERROR probe dir: {e}"));
+                errors.set(errors.get() + 1);
+                break;
+            }
+            let key = LiveKey {
+                steps,
+                ..main_key(wait, true)
+            };
+            live.env = vec![(stabilizer::probe::PROBE_DIR_ENV.into(), probe_dir.clone())];
+            let probed = live.run_uncached(key, false, false);
+            live.env.clear();
+            match probed.and_then(|r| {
+                attribution::loop_stages(&probe_dir, live::STARTUP_STEPS).map(|s| (r, s))
+            }) {
+                Ok((r, (stages, n))) => {
+                    attribution_lines.push(format!(
+                        "  the loop, {wait}, pinned, probes on ({} misses in {} steps; its latency p50 {} us):",
+                        r.misses(),
+                        r.steps(),
+                        common::fmt_us(r.lat("p50"))
+                    ));
+                    attribution_lines.push(attribution::stage_table(&stages, n));
+                }
+                Err(e) => {
+                    log(&format!("ERROR attribution ({wait}): {e}"));
+                    errors.set(errors.get() + 1);
+                }
+            }
+            live.perf = Some((
+                std::time::Duration::from_millis(1_000),
+                window,
+                dir.join("perf.txt"),
+            ));
+            let counted = live.run_uncached(key, false, false);
+            live.perf = None;
+            match counted {
+                Ok(r) => attribution_lines.push(match &r.perf {
+                    Some((w, Ok(c))) => format!(
+                        "    perf stat (plant + controller, a {:.0} s window of another run; its p50 under perf {} us): {}",
+                        w.as_secs_f64(),
+                        common::fmt_us(r.lat("p50")),
+                        attribution::perf_line(c, w.as_secs_f64() * 1e3)
+                    ),
+                    Some((_, Err(e))) => format!("    perf stat: {e}"),
+                    None => "    perf stat: perf is not installed".into(),
+                }),
+                Err(e) => {
+                    log(&format!("ERROR perf run ({wait}): {e}"));
+                    errors.set(errors.get() + 1);
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(&probe_dir);
+        let (w, n) = if quick { (200, 3_000) } else { (1_000, 30_000) };
+        match transports::iox2_paced_stages(19, 1_000_000, w, n, &dir.join("perf-bare.txt")) {
+            Ok((stages, perf)) => {
+                attribution_lines
+                    .push("  bare iceoryx2 paced (184 B, pinned; the ponger spins):".into());
+                attribution_lines.push(attribution::stage_table(&stages, stages[0].ns.len()));
+                match perf {
+                    Some((secs, Ok(c))) => attribution_lines.push(format!(
+                        "    perf stat (pinger + ponger, {secs:.0} s window of this run; no wake-up is in its path: the ponger spins): {}",
+                        attribution::perf_line(&c, secs * 1e3)
+                    )),
+                    Some((_, Err(e))) => attribution_lines.push(format!("    perf stat: {e}")),
+                    None => attribution_lines.push("    perf stat: perf is not installed".into()),
+                }
+            }
+            Err(e) => {
+                log(&format!("ERROR attribution (bare iceoryx2): {e}"));
+                errors.set(errors.get() + 1);
+            }
+        }
+        log("attribution done");
+    }
+
+    // 3c. What might remove the cold path after a sleep, side by side
+    // (alternating rounds, adaptive and pinned unless the variant says):
+    // the wake margin, the CPUs' idle states, the real-time setup (locked,
+    // prefaulted memory and SCHED_FIFO), never sleeping.
+    let mut trial_lines: Vec<String> = Vec::new();
+    if opts.wants("trials") {
+        let steps: u64 = if quick { 4_000 } else { 20_000 };
+        let rounds = if quick { 2 } else { 3 };
+        let variants: [(&str, &'static str, &[&str]); 7] = [
+            (
+                "the default (adaptive, wake margin 150 us, idle poll, rt)",
+                "adaptive",
+                &[],
+            ),
+            ("wake margin 50 us", "adaptive", &["--wake-margin-us", "50"]),
+            (
+                "wake margin 300 us",
+                "adaptive",
+                &["--wake-margin-us", "300"],
+            ),
+            (
+                "wake margin 600 us",
+                "adaptive",
+                &["--wake-margin-us", "600"],
+            ),
+            (
+                "idle CPUs sleep (--cpu-idle sleep)",
+                "adaptive",
+                &["--cpu-idle", "sleep"],
+            ),
+            (
+                "no real-time setup (--rt off)",
+                "adaptive",
+                &["--rt", "off"],
+            ),
+            ("never sleep (--wait spin)", "spin", &[]),
+        ];
+        /// Per variant: p50s, p99s, p99.9s, misses, steps, (plant, controller) CPU.
+        type Acc = (Vec<f64>, Vec<f64>, Vec<f64>, u64, u64, Vec<(f64, f64)>);
+        let mut acc: Vec<Acc> = vec![Default::default(); variants.len()];
+        for round in 0..rounds {
+            for (i, (name, wait, extra)) in variants.iter().enumerate() {
+                live.extra = extra.iter().map(|s| s.to_string()).collect();
+                let key = LiveKey {
+                    steps,
+                    ..main_key(wait, true)
+                };
+                let r = live.run_uncached(key, false, false);
+                live.extra.clear();
+                match r {
+                    Ok(r) => {
+                        let a = &mut acc[i];
+                        a.0.push(r.lat("p50"));
+                        a.1.push(r.lat("p99"));
+                        a.2.push(r.lat("p999"));
+                        a.3 += r.misses();
+                        a.4 += r.steps();
+                        a.5.push(r.cpu());
+                    }
+                    Err(e) => {
+                        log(&format!("ERROR trial {name} (round {}): {e}", round + 1));
+                        errors.set(errors.get() + 1);
+                    }
+                }
+            }
+        }
+        let median = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        let base = median(&acc[0].0);
+        for ((name, _, _), a) in variants.iter().zip(&acc) {
+            let cpu = |f: fn(&(f64, f64)) -> f64| {
+                a.5.iter().map(f).sum::<f64>() / a.5.len().max(1) as f64 * 100.0
+            };
+            trial_lines.push(format!(
+                "  {name:<58} p50 {:>7} us (x{:.2})  p99 {:>7} us  p99.9 {:>7} us  misses {:>3} in {:>6}  CPU plant {:>5.1}% ctrl {:>5.1}%",
+                common::fmt_us(median(&a.0)),
+                median(&a.0) / base,
+                common::fmt_us(median(&a.1)),
+                common::fmt_us(median(&a.2)),
+                a.3,
+                a.4,
+                cpu(|c| c.0),
+                cpu(|c| c.1)
+            ));
+        }
+        log("trials done");
     }
 
     // 3a. `stabilizer monitor` attached: the loop with and without it,
@@ -606,9 +794,13 @@ fn run(opts: &Opts) -> bool {
     ordered.extend(jitter_rows.iter().cloned());
     ordered.extend(compute_rows.iter().cloned());
     ordered.extend(gain_rows.iter().cloned());
+    // The ratio's reference: the shm floor paced like the loop (measured
+    // whenever the loop is), else the back-to-back floor.
     let floor_p50 = |pinned: bool| {
-        rows.iter()
-            .find(|r| r.pinned == pinned && r.name.starts_with("shm floor"))
+        paced_rows
+            .iter()
+            .chain(rows.iter())
+            .find(|r| r.pinned == pinned && r.name.starts_with("shm floor") && r.q[0] > 0.0)
             .map_or(f64::NAN, |r| r.q[0])
     };
     let floors = (floor_p50(true), floor_p50(false));
@@ -620,6 +812,32 @@ fn run(opts: &Opts) -> bool {
     );
     println!("iox2 loop rows: {main_steps} steps at 1 kHz; rates: {rate_steps} steps per rate");
     output::print_table(&ordered, floors);
+
+    // One line a reader can quote: the paced floor, bare iceoryx2 and the
+    // default loop, pinned, as p50 and ratios to the floor.
+    let p50_of = |name: &str| {
+        paced_rows
+            .iter()
+            .chain(live_rows.iter())
+            .find(|r| r.pinned && r.name == name)
+            .map(|r| r.q[0])
+    };
+    if let (Some(f), Some(b), Some(l)) = (
+        p50_of("shm floor paced 1kHz"),
+        p50_of("iox2 bare paced 1kHz"),
+        p50_of("iox2 loop adaptive 1kHz"),
+    ) {
+        println!();
+        println!(
+            "pinned p50 at 1 kHz: shm floor paced {} us, bare iceoryx2 paced {} us (x{:.1} the floor), the loop (adaptive, the default) {} us (x{:.1} the floor, x{:.2} bare iceoryx2)",
+            common::fmt_us(f),
+            common::fmt_us(b),
+            b / f,
+            common::fmt_us(l),
+            l / f,
+            l / b
+        );
+    }
 
     // The loop's own overhead: its rows as ratios to bare iceoryx2 under
     // the identical pacing, same payload size, same pinning.
@@ -652,6 +870,24 @@ fn run(opts: &Opts) -> bool {
             "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):"
         );
         for l in &live_lines {
+            println!("{l}");
+        }
+    }
+    if !trial_lines.is_empty() {
+        println!();
+        println!(
+            "cold-path trials (pinned, 1 kHz, alternating rounds; medians of the rounds' quantiles, x = p50 / the default's):"
+        );
+        for l in &trial_lines {
+            println!("{l}");
+        }
+    }
+    if !attribution_lines.is_empty() {
+        println!();
+        println!(
+            "where the step goes (1 kHz; probes: STABILIZER_PROBE_DIR; perf: the kernel's software counters, this VM has no hardware PMU for cache or dTLB misses):"
+        );
+        for l in &attribution_lines {
             println!("{l}");
         }
     }

@@ -3,7 +3,7 @@
 service with its defaults, one run per seed, and prints the figures
 BENCHMARKS.md's "A physics plant" table reports.
 
-    .venv/bin/python scripts/mujoco_seeds.py --seeds 1-40 --jobs 2 [--out runs.jsonl]
+    .venv/bin/python scripts/mujoco_seeds.py --seeds 1-40 --jobs 2 [--out runs.jsonl] [--logs DIR]
 
 Needs a release build (`cargo build --release`) and the test venv's
 `mujoco` and `gymnasium[mujoco]` (scripts/test.sh installs them).
@@ -32,6 +32,9 @@ def seeds(spec: str) -> list[int]:
     return out
 
 
+LOGS: Path | None = None
+
+
 def one(seed: int, tag: str) -> dict:
     loop = f"mjs{os.getpid()}-{tag}-{seed}"
     svc = subprocess.Popen(
@@ -45,6 +48,9 @@ def one(seed: int, tag: str) -> dict:
         return {"seed": seed, "error": (plant.stderr + err)[-2000:]}
     report = json.loads(out)
     pole = json.loads(plant.stdout.strip().splitlines()[-1])
+    if LOGS is not None and not pole["pole_up"]:
+        LOGS.mkdir(parents=True, exist_ok=True)
+        (LOGS / f"seed-{seed}.log").write_text(err + plant.stderr + out)
     est = report.get("estimator", {})
     return {
         "seed": seed,
@@ -65,7 +71,10 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1, help="runs at once (default 1; 2 on a 2-CPU machine is fine)")
     ap.add_argument("--out", help="also write one JSON line per run here")
     ap.add_argument("--tag", default="s", help="loop-name tag (default s)")
+    ap.add_argument("--logs", help="write the service's log and report of each run where the pole fell here")
     a = ap.parse_args()
+    global LOGS
+    LOGS = Path(a.logs) if a.logs else None
     if not BIN.exists():
         print(f"{BIN} does not exist: run `cargo build --release` first", file=sys.stderr)
         return 2

@@ -22,6 +22,7 @@ pub mod outcome;
 pub mod placement;
 pub mod plant_api;
 pub mod plots;
+pub mod probe;
 pub mod protocol;
 pub mod remote;
 pub mod replay;

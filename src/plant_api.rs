@@ -984,13 +984,33 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         session: s.session,
         first_tick_ns: s.t0,
     });
+    let mut probe = crate::probe::Probe::from_env(
+        "plant",
+        [
+            "step",
+            "tick_ns",
+            "published_ns",
+            "sent_ns",
+            "input_sent_ns",
+            "input_received_ns",
+        ],
+    );
     let outcome = loop {
         let tick = s.next_tick(plant, &ports, cfg, &mut acct)?;
         let pub_ts = s.publish(plant, &ports, cfg)?;
+        let sent = if probe.is_some() { now_ns() } else { 0 };
         let deadline = deadline_ns(tick, period);
         let inputs = receive(
             &ports, plant, &cfg.wait, s.step, pub_ts, deadline, s.dims, &mut acct,
         )?;
+        if let Some(probe) = probe.as_mut() {
+            // input_sent_ns: the controller's clock read before its send
+            // (the input's own timestamp); 0 and 0 for a missed step.
+            let (recv, input_ts) = inputs
+                .on_time()
+                .map_or((0, 0), |(recv, m)| (*recv, m.header.timestamp_ns));
+            probe.record([s.step, tick, pub_ts, sent, input_ts, recv]);
+        }
         if s.controller_gone(&inputs, &ports, cfg) {
             break PlantOutcome::ControllerGone;
         }
@@ -1018,6 +1038,7 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
             break end;
         }
     };
+    crate::probe::write_if_any("plant", &probe);
     finish(s, outcome, &ports, cfg, acct)
 }
 

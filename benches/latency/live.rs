@@ -72,6 +72,10 @@ pub fn stable_system(p: usize) -> String {
 /// What one plant + controller run reported.
 #[derive(Clone, Debug)]
 pub struct LiveResult {
+    /// The bare sleeper's (wake-ups, late ones, latest ns) in the run's window.
+    pub sleeper: Option<(u64, u64, u64)>,
+    /// `perf stat`'s window and counts (event, value) on both processes.
+    pub perf: Option<(Duration, super::attribution::PerfResult)>,
     pub plant: Value,
     pub controller: Value,
     /// Per-step latency from the plant's record CSV (when recorded).
@@ -140,6 +144,14 @@ pub struct Live {
     pub runs: usize,
     /// Before each run, wait up to this long for the machine to be quiet.
     pub quiet_wait: Duration,
+    /// Environment given to the plant and the controller (the probe).
+    pub env: Vec<(String, PathBuf)>,
+    /// `perf stat` on both processes: (delay after the start, window, scratch file).
+    pub perf: Option<(Duration, Duration, PathBuf)>,
+    /// A bare sleeper beside the run: (period, margin) in ns.
+    pub sleeper: Option<(u64, u64)>,
+    /// Extra flags for both the plant and the controller (the trials).
+    pub extra: Vec<String>,
 }
 
 impl Live {
@@ -155,6 +167,10 @@ impl Live {
             cache: HashMap::new(),
             runs: 0,
             quiet_wait: Duration::ZERO,
+            env: Vec::new(),
+            perf: None,
+            sleeper: None,
+            extra: Vec::new(),
         })
     }
 
@@ -234,6 +250,8 @@ impl Live {
         };
         let mut cargs = common(&ctrl_json);
         let mut pargs = common(&plant_json);
+        cargs.extend(self.extra.iter().cloned());
+        pargs.extend(self.extra.iter().cloned());
         pargs.extend([
             "--min-subscribers".into(),
             if key.monitor { "2" } else { "1" }.into(),
@@ -252,6 +270,7 @@ impl Live {
             let f = std::fs::File::create(log).map_err(|e| e.to_string())?;
             Command::new(bin)
                 .args(args)
+                .envs(self.env.iter().map(|(k, v)| (k, v)))
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
                 .stderr(f)
@@ -323,6 +342,12 @@ impl Live {
                 return Err(e);
             }
         };
+        let perf = self.perf.as_ref().and_then(|(delay, window, out)| {
+            super::attribution::PerfWindow::start(vec![plant.id(), ctrl.id()], *delay, *window, out)
+        });
+        let sleeper = self
+            .sleeper
+            .map(|(period, margin)| super::attribution::Sleeper::start(period, margin));
         let budget = Duration::from_secs_f64(key.steps as f64 / key.rate_hz as f64 * 1.5 + 40.0);
         let mut aborted = false;
         if abort_on_miss {
@@ -341,6 +366,8 @@ impl Live {
             }
         }
         let ok_p = wait_child(&mut plant, budget);
+        let sleeper = sleeper.map(super::attribution::Sleeper::stop);
+        let perf = perf.map(|p| (p.window, p.join()));
         let ok_c = wait_child(&mut ctrl, Duration::from_secs(15));
         let monitor_v = match monitor.as_mut() {
             Some(m) => {
@@ -404,6 +431,8 @@ impl Live {
             aborted,
             foreign_cpus,
             monitor: monitor_v,
+            sleeper,
+            perf,
         })
     }
 

@@ -26,7 +26,7 @@ pub fn print_table(rows: &[Row], floors: (f64, f64)) {
         .max(10);
     println!("{TABLE_BEGIN}");
     println!(
-        "(microseconds; round trips unless named otherwise; ratio = p50 / p50 of the shm floor with the same pinning)"
+        "(microseconds; round trips unless named otherwise; ratio = p50 / p50 of the shm floor paced at 1 kHz with the same pinning (the back-to-back floor when the paced one was not measured))"
     );
     println!(
         "{:<w$}  {:>6}  {:>5}  {:>10}  {:>10}  {:>10}  {:>10}  {:>10}  {:>8}",

@@ -16,6 +16,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use stabilizer::clock::now_ns;
 
+use super::attribution::Stage;
+
 use super::common::{
     CPU_A, Guard, Hist, cpu_b, scratch_dir, set_affinity, spawn_self, unique, wait_child,
 };
@@ -387,7 +389,7 @@ pub fn iox2_slices(
     sizes: &[usize],
     counts: &dyn Fn(usize) -> (usize, usize),
 ) -> Result<Vec<(usize, Hist)>, String> {
-    iox2_ping_pong(pinned, sizes, counts, None)
+    iox2_ping_pong(pinned, sizes, counts, None, None)
 }
 
 /// The same bare iceoryx2 ping-pong paced like the live loop's plant: for
@@ -404,10 +406,48 @@ pub fn iox2_paced(
     n: usize,
 ) -> Result<Hist, String> {
     let counts = move |_: usize| (warmup, n);
-    let mut out = iox2_ping_pong(pinned, &[p], &counts, Some(period_ns))?;
+    let mut out = iox2_ping_pong(pinned, &[p], &counts, Some(period_ns), None)?;
     out.pop()
         .map(|(_, h)| h)
         .ok_or_else(|| "no round trips measured".to_string())
+}
+
+/// Perf's window and counts, as [`super::attribution::PerfWindow`] gives them.
+pub type PerfCounts = Option<(f64, super::attribution::PerfResult)>;
+
+/// [`iox2_paced`] (pinned), stage by stage: the ponger stamps when it had
+/// the sample and when it sent the reply into the reply itself; `perf
+/// stat` reads both processes in a window of the run.
+pub fn iox2_paced_stages(
+    p: usize,
+    period_ns: u64,
+    warmup: usize,
+    n: usize,
+    perf_out: &std::path::Path,
+) -> Result<(Vec<Stage>, PerfCounts), String> {
+    let counts = move |_: usize| (warmup, n);
+    let mut st = StageRecorder {
+        stages: vec![
+            Stage::new("pinger: send (loan, write, send)"),
+            Stage::new("hop: pinger's send done -> ponger has it"),
+            Stage::new("ponger: received -> reply sent"),
+            Stage::new("hop: ponger's send -> pinger has the reply"),
+            Stage::new("total: round trip"),
+        ],
+        perf_out: perf_out.to_path_buf(),
+        window: Duration::from_nanos(period_ns * n as u64 * 8 / 10),
+        perf: None,
+    };
+    iox2_ping_pong(true, &[p], &counts, Some(period_ns), Some(&mut st))?;
+    Ok((st.stages, st.perf))
+}
+
+/// What the stamped ping-pong collects.
+pub struct StageRecorder {
+    stages: Vec<Stage>,
+    perf_out: std::path::PathBuf,
+    window: Duration,
+    perf: PerfCounts,
 }
 
 fn iox2_ping_pong(
@@ -415,6 +455,7 @@ fn iox2_ping_pong(
     sizes: &[usize],
     counts: &dyn Fn(usize) -> (usize, usize),
     pace_ns: Option<u64>,
+    mut stamps: Option<&mut StageRecorder>,
 ) -> Result<Vec<(usize, Hist)>, String> {
     let (me, other) = cpus(pinned);
     let pmax = sizes.iter().copied().max().unwrap_or(3);
@@ -447,6 +488,15 @@ fn iox2_ping_pong(
     let mut seq = 0u64;
     let mut out = Vec::new();
     let mut err = None;
+    let stamping = stamps.is_some();
+    let perf = stamps.as_ref().and_then(|st| {
+        super::attribution::PerfWindow::start(
+            vec![std::process::id(), child.id()],
+            Duration::from_millis(500),
+            st.window,
+            &st.perf_out,
+        )
+    });
     let send = |seq: u64, p: usize, full: bool, stop: bool| -> Result<(), String> {
         let mut s = publisher
             .loan_slice_uninit(4 + p)
@@ -459,7 +509,8 @@ fn iox2_ping_pong(
         }
         pl[0].write(f64::from_bits(seq));
         pl[1].write(p as f64);
-        pl[2].write(0.0);
+        // 1: the ponger stamps its receive and send times into the reply.
+        pl[2].write(if stamping { 1.0 } else { 0.0 });
         pl[3].write(if stop { 1.0 } else { 0.0 });
         pl[3 + p.max(1)].write(seq as f64);
         // SAFETY: the chunk is mapped shared memory whose bytes are always
@@ -490,13 +541,18 @@ fn iox2_ping_pong(
                 err = Some(e);
                 break 'sizes;
             }
+            let t_sent = if stamping { now_ns() } else { 0 };
             let mut g = Guard::new(Duration::from_secs(5));
+            let mut pong = (0u64, 0u64);
             loop {
                 match subscriber.receive() {
                     Ok(Some(r)) => {
                         let v = r.payload();
                         if header_seq(v) == seq && v.len() == 4 + p {
                             std::hint::black_box(v[v.len() - 1]);
+                            if stamping && v.len() >= 6 {
+                                pong = (v[4].to_bits(), v[5].to_bits());
+                            }
                             break;
                         }
                     }
@@ -516,9 +572,25 @@ fn iox2_ping_pong(
             let t1 = now_ns();
             if i >= warmup {
                 h.record_ns((t1 - t0) as f64);
+                if let Some(st) = stamps.as_deref_mut() {
+                    let d = |a: u64, b: u64| b as i64 - a as i64;
+                    let v = [
+                        d(t0, t_sent),
+                        d(t_sent, pong.0),
+                        d(pong.0, pong.1),
+                        d(pong.1, t1),
+                        d(t0, t1),
+                    ];
+                    for (s, x) in st.stages.iter_mut().zip(v) {
+                        s.ns.push(x);
+                    }
+                }
             }
         }
         out.push((p, h));
+    }
+    if let (Some(st), Some(pw)) = (stamps, perf) {
+        st.perf = Some((pw.window.as_secs_f64(), pw.join()));
     }
     let _ = send(STOP, 3, false, true);
     set_affinity(None);
@@ -555,6 +627,7 @@ fn iox2_child(base: &str, pmax: usize) -> Result<(), String> {
         if v[3] != 0.0 {
             return Ok(());
         }
+        let received = if v[2] != 0.0 { now_ns() } else { 0 };
         let (seq, len, last) = (v[0], v.len(), v[v.len() - 1]);
         drop(r);
         let mut s = publisher
@@ -571,6 +644,10 @@ fn iox2_child(base: &str, pmax: usize) -> Result<(), String> {
         pl[2].write(0.0);
         pl[3].write(0.0);
         pl[len - 1].write(last);
+        if received != 0 && len >= 6 {
+            pl[4].write(f64::from_bits(received));
+            pl[5].write(f64::from_bits(now_ns()));
+        }
         // SAFETY: as in the pinger (mapped, initialized shared memory).
         let s = unsafe { s.assume_init() };
         s.send().map_err(|e| format!("send: {e:?}"))?;

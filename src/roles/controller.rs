@@ -667,6 +667,9 @@ struct ControllerLoop<'o> {
     /// The plant's first state, taken while waiting for the gain history
     /// ([`await_gain_history`]): answered before any other.
     held: Option<StateMsg>,
+    /// When the last wait (sleep or block) returned (the probe's
+    /// `woke_ns`; a state found while spinning keeps the one before).
+    woke_ns: u64,
 }
 
 impl ControllerLoop<'_> {
@@ -737,6 +740,7 @@ impl ControllerLoop<'_> {
             }
             self.ports.poll_gains(&mut self.core, &mut self.rejects)?;
             self.waiter.wait(&self.ports.state_listener)?;
+            self.woke_ns = now_ns();
         }
     }
 
@@ -899,8 +903,13 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         bufs: StateBuffers::default(),
         limits_session: None,
         held,
+        woke_ns: 0,
     };
     let mut compute = LatencyHistogram::new();
+    let mut probe = crate::probe::Probe::from_env(
+        "controller",
+        ["step", "woke_ns", "received_ns", "publish_ns", "sent_ns"],
+    );
     // 1. Wait for the next state according to the strategy.
     while let Some(state) = c.next_state()? {
         let recv = now_ns();
@@ -952,6 +961,9 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         } else {
             c.ports.send(&reply, ts, opts.wait)?;
         }
+        if let Some(probe) = probe.as_mut() {
+            probe.record([reply.step, c.woke_ns, recv, ts, now_ns()]);
+        }
         compute.record(ts - recv);
         c.core.recycle(reply);
         c.ports.poll_gains(&mut c.core, &mut c.rejects)?;
@@ -959,6 +971,7 @@ pub fn run_controller(opts: &ControllerOptions) -> Result<ControllerReport, Role
         c.report.steps += 1;
         c.bufs.latest = state;
     }
+    crate::probe::write_if_any("controller", &probe);
     let report = c.into_report(&compute, start, cpu0);
     super::write_report(opts.report.as_deref(), &report)?;
     Ok(report)
