@@ -460,7 +460,7 @@ fn run(opts: &Opts) -> bool {
     if opts.wants("trials") {
         let steps: u64 = if quick { 4_000 } else { 20_000 };
         let rounds = if quick { 2 } else { 3 };
-        let variants: [(&str, &'static str, &[&str]); 7] = [
+        let variants: [(&str, &'static str, &[&str]); 8] = [
             (
                 "the default (adaptive, wake margin 150 us, idle poll, rt)",
                 "adaptive",
@@ -488,6 +488,11 @@ fn run(opts: &Opts) -> bool {
                 &["--rt", "off"],
             ),
             ("never sleep (--wait spin)", "spin", &[]),
+            (
+                "plant warms its ports 10 us before the tick (STABILIZER_WARM=1)",
+                "adaptive",
+                &[],
+            ),
         ];
         /// Per variant: p50s, p99s, p99.9s, misses, steps, (plant, controller) CPU.
         type Acc = (Vec<f64>, Vec<f64>, Vec<f64>, u64, u64, Vec<(f64, f64)>);
@@ -495,12 +500,19 @@ fn run(opts: &Opts) -> bool {
         for round in 0..rounds {
             for (i, (name, wait, extra)) in variants.iter().enumerate() {
                 live.extra = extra.iter().map(|s| s.to_string()).collect();
+                if name.contains("STABILIZER_WARM") {
+                    live.env = vec![(
+                        stabilizer::plant_api::WARM_ENV.into(),
+                        std::path::PathBuf::from("1"),
+                    )];
+                }
                 let key = LiveKey {
                     steps,
                     ..main_key(wait, true)
                 };
                 let r = live.run_uncached(key, false, false);
                 live.extra.clear();
+                live.env.clear();
                 match r {
                     Ok(r) => {
                         let a = &mut acc[i];

@@ -725,7 +725,17 @@ struct Ticker {
     /// Miss policy `gain`: the gain schedule.
     fallback: Option<FallbackGains>,
     controller_gone_since: Option<Instant>,
+    /// [`WARM_ENV`] = 1: warm the ports shortly before each tick.
+    warm: bool,
 }
+
+/// `STABILIZER_WARM=1`: the plant touches its loaned state sample and its
+/// input queue [`WARM_BEFORE_TICK_NS`] before each tick (a trial of the
+/// latency bench; BENCHMARKS.md says what it measured).
+pub const WARM_ENV: &str = "STABILIZER_WARM";
+
+/// How long before the tick the warm-up runs.
+pub const WARM_BEFORE_TICK_NS: u64 = 10_000;
 
 impl Ticker {
     /// Steps through whole ticks the process was descheduled past, with
@@ -762,6 +772,13 @@ impl Ticker {
         sleep_until_ns(tick.saturating_sub(cfg.wake_margin_ns));
         if cfg.wait.notifies_before_tick() {
             ports.notifier.notify()?;
+        }
+        if self.warm {
+            // The trial of issue 28: touch what the step's sends and
+            // receive use, shortly before the tick.
+            spin_until_ns(tick.saturating_sub(WARM_BEFORE_TICK_NS));
+            ports.state.warm();
+            std::hint::black_box(ports.input.warm());
         }
         spin_until_ns(tick);
         acct.jitter.record(now_ns().saturating_sub(tick));
@@ -969,6 +986,7 @@ pub fn run(plant: &mut dyn Plant, cfg: &PlantConfig) -> Result<PlantRun, PlantAp
         fell_back: false,
         fallback: None,
         controller_gone_since: None,
+        warm: std::env::var_os(WARM_ENV).is_some_and(|v| v == "1"),
     };
     if cfg.miss_policy == MissPolicy::Gain {
         s.fallback = Some(FallbackGains::new(p, r, s.session));

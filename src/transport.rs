@@ -1032,6 +1032,17 @@ impl<H: ZeroCopySend + std::fmt::Debug + Copy + Default + 'static> SlicePublishe
     pub fn update_connections(&self) {
         let _ = self.inner.update_connections();
     }
+
+    /// Touches the sample loaned ahead (its header and payload), so the
+    /// next send finds its cache lines in this core's cache.
+    pub fn warm(&self) {
+        if let Some(s) = self.ahead.borrow_mut().as_mut() {
+            *s.user_header_mut() = H::default();
+            for slot in s.payload_mut().iter_mut() {
+                slot.write(0.0);
+            }
+        }
+    }
 }
 
 /// A version 3 subscriber.
@@ -1041,6 +1052,12 @@ pub struct SliceSubscriber<H: ZeroCopySend + std::fmt::Debug + 'static> {
 }
 
 impl<H: ZeroCopySend + std::fmt::Debug + 'static> SliceSubscriber<H> {
+    /// Whether a sample waits, without taking it (reads the queue's
+    /// state: warms its cache lines).
+    pub fn has_samples(&self) -> bool {
+        self.inner.has_samples().unwrap_or(false)
+    }
+
     /// The oldest unread sample, if any (non-blocking).
     pub fn receive(&self) -> Result<Option<SliceSample<H>>, TransportError> {
         self.inner.receive().map_err(|e| TransportError::Receive {
@@ -1076,6 +1093,13 @@ impl StateWriter {
         }
         if let Some(l) = &self.legacy {
             l.update_connections();
+        }
+    }
+
+    /// [`SlicePublisher::warm`] of the version 3 service.
+    pub fn warm(&self) {
+        if let Some(s) = &self.sized {
+            s.warm();
         }
     }
 }
@@ -1137,6 +1161,13 @@ pub struct InputReader {
 }
 
 impl InputReader {
+    /// Reads the version 3 queue's state without taking a sample.
+    pub fn warm(&self) -> bool {
+        self.sized
+            .as_ref()
+            .is_some_and(SliceSubscriber::has_samples)
+    }
+
     /// Copies the oldest unread input into `msg`; `false` when there is none.
     pub fn receive_into(&self, msg: &mut InputMsg) -> Result<bool, TransportError> {
         if let Some(sub) = &self.sized {
