@@ -217,7 +217,8 @@ pub fn perf_line(counts: &[(String, f64)], steps: f64) -> String {
         .join(", ")
 }
 
-/// A bare sleeper beside a live run: wakes every `period` at mid-period
+/// A bare sleeper beside a live run (a thread at SCHED_FIFO 1 where
+/// allowed): wakes every `period` at mid-period
 /// (when the loop's processes sleep), sleeping to `margin` before its
 /// target and spinning the rest, as the plant does; a wake-up that comes
 /// after its target is one the machine lost (timer lateness, a VM stall).
@@ -231,6 +232,9 @@ impl Sleeper {
         let stop = Arc::new(AtomicBool::new(false));
         let s = Arc::clone(&stop);
         let handle = std::thread::spawn(move || {
+            // Real-time like the loop's processes (below their priorities;
+            // it wakes when they sleep), where the system allows it.
+            let _ = stabilizer::clock::set_fifo(1);
             let t0 = now_ns() + period_ns / 2;
             let (mut wakes, mut late, mut worst) = (0u64, 0u64, 0u64);
             let mut i = 0u64;

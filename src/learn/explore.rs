@@ -285,10 +285,10 @@ impl BoundedLearner {
     }
 
     /// Adds the pair's row `2^e [x_m, u_m | y_m]` (e = x's exponent) to the
-    /// pooled fit and gain `applied`'s own, unless the input was at a limit
-    /// (the plant applied a clipped one, which the row would misstate:
-    /// counted, not fitted). `false`: the row could not be taken (not
-    /// finite), the pair is dropped.
+    /// pooled fit and gain `applied`'s own; an input past a limit enters
+    /// clipped to it, as the controller applied it (counted as
+    /// saturated). `false`: the row could not be taken (not finite), the
+    /// pair is dropped.
     fn fit_row(
         &mut self,
         x: &ScaledVec,
@@ -315,13 +315,25 @@ impl BoundedLearner {
             let d = dither.get(i).map_or(0.0, |d| scale_pow2(*d, -e));
             z.push(f + d);
         }
-        let u_true: Vec<f64> = z[p..].iter().map(|v| scale_pow2(*v, e)).collect();
-        if self.limits.saturates(&u_true) {
+        let mut u_true: Vec<f64> = z[p..].iter().map(|v| scale_pow2(*v, e)).collect();
+        let saturated = self.limits.saturates(&u_true);
+        if saturated {
+            // The controller (and a plant's fallback) saturates at the
+            // input limits: the input the plant applied is the clipped one,
+            // and the row is fitted with it. These rows come where the
+            // state is largest, the best excited of all.
             self.counts.saturated += 1;
-            return true;
+            self.limits.clip_input(&mut u_true);
+            for (zi, u) in z[p..].iter_mut().zip(&u_true) {
+                *zi = scale_pow2(*u, -e);
+            }
         }
         let g = &mut self.gains[applied];
-        if self.pooled.add_row(&z, &y, e).is_err() || g.fit.add_row(xm, &y, e).is_err() {
+        // The gain's own closed-loop fit (`x(t+1) = D x(t)`) holds only for
+        // rows whose input was the gain's: a saturated one stays out of it.
+        if self.pooled.add_row(&z, &y, e).is_err()
+            || (!saturated && g.fit.add_row(xm, &y, e).is_err())
+        {
             self.counts.dropped_nonfinite += 1;
             return false;
         }

@@ -10,8 +10,8 @@ use crate::algorithm::AlgorithmError;
 /// state[j]`, `|u_i| <= input[i]`; a 0 entry (or an empty list) is no
 /// limit. The config's `[limits]` section. The learner ends an
 /// exploration episode before a state limit is predicted to be crossed,
-/// the controller saturates its input at the input limits, and rows whose
-/// input was saturated are left out of the fit.
+/// the controller saturates its input at the input limits, and a row whose
+/// input was saturated is fitted with the clipped input (the one applied).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Limits {

@@ -223,8 +223,9 @@ pub struct Counts {
     pub dropped_nonfinite: usize,
     /// Pairs whose gain id the learner never issued (not fitted).
     pub unknown_gain: usize,
-    /// Pairs whose input was at an input limit (the plant clipped it):
-    /// not fitted.
+    /// Pairs whose input was at an input limit: fitted with the clipped
+    /// input the controller applied (left out of the gain's own
+    /// closed-loop fit).
     #[serde(default)]
     pub saturated: usize,
     /// Exploration episodes ended early because a state limit was near.

@@ -410,7 +410,7 @@ fn a_state_limit_ends_exploration_before_it_is_crossed() {
 }
 
 #[test]
-fn rows_with_a_saturated_input_are_not_fitted_and_limits_bring_dither() {
+fn rows_with_a_saturated_input_are_fitted_at_the_limit_and_limits_bring_dither() {
     let q = DMatrix::from_element(1, 1, 1.0);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let c = LearnerConfig {
@@ -438,14 +438,20 @@ fn rows_with_a_saturated_input_are_not_fitted_and_limits_bring_dither() {
     );
     let _ = l.observe_dithered(0, &x, 0, &[0.0], &y);
     assert_eq!(l.counts().saturated, 1, "{:?}", l.counts());
-    assert_eq!(l.rows(), 0, "a saturated row is not fitted");
+    assert_eq!(l.rows(), 1, "a saturated row is fitted, at the limit");
+    assert_eq!(
+        l.gains()[0].fit.rows(),
+        0,
+        "but not in the gain's closed-loop fit: its input was not the gain's"
+    );
     // Within the limit: fitted.
     let (x, y) = (
         ScaledVec::from_plain(&[0.01]),
         ScaledVec::from_plain(&[0.013]),
     );
     let _ = l.observe_dithered(1, &x, 0, &[0.001], &y);
-    assert_eq!(l.rows(), 1);
+    assert_eq!(l.rows(), 2);
+    assert_eq!(l.gains()[0].fit.rows(), 1);
 }
 
 #[test]

@@ -171,7 +171,7 @@ impl BoundedCore {
             "no state or input limits".to_string()
         } else {
             format!(
-                "state limits {:?} (episodes end before {:.0} % of one is predicted), input limits {:?} (saturated rows are not fitted)",
+                "state limits {:?} (episodes end before {:.0} % of one is predicted), input limits {:?} (saturated inputs are fitted clipped, as applied)",
                 lim.state,
                 100.0 * crate::learn::EPISODE_LIMIT_FRACTION,
                 lim.input

@@ -40,7 +40,7 @@ pub struct EstimatorOptions {
     /// states before exploration (bounded learner; the paper's takes 1).
     pub noise_floor: Option<f64>,
     /// The plant's limits (bounded learner: episodes end before a state
-    /// limit, saturated rows are not fitted).
+    /// limit, saturated inputs are fitted clipped, as applied).
     pub limits: crate::learn::Limits,
     /// LQR cost `(Q, R)` of the learned gain. `explicit_cost`: it was
     /// configured, and a plant of other dimensions is an error; otherwise a
@@ -186,7 +186,7 @@ pub struct EstimatorReport {
     /// The learner's thresholds in the plant's units, in words.
     #[serde(default)]
     pub thresholds: Option<String>,
-    /// Pairs left out of the fit because their input was at a limit.
+    /// Pairs whose input was at a limit (fitted with the clipped input).
     #[serde(default)]
     pub saturated_rows: usize,
     /// Exploration episodes ended early because a state limit was near.
