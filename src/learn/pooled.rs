@@ -12,7 +12,7 @@ impl BoundedLearner {
     /// theta_hat by the strategy's estimator, and its LQR solution: the
     /// data's own estimate, for the commit and its confidence.
     pub fn fit(&self) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
-        self.fit_with_prior(0.0)
+        self.fit_with_prior(0.0, &self.q_cost, &self.r_cost)
     }
 
     /// The fit a recovery or anchored gain is the LQR gain of: the pooled
@@ -20,11 +20,47 @@ impl BoundedLearner {
     /// plain fit). Only what the learner applies on the way uses the
     /// prior; the committed gain rests on the data alone, and data that
     /// cannot identify theta still fails the commit.
+    ///
+    /// Its gain is the LQR gain under [`Self::safety_cost`]: the plant's
+    /// limits set how hard a recovery or an anchor pushes, not the learned
+    /// gain's cost. (The anchors under the learned gain's cost instead,
+    /// 80 cart-pole seeds: 75 up against 79.)
     pub fn recovery_fit(&self) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
-        self.fit_with_prior(self.prior_weight())
+        let (q, r) = self.safety_cost();
+        self.fit_with_prior(self.prior_weight(), &q, &r)
     }
 
-    fn fit_with_prior(&self, lambda: f64) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
+    /// The LQR cost of the gains applied on the way (recoveries and
+    /// anchored episodes): the learned gain's `(Q, R)`
+    /// with Bryson's rule where the plant has limits, `Q_jj >= 1 / s_j^2`
+    /// for a state limit `s_j` and `R_ii = 1 / u_i^2` for an input limit
+    /// `u_i`. A recovery then spends the input the plant allows on the
+    /// coordinates that have a limit to keep (a cart-pole's angle, 0.2
+    /// rad: weight 25 against the default 1; its force, 3 N: 1/9), instead
+    /// of the gentle default cost under which the pole went on to
+    /// 0.15-0.19 rad before it was caught. Without limits: the learned
+    /// gain's cost.
+    pub(super) fn safety_cost(&self) -> (DMatrix<f64>, DMatrix<f64>) {
+        let (mut q, mut r) = (self.q_cost.clone(), self.r_cost.clone());
+        for (j, s) in self.limits.state.iter().enumerate().take(self.p) {
+            if *s > 0.0 {
+                q[(j, j)] = q[(j, j)].max(1.0 / (s * s));
+            }
+        }
+        for (i, u) in self.limits.input.iter().enumerate().take(self.r) {
+            if *u > 0.0 {
+                r[(i, i)] = 1.0 / (u * u);
+            }
+        }
+        (q, r)
+    }
+
+    fn fit_with_prior(
+        &self,
+        lambda: f64,
+        q_cost: &DMatrix<f64>,
+        r_cost: &DMatrix<f64>,
+    ) -> Result<(DMatrix<f64>, DareSolution), AlgorithmError> {
         let (p, r) = (self.p, self.r);
         let theta = match self.strategy.estimator {
             Estimator::Pooled => self.pooled.solve_with_prior(lambda).map_err(|source| {
@@ -73,8 +109,7 @@ impl BoundedLearner {
                 needed: p + r,
             });
         }
-        let sol = lqr_from_theta(&theta, &self.q_cost, &self.r_cost)
-            .map_err(AlgorithmError::LearnedGain)?;
+        let sol = lqr_from_theta(&theta, q_cost, r_cost).map_err(AlgorithmError::LearnedGain)?;
         Ok((theta, sol))
     }
 

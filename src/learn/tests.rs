@@ -809,3 +809,27 @@ fn subspace_needs_the_pooled_fit_and_its_checkpoint_resumes() {
     }
     assert!(copy.is_some() && l.is_done());
 }
+
+#[test]
+fn gains_on_the_way_weigh_the_limited_coordinates_by_their_limits() {
+    let q = DMatrix::<f64>::identity(4, 4);
+    let r = DMatrix::<f64>::identity(1, 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut l = BoundedLearner::new(cfg(200), Strategy::safe(), &q, &r, &mut rng).unwrap();
+    assert_eq!(
+        l.safety_cost(),
+        (q.clone(), r.clone()),
+        "no limits: the learned gain's cost"
+    );
+    l.set_limits(Limits {
+        state: vec![1.0, 0.2, 0.0, 0.0],
+        input: vec![3.0],
+    })
+    .unwrap();
+    let (qs, rs) = l.safety_cost();
+    let diag: Vec<f64> = qs.diagonal().iter().copied().collect();
+    assert!((diag[1] - 25.0).abs() < 1e-12, "{diag:?}");
+    assert_eq!((diag[0], diag[2], diag[3]), (1.0, 1.0, 1.0), "{diag:?}");
+    assert!((rs[(0, 0)] - 1.0 / 9.0).abs() < 1e-12);
+    assert_eq!(qs.sum() - qs.diagonal().sum(), 0.0, "still diagonal");
+}
