@@ -876,51 +876,26 @@ fn run(opts: &Opts) -> bool {
         }
     }
 
-    if !live_lines.is_empty() {
-        println!();
-        println!(
-            "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):"
-        );
-        for l in &live_lines {
-            println!("{l}");
-        }
-    }
-    if !trial_lines.is_empty() {
-        println!();
-        println!(
-            "cold-path trials (pinned, 1 kHz, alternating rounds; medians of the rounds' quantiles, x = p50 / the default's):"
-        );
-        for l in &trial_lines {
-            println!("{l}");
-        }
-    }
-    if !attribution_lines.is_empty() {
-        println!();
-        println!(
-            "where the step goes (1 kHz; probes: STABILIZER_PROBE_DIR; perf: the kernel's software counters, this VM has no hardware PMU for cache or dTLB misses):"
-        );
-        for l in &attribution_lines {
-            println!("{l}");
-        }
-    }
-    if !monitor_lines.is_empty() {
-        println!();
-        println!(
-            "iox2 loop with and without `stabilizer monitor` attached (adaptive, pinned, 1 kHz, alternating runs, 2 each quick, 4 full; UDP feed to a local socket, page served):"
-        );
-        for l in &monitor_lines {
-            println!("{l}");
-        }
-    }
-    if !size_lines.is_empty() {
-        println!();
-        println!(
-            "iox2 loop by plant size (adaptive, pinned, 1 kHz, 3 inputs, u = 0: the state payload is p values):"
-        );
-        for l in &size_lines {
-            println!("{l}");
-        }
-    }
+    output::print_section(
+        "iox2 loop runs at 1 kHz (other load: CPU time used by everything else on the machine meanwhile):",
+        &live_lines,
+    );
+    output::print_section(
+        "cold-path trials (pinned, 1 kHz, alternating rounds; medians of the rounds' quantiles, x = p50 / the default's):",
+        &trial_lines,
+    );
+    output::print_section(
+        "where the step goes (1 kHz; probes: STABILIZER_PROBE_DIR; perf: the kernel's software counters, this VM has no hardware PMU for cache or dTLB misses):",
+        &attribution_lines,
+    );
+    output::print_section(
+        "iox2 loop with and without `stabilizer monitor` attached (adaptive, pinned, 1 kHz, alternating runs, 2 each quick, 4 full; UDP feed to a local socket, page served):",
+        &monitor_lines,
+    );
+    output::print_section(
+        "iox2 loop by plant size (adaptive, pinned, 1 kHz, 3 inputs, u = 0: the state payload is p values):",
+        &size_lines,
+    );
     if !rates.is_empty() {
         println!();
         println!(

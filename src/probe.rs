@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 /// The directory the probe writes to (unset: no probe).
 pub const PROBE_DIR_ENV: &str = "STABILIZER_PROBE_DIR";
 
-/// Rows kept per role (about 10 MB for the plant's 7 columns).
+/// Rows kept per role (about 10 MB for the plant's 6 columns).
 pub const PROBE_CAPACITY: usize = 200_000;
 
 /// One role's per-step timestamps: `N` columns, the first the step.
@@ -57,14 +57,11 @@ impl<const N: usize> Probe<N> {
         }
     }
 
-    pub fn rows(&self) -> &[[u64; N]] {
-        &self.rows
-    }
-
     /// Writes the CSV (a header line, then a line per kept step; a last
-    /// comment line counts the steps past the capacity).
+    /// comment line counts the steps past the capacity), a private file
+    /// like every file the loop writes ([`crate::files::create_private`]).
     pub fn write(&self) -> std::io::Result<()> {
-        let mut f = std::io::BufWriter::new(std::fs::File::create(&self.path)?);
+        let mut f = std::io::BufWriter::new(crate::files::create_private(&self.path)?);
         writeln!(f, "{}", self.columns.join(","))?;
         for row in &self.rows {
             let line: Vec<String> = row.iter().map(u64::to_string).collect();

@@ -17,6 +17,18 @@ pub fn ratio(row: &Row, floors: (f64, f64)) -> f64 {
     row.q[0] / f
 }
 
+/// A titled block of lines after a blank line; nothing when `lines` is empty.
+pub fn print_section(title: &str, lines: &[String]) {
+    if lines.is_empty() {
+        return;
+    }
+    println!();
+    println!("{title}");
+    for l in lines {
+        println!("{l}");
+    }
+}
+
 pub fn print_table(rows: &[Row], floors: (f64, f64)) {
     let w = rows
         .iter()
