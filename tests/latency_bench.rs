@@ -58,6 +58,17 @@ fn expected_rows() -> Vec<(String, usize)> {
     v
 }
 
+/// `cargo bench` with the features of this build: without them cargo
+/// would relink the role binaries the later tests run (without zenoh),
+/// minutes of compiling in the middle of the suite.
+fn bench_features() -> &'static [&'static str] {
+    if cfg!(feature = "zenoh") {
+        &["--features", "zenoh"]
+    } else {
+        &[]
+    }
+}
+
 struct Parsed {
     name: String,
     pinned: bool,
@@ -103,15 +114,9 @@ fn quick_latency_bench_prints_every_row_with_finite_numbers() {
     }
     let out = tempfile::tempdir().expect("temporary directory");
     let mut child = Command::new(env!("CARGO"))
-        .args([
-            "bench",
-            "--bench",
-            "latency",
-            "--",
-            "--quick",
-            "--no-plot",
-            "--out",
-        ])
+        .args(["bench", "--bench", "latency"])
+        .args(bench_features())
+        .args(["--", "--quick", "--no-plot", "--out"])
         .arg(out.path())
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .env_remove("STABILIZER_BENCH_QUICK")

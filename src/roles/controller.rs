@@ -984,13 +984,18 @@ const GAIN_HISTORY_WAIT_NS: u64 = 200_000_000;
 /// A controller (re)started while an estimator runs takes the gain schedule
 /// from the gain history before it answers a state, so it never applies
 /// none or a stale one (the plant's miss policy serves the steps meanwhile).
-/// A plant at its very first state (step 0) has no schedule yet to wait
-/// for: the estimator sees that state at the same moment, so the wait ends
-/// there and that state is returned, to be answered first. (Waiting on
-/// would leave the plant's first steps unanswered for as long as the
-/// estimator takes to publish its first gain: 7 steps at 1 kHz on an idle
-/// machine, 125 in a loaded one.) States of a plant already running are
-/// skipped while waiting (their deadlines pass; counted as skipped).
+/// A plant that began less than the wait itself ago (its step times its
+/// period under [`GAIN_HISTORY_WAIT_NS`]) has barely a schedule to wait
+/// for: the estimator sees its states at the same moment, so the wait ends
+/// at the first such state and the newest state waiting is returned, to be
+/// answered first. (Waiting on would leave the plant's first steps
+/// unanswered for as long as the estimator takes to publish its first
+/// gain: 7 steps at 1 kHz on an idle machine, 125 in a loaded one. Ending
+/// only at step 0 is not enough: a controller descheduled at the start
+/// finds step 0 already overwritten in its buffer and waited the whole
+/// 200 ms, 175 steps unanswered, in one CI run.) States of a plant running
+/// for longer are skipped while waiting (their deadlines pass; counted as
+/// skipped).
 fn await_gain_history(
     ports: &ControllerPorts,
     core: &mut ControllerCore,
@@ -1011,7 +1016,7 @@ fn await_gain_history(
                     report.skipped_states += 1;
                     std::mem::swap(held, &mut scratch);
                 }
-                None if scratch.header.step == 0 => first = Some(scratch.clone()),
+                None if just_started(&scratch) => first = Some(scratch.clone()),
                 None => report.skipped_states += 1,
             }
         }
@@ -1023,6 +1028,14 @@ fn await_gain_history(
         }
     }
     Ok(None)
+}
+
+/// The plant of state `s` began less than [`GAIN_HISTORY_WAIT_NS`] ago
+/// (by its own step count and period; step 0 always, and only step 0 of
+/// a plant that sends no period).
+fn just_started(s: &StateMsg) -> bool {
+    s.header.step == 0
+        || (s.period_ns > 0 && s.header.step.saturating_mul(s.period_ns) < GAIN_HISTORY_WAIT_NS)
 }
 
 /// The newest waiting state (older ones are skipped: their deadline is
@@ -1099,6 +1112,20 @@ mod tests {
         assert_eq!(kind, "invalid_state");
         assert!(message.contains("x[1] is NaN"), "{message}");
         assert_eq!(core.rejected_states, 1);
+    }
+    #[test]
+    fn the_gain_history_wait_ends_at_any_state_of_a_plant_that_just_began() {
+        // 1 kHz: the 200 ms wait covers steps 0..200.
+        let at = |step| StateMsg::new(Header::new(2, 1, step, 1, 0), 1_000_000, 0, 9, &[0.0; 2]);
+        assert!(just_started(&at(0)));
+        assert!(just_started(&at(4)), "step 0 overwritten in the buffer");
+        assert!(just_started(&at(199)));
+        assert!(!just_started(&at(200)), "a plant running for 200 ms");
+        assert!(!just_started(&at(u64::MAX)), "no overflow");
+        // A plant that sends no period: only its step 0.
+        let no_period = |step| StateMsg::new(Header::new(2, 1, step, 1, 0), 0, 0, 9, &[0.0; 2]);
+        assert!(just_started(&no_period(0)));
+        assert!(!just_started(&no_period(3)));
     }
     use crate::protocol::GAIN_KIND_EXPLORATION;
 
