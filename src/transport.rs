@@ -32,8 +32,16 @@ pub type SliceSample<H> = iceoryx2::sample::Sample<Svc, [f64], H>;
 pub const DEFAULT_SLICE_HINT: usize = 16;
 
 /// Subscriber buffer of the state service: the estimator may fall this many
-/// samples behind before the oldest are overwritten (and counted as lost).
-pub const STATE_BUFFER: usize = 8192;
+/// samples behind before the oldest are overwritten (and counted as lost):
+/// 1.02 s at 1 kHz, five times the longest fit measured (a 64-state
+/// commit, about 200 ms). Not more: the plant's publisher pays for the
+/// service's whole sample pool (8 subscribers x this buffer) in its own
+/// step whenever a subscriber connects or dies. At 8192 an estimator's
+/// death stalled the SCHED_FIFO plant for 47-105 ms (user-space clean-up
+/// of the dead connection inside `send`, then 13 ms to map and lock the
+/// new one); at 1024, 1.6-8 ms (the hand loop of tests/faults.rs, 200 Hz,
+/// the estimator killed and restarted: BENCHMARKS.md).
+pub const STATE_BUFFER: usize = 1024;
 /// Telemetry samples a subscriber keeps (the estimator polls every
 /// millisecond; 4096 cover seconds of a stalled estimator at 1 kHz).
 pub const TELEMETRY_BUFFER: usize = 4096;

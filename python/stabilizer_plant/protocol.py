@@ -255,7 +255,7 @@ class ServiceSettings:
 
 #: Per service (the last part of its name): the settings of src/transport.rs.
 SERVICE_SETTINGS: Dict[str, ServiceSettings] = {
-    "state": ServiceSettings(8192, 0),
+    "state": ServiceSettings(1024, 0),
     "input": ServiceSettings(64, 0),
     "gain": ServiceSettings(64, 8),
     "telemetry": ServiceSettings(4096, 0),
