@@ -422,25 +422,31 @@ fn on_decision(core: &BoundedCore, g: &WireGain, counters: &mut Counters, msg: &
                 l.rows()
             ),
         ),
-        GainKind::Exploration => {
-            if !g.dither_std.is_empty() {
-                log(
-                    "estimator",
-                    &format!(
-                        "exploration gain {} from step {} (episode {}), dither {} per input",
-                        g.id,
-                        g.apply_from,
-                        l.gains()
-                            .iter()
-                            .filter(|x| x.kind == GainKind::Exploration)
-                            .count()
-                            .saturating_sub(1),
-                        fmt_values(&g.dither_std)
-                    ),
-                );
-            }
-        }
+        GainKind::Exploration => log_exploration_gain(core, g),
     }
+}
+
+/// Logs an exploration gain that carries a dither, with the dither's size
+/// (the first episode's included: a run may commit after it alone).
+fn log_exploration_gain(core: &BoundedCore, g: &WireGain) {
+    if g.dither_std.is_empty() {
+        return;
+    }
+    let l = core.learner();
+    log(
+        "estimator",
+        &format!(
+            "exploration gain {} from step {} (episode {}), dither {} per input",
+            g.id,
+            g.apply_from,
+            l.gains()
+                .iter()
+                .filter(|x| x.kind == GainKind::Exploration)
+                .count()
+                .saturating_sub(1),
+            fmt_values(&g.dither_std)
+        ),
+    );
 }
 
 /// `[1.000e-1, 0]`: values as the logs print them.
@@ -557,6 +563,10 @@ impl EstimatorCore for BoundedCore {
             core.learn_noise();
         } else {
             log("estimator", &core.thresholds("configured"));
+        }
+        let first_kind = core.learner().gains()[core.learner().current()].kind;
+        if first_kind == GainKind::Exploration {
+            log_exploration_gain(&core, &g0);
         }
         Ok((core, vec![g0]))
     }
