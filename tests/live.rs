@@ -432,6 +432,104 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
     assert!(p["settled_rms_norm"].as_f64().unwrap() < 10.0);
 }
 
+/// An estimator descheduled at its start (stopped with SIGSTOP once it is
+/// subscribed, so the plant's first states wait in its buffer) still
+/// applies every gain on schedule: it schedules from the newest state it
+/// finds there, not from the oldest, and says so. (Seen in a clean-clone
+/// run under a busy loop: two gains applied 2 steps late.)
+#[test]
+fn an_estimator_that_starts_behind_the_plant_still_switches_on_schedule() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = unique("behind");
+    let report = |r: &str| dir.path().join(format!("{r}.json"));
+    let log = dir.path().join("estimator.log");
+    let common = [
+        "--loop",
+        name.as_str(),
+        "--rate-hz",
+        "1000",
+        "--settle-steps",
+        "600",
+        "--wait",
+        "event",
+    ];
+    let start = |b: &str, role: &str, stderr: Stdio| {
+        Command::new(bin(b))
+            .args(common)
+            .arg("--report")
+            .arg(report(role))
+            .stderr(stderr)
+            .spawn()
+            .unwrap()
+    };
+    let mut estimator = start(
+        "stabilizer-estimator",
+        "estimator",
+        std::fs::File::create(&log).unwrap().into(),
+    );
+    // Subscribed once it says it waits for the plant.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("waiting up to")
+    {
+        assert!(Instant::now() < deadline, "the estimator did not start");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let pid = estimator.id() as i32;
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let record = dir.path().join("plant.csv");
+    let mut plant = Command::new(bin("stabilizer-plant"))
+        .args(common)
+        .arg("--report")
+        .arg(report("plant"))
+        .arg("--record")
+        .arg(&record)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut controller = start("stabilizer-controller", "controller", Stdio::null());
+    // The plant ticks once the controller is there (its record gets rows);
+    // then 60 ms more of its states (at 1 kHz, zero input to the paper's
+    // slowly unstable plant) wait in the stopped estimator's buffer, far
+    // past the default lead (10 steps).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::fs::read_to_string(&record)
+        .unwrap_or_default()
+        .lines()
+        .count()
+        < 2
+    {
+        assert!(Instant::now() < deadline, "the plant did not start");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    std::thread::sleep(Duration::from_millis(60));
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for c in [&mut plant, &mut controller, &mut estimator] {
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                assert!(s.success(), "exit status {s}");
+                break;
+            }
+            assert!(Instant::now() < deadline, "processes did not finish");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let read = |r: &str| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap()
+    };
+    let (c, e) = (read("controller"), read("estimator"));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(e["outcome"], "finished", "{text}");
+    let switches = c["switches"].as_array().unwrap();
+    assert!(!switches.is_empty(), "{c}");
+    for sw in switches {
+        assert_eq!(sw["on_schedule"], true, "{sw} of {c}\n{text}");
+    }
+    assert!(text.contains("state(s) behind the plant"), "{text}");
+}
+
 #[test]
 fn a_second_controller_on_the_same_loop_is_refused() {
     let name = unique("dup");

@@ -24,18 +24,20 @@ pub(crate) enum Incoming {
 /// Receives the plant's states for the estimator.
 pub(crate) struct Intake {
     liveness: Liveness,
-    pending: Option<StateMsg>,
+    pending: std::collections::VecDeque<StateMsg>,
     dims: (usize, usize),
 }
 
 impl Intake {
     /// Starting with `first` (already received and validated: it is
-    /// returned by the first [`Intake::next`]).
-    pub(crate) fn new(first: StateMsg, opts: &EstimatorOptions) -> Self {
+    /// returned by the first [`Intake::next`]), then `held` (a state
+    /// received at the start after it, not yet looked at), then the
+    /// subscriber's.
+    pub(crate) fn new(first: StateMsg, held: Option<StateMsg>, opts: &EstimatorOptions) -> Self {
         Intake {
             liveness: Liveness::new(opts.silence, opts.plant_timeout, now_ns()),
             dims: (first.header.p as usize, first.header.r as usize),
-            pending: Some(first),
+            pending: std::iter::once(first).chain(held).collect(),
         }
     }
 
@@ -49,7 +51,7 @@ impl Intake {
         rejects: &mut RateLimitedLog,
     ) -> Result<Option<Incoming>, RoleError> {
         loop {
-            let msg = match self.pending.take() {
+            let msg = match self.pending.pop_front() {
                 Some(m) => m,
                 None => match sub.receive()? {
                     Some(s) => s,

@@ -143,6 +143,52 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
     }
 }
 
+/// An estimator that starts afresh behind the plant (descheduled while
+/// its first state waited in the buffer) schedules from the newest state
+/// there: a schedule counted from the oldest one would apply the first
+/// gain after the step it was meant for, and the switch would be late.
+/// Returns the newest state of `first`'s session, and the first other
+/// state met (a STOP, a restarted plant's, an invalid one), which is taken
+/// next as usual. The states passed over are counted as received.
+fn catch_up(
+    io: &Io<'_>,
+    first: StateMsg,
+    counters: &mut Counters,
+) -> Result<(StateMsg, Option<StateMsg>), RoleError> {
+    let mut newest = first;
+    let mut passed = 0u64;
+    let mut held = None;
+    while let Some(s) = io.state_sub.receive()? {
+        if !continues(&newest, &s) {
+            held = Some(s);
+            break;
+        }
+        passed += 1;
+        newest = s;
+    }
+    if passed > 0 {
+        counters.samples += passed;
+        log(
+            "estimator",
+            &format!(
+                "started {passed} state(s) behind the plant: scheduling from its newest, step {}",
+                newest.header.step
+            ),
+        );
+    }
+    Ok((newest, held))
+}
+
+/// `next` is a later state of the same plant session as `newest`, valid,
+/// of its dimensions, and not a STOP: one the start may pass over.
+fn continues(newest: &StateMsg, next: &StateMsg) -> bool {
+    let dims = (newest.header.p as usize, newest.header.r as usize);
+    next.validate(Some(dims)).is_ok()
+        && next.header.flags & STATE_FLAG_STOP == 0
+        && next.session == newest.session
+        && next.header.step > newest.header.step
+}
+
 /// The plant's first valid state (refused ones counted); `None` after a
 /// termination request.
 fn first_state(io: &Io<'_>, counters: &mut Counters) -> Result<Option<StateMsg>, RoleError> {
@@ -335,15 +381,28 @@ fn publish_status<C: EstimatorCore>(
 fn drive<C: EstimatorCore>(
     io: &mut Io<'_>,
     start: &Start<'_>,
-    counters: Counters,
+    mut counters: Counters,
     report: &mut EstimatorReport,
 ) -> Result<(), RoleError> {
     let opts = io.opts;
-    let first = start.first;
-    let (p, r) = (first.header.p as usize, first.header.r as usize);
+    let (p, r) = (start.first.header.p as usize, start.first.header.r as usize);
     let id = run_identity(opts, (p, r));
+    let resumed = load_checkpoint::<C>(opts, &id, report);
+    // A fresh schedule starts from the newest state (a resumed one fits
+    // the states waiting since its checkpoint, as they come).
+    let (newest, held) = match resumed {
+        None => catch_up(io, start.first.clone(), &mut counters)?,
+        Some(_) => (start.first.clone(), None),
+    };
+    let start = &Start {
+        opts: start.opts,
+        first: &newest,
+        cost: start.cost.clone(),
+        limits: start.limits.clone(),
+    };
+    let first = start.first;
     let mut ls = LoopState {
-        intake: Intake::new(first.clone(), opts),
+        intake: Intake::new(first.clone(), held, opts),
         counters,
         rejects: RateLimitedLog::default(),
         decay: crate::settle::Decay::default(),
@@ -355,7 +414,6 @@ fn drive<C: EstimatorCore>(
         status_at: 0,
         status_due: true,
     };
-    let resumed = load_checkpoint::<C>(opts, &id, report);
     report.resumed_from_checkpoint = resumed.is_some();
     let (mut core, send) = C::start(start, resumed, &mut ls.counters)?;
     if report.resumed_from_checkpoint {
