@@ -29,15 +29,17 @@ pub(crate) struct Intake {
 }
 
 impl Intake {
-    /// Starting with `first` (already received and validated: it is
-    /// returned by the first [`Intake::next`]), then `held` (a state
-    /// received at the start after it, not yet looked at), then the
+    /// Starting with the states received at the start (`queue`, not empty:
+    /// its first, validated, sets the dimensions), in order, then the
     /// subscriber's.
-    pub(crate) fn new(first: StateMsg, held: Option<StateMsg>, opts: &EstimatorOptions) -> Self {
+    pub(crate) fn new(queue: Vec<StateMsg>, opts: &EstimatorOptions) -> Self {
+        let dims = queue
+            .first()
+            .map_or((0, 0), |f| (f.header.p as usize, f.header.r as usize));
         Intake {
             liveness: Liveness::new(opts.silence, opts.plant_timeout, now_ns()),
-            dims: (first.header.p as usize, first.header.r as usize),
-            pending: std::iter::once(first).chain(held).collect(),
+            dims,
+            pending: queue.into(),
         }
     }
 

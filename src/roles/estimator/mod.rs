@@ -29,7 +29,7 @@ use nalgebra::DMatrix;
 use self::checkpoint::{Checkpoint, RunIdentity};
 pub use self::core::{Counters, EstimatorCore, EstimatorOptions, EstimatorReport, Reaction, Start};
 use self::intake::{Incoming, Intake, over_safety_bound};
-use self::wire::{FIRST_STATE_POLL, Regime};
+use self::wire::{BOUNDED_LEAD, FIRST_STATE_POLL, PAPER_LEAD, Regime, lead_steps};
 use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::learn::Exploration;
 use crate::math::norm2 as norm;
@@ -143,40 +143,56 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
     }
 }
 
-/// An estimator that starts afresh behind the plant (descheduled while
-/// its first state waited in the buffer) schedules from the newest state
-/// there: a schedule counted from the oldest one would apply the first
-/// gain after the step it was meant for, and the switch would be late.
-/// Returns the newest state of `first`'s session, and the first other
-/// state met (a STOP, a restarted plant's, an invalid one), which is taken
-/// next as usual. The states passed over are counted as received.
+/// An estimator that starts afresh far behind the plant (descheduled
+/// while its first state waited in the buffer) schedules from the newest
+/// state there: a schedule counted from the oldest one would apply the
+/// first gain after the step it was meant for, and the switch would be
+/// late. Behind by less than half the lead (the usual poll's state or
+/// two), it schedules from the first state as always, and a seed's run is
+/// the same run. Returns the states to take, in order, the schedule's
+/// first state first: from the newest on when behind (those passed over
+/// are counted as received), otherwise all of them; the first other state
+/// met (a STOP, a restarted plant's, an invalid one) comes last.
 fn catch_up(
     io: &Io<'_>,
     first: StateMsg,
     counters: &mut Counters,
-) -> Result<(StateMsg, Option<StateMsg>), RoleError> {
-    let mut newest = first;
-    let mut passed = 0u64;
+) -> Result<Vec<StateMsg>, RoleError> {
+    let opts = io.opts;
+    let default = if opts.strategy.exploration == Exploration::Paper {
+        PAPER_LEAD
+    } else {
+        BOUNDED_LEAD
+    };
+    let lead = lead_steps(opts.lead_steps, first.period_ns.max(1), default);
+    let mut queue = vec![first];
     let mut held = None;
     while let Some(s) = io.state_sub.receive()? {
-        if !continues(&newest, &s) {
+        let last = queue.last().unwrap_or(&s);
+        if !continues(last, &s) {
             held = Some(s);
             break;
         }
-        passed += 1;
-        newest = s;
+        queue.push(s);
     }
-    if passed > 0 {
+    let behind = match (queue.first(), queue.last()) {
+        (Some(a), Some(b)) => b.header.step - a.header.step,
+        _ => 0,
+    };
+    if 2 * behind >= lead.max(1) {
+        let passed = queue.len() as u64 - 1;
         counters.samples += passed;
+        queue.drain(..queue.len() - 1);
         log(
             "estimator",
             &format!(
                 "started {passed} state(s) behind the plant: scheduling from its newest, step {}",
-                newest.header.step
+                queue[0].header.step
             ),
         );
     }
-    Ok((newest, held))
+    queue.extend(held);
+    Ok(queue)
 }
 
 /// `next` is a later state of the same plant session as `newest`, valid,
@@ -390,19 +406,19 @@ fn drive<C: EstimatorCore>(
     let resumed = load_checkpoint::<C>(opts, &id, report);
     // A fresh schedule starts from the newest state (a resumed one fits
     // the states waiting since its checkpoint, as they come).
-    let (newest, held) = match resumed {
+    let queue = match resumed {
         None => catch_up(io, start.first.clone(), &mut counters)?,
-        Some(_) => (start.first.clone(), None),
+        Some(_) => vec![start.first.clone()],
     };
     let start = &Start {
         opts: start.opts,
-        first: &newest,
+        first: &queue[0],
         cost: start.cost.clone(),
         limits: start.limits.clone(),
     };
     let first = start.first;
     let mut ls = LoopState {
-        intake: Intake::new(first.clone(), held, opts),
+        intake: Intake::new(queue.clone(), opts),
         counters,
         rejects: RateLimitedLog::default(),
         decay: crate::settle::Decay::default(),
