@@ -367,6 +367,21 @@ fn two_loops_with_different_names_run_side_by_side() {
     );
 }
 
+/// Waits up to 60 s for each child to exit, and asserts it succeeded.
+fn wait_all_succeed<const N: usize>(children: [&mut std::process::Child; N]) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for c in children {
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                assert!(s.success(), "exit status {s}");
+                break;
+            }
+            assert!(Instant::now() < deadline, "processes did not finish");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
 fn bin(name: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_BIN_EXE_stabilizer")).with_file_name(name)
 }
@@ -404,17 +419,7 @@ fn the_three_binaries_started_by_hand_complete_a_run() {
     std::thread::sleep(Duration::from_millis(200));
     let mut controller = start("stabilizer-controller", "controller");
     let mut estimator = start("stabilizer-estimator", "estimator");
-    let deadline = Instant::now() + Duration::from_secs(60);
-    for c in [&mut plant, &mut controller, &mut estimator] {
-        loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                assert!(s.success(), "exit status {s}");
-                break;
-            }
-            assert!(Instant::now() < deadline, "processes did not finish");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
+    wait_all_succeed([&mut plant, &mut controller, &mut estimator]);
     let read = |r: &str| -> Value {
         serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap()
     };
@@ -505,17 +510,7 @@ fn an_estimator_that_starts_behind_the_plant_still_switches_on_schedule() {
     }
     std::thread::sleep(Duration::from_millis(60));
     unsafe { libc::kill(pid, libc::SIGCONT) };
-    let deadline = Instant::now() + Duration::from_secs(60);
-    for c in [&mut plant, &mut controller, &mut estimator] {
-        loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                assert!(s.success(), "exit status {s}");
-                break;
-            }
-            assert!(Instant::now() < deadline, "processes did not finish");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
+    wait_all_succeed([&mut plant, &mut controller, &mut estimator]);
     let read = |r: &str| -> Value {
         serde_json::from_str(&std::fs::read_to_string(report(r)).unwrap()).unwrap()
     };

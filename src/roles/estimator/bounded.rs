@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state, wall_ns};
 use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
 use super::wire::{
-    self, Arrival, BOUNDED_LEAD, BOUNDED_SWITCH_DELAY_NS, LEARNING_NAP, LastState, Regime,
-    WireGain, arrival, lead_steps, row_major, switch_delay_steps,
+    self, Arrival, BOUNDED_LEAD, BOUNDED_SWITCH_DELAY_NS, LEARNING_NAP, LastState, LeadDefault,
+    Regime, WireGain, arrival, lead_steps, row_major, switch_delay_steps,
 };
 use crate::algorithm::{LearnerConfig, RestoreError};
 use crate::clock::now_ns;
@@ -475,6 +475,7 @@ impl Restorable for BoundedCore {
 }
 
 impl EstimatorCore for BoundedCore {
+    const LEAD: LeadDefault = BOUNDED_LEAD;
     type Saved = BoundedCore;
 
     fn start(
@@ -485,7 +486,7 @@ impl EstimatorCore for BoundedCore {
         let (o, first) = (s.opts, s.first);
         let (p, r) = (first.header.p, first.header.r);
         let period = first.period_ns.max(1);
-        let lead = lead_steps(o.lead_steps, period, BOUNDED_LEAD);
+        let lead = lead_steps(o.lead_steps, period, Self::LEAD);
         // Wire ids above every id an earlier incarnation can have sent.
         let base = (wall_ns() / 1000).max(1);
         if let Some(ck) = resumed {

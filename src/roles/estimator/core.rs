@@ -263,6 +263,10 @@ pub trait EstimatorCore: Sized {
     /// What its checkpoint holds.
     type Saved: Restorable;
 
+    /// Its default lead: exploration starts this long after the first
+    /// state (`--lead-steps` overrides it).
+    const LEAD: super::wire::LeadDefault;
+
     /// A fresh run, or (`resumed`: a checkpoint of this run, already
     /// trusted) the run resumed, with the gains to send at once.
     fn start(

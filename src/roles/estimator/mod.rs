@@ -29,7 +29,7 @@ use nalgebra::DMatrix;
 use self::checkpoint::{Checkpoint, RunIdentity};
 pub use self::core::{Counters, EstimatorCore, EstimatorOptions, EstimatorReport, Reaction, Start};
 use self::intake::{Incoming, Intake, over_safety_bound};
-use self::wire::{BOUNDED_LEAD, FIRST_STATE_POLL, PAPER_LEAD, Regime, lead_steps};
+use self::wire::{FIRST_STATE_POLL, Regime, lead_steps};
 use crate::clock::{now_ns, set_timer_slack_ns};
 use crate::learn::Exploration;
 use crate::math::norm2 as norm;
@@ -153,32 +153,23 @@ fn estimate(io: &mut Io<'_>, report: &mut EstimatorReport) -> Result<(), RoleErr
 /// first state first: from the newest on when behind (those passed over
 /// are counted as received), otherwise all of them; the first other state
 /// met (a STOP, a restarted plant's, an invalid one) comes last.
-fn catch_up(
+fn catch_up<C: EstimatorCore>(
     io: &Io<'_>,
     first: StateMsg,
     counters: &mut Counters,
 ) -> Result<Vec<StateMsg>, RoleError> {
-    let opts = io.opts;
-    let default = if opts.strategy.exploration == Exploration::Paper {
-        PAPER_LEAD
-    } else {
-        BOUNDED_LEAD
-    };
-    let lead = lead_steps(opts.lead_steps, first.period_ns.max(1), default);
+    let lead = lead_steps(io.opts.lead_steps, first.period_ns.max(1), C::LEAD);
+    let first_step = first.header.step;
     let mut queue = vec![first];
     let mut held = None;
     while let Some(s) = io.state_sub.receive()? {
-        let last = queue.last().unwrap_or(&s);
-        if !continues(last, &s) {
+        if !continues(&queue[queue.len() - 1], &s) {
             held = Some(s);
             break;
         }
         queue.push(s);
     }
-    let behind = match (queue.first(), queue.last()) {
-        (Some(a), Some(b)) => b.header.step - a.header.step,
-        _ => 0,
-    };
+    let behind = queue[queue.len() - 1].header.step - first_step;
     if 2 * behind >= lead.max(1) {
         let passed = queue.len() as u64 - 1;
         counters.samples += passed;
@@ -407,18 +398,18 @@ fn drive<C: EstimatorCore>(
     // A fresh schedule starts from the newest state (a resumed one fits
     // the states waiting since its checkpoint, as they come).
     let queue = match resumed {
-        None => catch_up(io, start.first.clone(), &mut counters)?,
+        None => catch_up::<C>(io, start.first.clone(), &mut counters)?,
         Some(_) => vec![start.first.clone()],
     };
+    let first = &queue[0].clone();
     let start = &Start {
         opts: start.opts,
-        first: &queue[0],
+        first,
         cost: start.cost.clone(),
         limits: start.limits.clone(),
     };
-    let first = start.first;
     let mut ls = LoopState {
-        intake: Intake::new(queue.clone(), opts),
+        intake: Intake::new(queue, opts),
         counters,
         rejects: RateLimitedLog::default(),
         decay: crate::settle::Decay::default(),

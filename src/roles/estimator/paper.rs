@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint::{Checkpoint, Restorable, RunIdentity, check_last_state};
 use super::core::{Counters, EstimatorCore, EstimatorReport, Reaction, Start};
 use super::wire::{
-    Arrival, FIT_NAP, FIT_WAKE_EARLY_NS, FIT_WINDOW_NS, LastState, PAPER_LEAD,
+    Arrival, FIT_NAP, FIT_WAKE_EARLY_NS, FIT_WINDOW_NS, LastState, LeadDefault, PAPER_LEAD,
     PAPER_SWITCH_DELAY_NS, PairUse, Regime, WireGain, arrival, lead_steps, row_major,
     switch_delay_steps,
 };
@@ -603,6 +603,7 @@ impl Restorable for PaperState {
 }
 
 impl EstimatorCore for PaperCore {
+    const LEAD: LeadDefault = PAPER_LEAD;
     type Saved = PaperState;
 
     fn start(
