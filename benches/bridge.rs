@@ -4,7 +4,8 @@
 //! deadline misses per rate, and the highest rate of each with < 0.1 %
 //! misses. Needs the `zenoh` feature:
 //!
-//! `cargo bench --bench bridge --features zenoh` (about 2 minutes;
+//! `cargo bench --bench bridge --features zenoh` (about 3 minutes: 10 s
+//! of steps per rate and row;
 //! `-- --rates 200,500` to choose the rates, `-- --wait event` the wait
 //! strategy, default adaptive). Results: BENCHMARKS.md, "Across a bridge pair".
 
@@ -54,7 +55,8 @@ fn run(args: &[String]) -> Option<Value> {
 }
 
 fn common(rate: u32, wait: &str, tag: &str) -> Vec<String> {
-    let settle = (4 * rate).max(1000);
+    // 10 s of steps at every rate (10 000 at 1 kHz, the run).
+    let settle = (10 * rate).max(2500);
     [
         "run",
         "--json",

@@ -214,6 +214,15 @@ pub fn set_fifo(priority: i32) -> Result<String, String> {
     }
 }
 
+/// Moves the calling thread (and the threads it starts later) back to
+/// the normal policy (`SCHED_OTHER`), for a real-time process's
+/// housekeeping thread: always permitted, so nothing to report.
+pub fn set_normal() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: a valid sched_param; pid 0 is the calling thread.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+}
+
 /// This process's memory as the memory-lock rules see it
 /// (`/proc/self/status` and `RLIMIT_MEMLOCK`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

@@ -94,6 +94,19 @@ impl LatencyHistogram {
         self.hist.len()
     }
 
+    /// Adds every sample of `other` (the same bounds: always, both are
+    /// [`LatencyHistogram::new`]'s).
+    pub fn add(&mut self, other: &LatencyHistogram) {
+        // Equal bounds cannot fail; a failure would lose `other`'s
+        // samples from a report, never corrupt this one.
+        let _ = self.hist.add(&other.hist);
+    }
+
+    /// Forgets every sample, keeping the allocation.
+    pub fn reset(&mut self) {
+        self.hist.reset();
+    }
+
     pub fn is_empty(&self) -> bool {
         self.hist.is_empty()
     }

@@ -1,5 +1,7 @@
 //! The bridge itself (cargo feature `zenoh`): two forwarding threads, one
-//! per direction, each with its own iceoryx2 node, around one zenoh session.
+//! per direction, each with its own iceoryx2 node, around one zenoh
+//! session, and a reporter thread (normal priority) that rewrites the
+//! report file.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
@@ -32,9 +34,10 @@ struct Slot {
     deadline_ns: u64,
 }
 
-struct Shared {
-    report: BridgeReport,
-    ring: Vec<Slot>,
+/// The hops' histograms: in [`Shared`] the samples since the reporter's
+/// last drain, in [`Reporter`] every sample of the run.
+#[derive(Default)]
+struct Hops {
     plant_to_zenoh: LatencyHistogram,
     away: LatencyHistogram,
     remote: LatencyHistogram,
@@ -42,19 +45,92 @@ struct Shared {
     turnaround: LatencyHistogram,
 }
 
+impl Hops {
+    fn each(&mut self) -> [&mut LatencyHistogram; 5] {
+        [
+            &mut self.plant_to_zenoh,
+            &mut self.away,
+            &mut self.remote,
+            &mut self.network,
+            &mut self.turnaround,
+        ]
+    }
+}
+
+struct Shared {
+    report: BridgeReport,
+    ring: Vec<Slot>,
+    hops: Hops,
+}
+
 impl Shared {
     fn slot(&mut self, step: u64) -> &mut Slot {
         &mut self.ring[(step as usize) & (RING - 1)]
     }
+}
 
-    fn snapshot(&mut self) -> BridgeReport {
-        let mut r = self.report.clone();
-        r.hops.plant_to_zenoh_ns = self.plant_to_zenoh.summary();
-        r.hops.away_ns = self.away.summary();
-        r.hops.remote_ns = self.remote.summary();
-        r.hops.network_ns = self.network.summary();
-        r.hops.turnaround_ns = self.turnaround.summary();
+/// The report's keeper, on a thread of its own at normal priority: every
+/// [`REPORT_EVERY`] it takes the hops' samples out of [`Shared`] (a swap
+/// of five histograms under the lock), adds them to the run's, and
+/// rewrites the report file. The quantiles of five histograms and the
+/// file take about 1 ms; on a forwarding thread (as before) that was a
+/// missed 1 kHz step every 500 ms, and 300 us of it under the lock the
+/// zenoh callbacks take.
+struct Reporter {
+    total: Hops,
+    /// Zeroed histograms, swapped into [`Shared`] at each drain.
+    spare: Hops,
+}
+
+const REPORT_EVERY: Duration = Duration::from_millis(500);
+
+impl Reporter {
+    fn new() -> Self {
+        Reporter {
+            total: Hops::default(),
+            spare: Hops::default(),
+        }
+    }
+
+    /// The report as of now, with every sample recorded so far.
+    fn drain(&mut self, shared: &SharedRef) -> BridgeReport {
+        let mut r = {
+            let mut sh = lock(shared);
+            std::mem::swap(&mut sh.hops, &mut self.spare);
+            sh.report.clone()
+        };
+        for (total, new) in self.total.each().into_iter().zip(self.spare.each()) {
+            total.add(new);
+            new.reset();
+        }
+        let t = &self.total;
+        r.hops.plant_to_zenoh_ns = t.plant_to_zenoh.summary();
+        r.hops.away_ns = t.away.summary();
+        r.hops.remote_ns = t.remote.summary();
+        r.hops.network_ns = t.network.summary();
+        r.hops.turnaround_ns = t.turnaround.summary();
         r
+    }
+
+    /// Drains and writes the report every [`REPORT_EVERY`] until `stop`;
+    /// returns itself for the final report.
+    fn run(mut self, opts: &BridgeOptions, shared: &SharedRef, stop: &AtomicBool) -> Self {
+        // Threads inherit the bridge's SCHED_FIFO: this one gives it up.
+        crate::clock::set_normal();
+        let mut next = Instant::now();
+        while !stop.load(Ordering::SeqCst) {
+            if Instant::now() >= next {
+                next = Instant::now() + REPORT_EVERY;
+                let r = self.drain(shared);
+                if let Some(path) = &opts.report {
+                    if let Err(e) = crate::report::write_json_atomic(path, &r) {
+                        eprintln!("[bridge] cannot write {}: {e}", path.display());
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self
     }
 }
 
@@ -162,11 +238,7 @@ pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
             ..BridgeReport::default()
         },
         ring: vec![Slot::default(); RING],
-        plant_to_zenoh: LatencyHistogram::new(),
-        away: LatencyHistogram::new(),
-        remote: LatencyHistogram::new(),
-        network: LatencyHistogram::new(),
-        turnaround: LatencyHistogram::new(),
+        hops: Hops::default(),
     }));
     let other = match opts.side {
         Side::Plant => Side::Service,
@@ -214,12 +286,26 @@ pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
         opts.listen
     );
     let stop = Arc::new(AtomicBool::new(false));
-    let result = match opts.side {
-        Side::Plant => plant_side(opts, &session, local, &shared, &remote_up, &stop),
-        Side::Service => service_side(opts, &session, local, &shared, &remote_up, &stop),
-    };
-    stop.store(true, Ordering::SeqCst);
-    let mut report = lock(&shared).snapshot();
+    let reporter_stop = AtomicBool::new(false);
+    let (result, mut reporter) = std::thread::scope(|scope| {
+        let reporter = std::thread::Builder::new()
+            .name("bridge-report".into())
+            .spawn_scoped(scope, || Reporter::new().run(opts, &shared, &reporter_stop));
+        let result = match opts.side {
+            Side::Plant => plant_side(opts, &session, local, &shared, &remote_up, &stop),
+            Side::Service => service_side(opts, &session, local, &shared, &remote_up, &stop),
+        };
+        stop.store(true, Ordering::SeqCst);
+        reporter_stop.store(true, Ordering::SeqCst);
+        // No reporter thread (it could not start, or it panicked): the
+        // final report is drained here instead.
+        let reporter = reporter
+            .ok()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_else(Reporter::new);
+        (result, reporter)
+    });
+    let mut report = reporter.drain(&shared);
     report.status = "stopped".into();
     if let Some(path) = &opts.report {
         crate::report::write_json_atomic(path, &report).map_err(|source| BridgeError::Report {
@@ -229,31 +315,6 @@ pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
     }
     let _ = session.close().wait();
     result.map(|()| report)
-}
-
-/// Every 500 ms: the report file, a progress line while waiting.
-struct Ticker {
-    next: Instant,
-}
-
-impl Ticker {
-    fn due(&mut self) -> bool {
-        if Instant::now() >= self.next {
-            self.next = Instant::now() + Duration::from_millis(500);
-            true
-        } else {
-            false
-        }
-    }
-}
-
-fn write_report(opts: &BridgeOptions, shared: &SharedRef) {
-    if let Some(path) = &opts.report {
-        let r = lock(shared).snapshot();
-        if let Err(e) = crate::report::write_json_atomic(path, &r) {
-            eprintln!("[bridge] cannot write {}: {e}", path.display());
-        }
-    }
 }
 
 fn put_publisher<'a>(
@@ -327,12 +388,9 @@ fn plant_side(
     let state_pub = put_publisher(session, key(&opts.loop_name, "state"))?;
     let telemetry_pub = put_publisher(session, key(&opts.loop_name, "telemetry"))?;
     let (_inputs, down) = start_input_path(opts, session, shared, stop)?;
-    let mut ticker = Ticker {
-        next: Instant::now(),
-    };
     // Subscribe to the plant only once the service side is there: the
     // plant waits for its subscribers before the first tick.
-    if !wait_for_service_side(opts, &local, shared, remote_up, stop, &mut ticker) {
+    if !wait_for_service_side(opts, &local, remote_up, stop) {
         stop.store(true, Ordering::SeqCst);
         let _ = down.join();
         return Ok(());
@@ -384,9 +442,6 @@ fn plant_side(
         for s in &batch {
             put_state(s, &state_pub, shared, remote_up.load(Ordering::SeqCst));
             waiter.on_state(s.header.step, s.header.timestamp_ns, s.period_ns, arrived);
-        }
-        if ticker.due() {
-            write_report(opts, shared);
         }
         if batch.is_empty() {
             match waiter.action(now_ns()) {
@@ -458,10 +513,8 @@ fn start_input_path(
 fn wait_for_service_side(
     opts: &BridgeOptions,
     local: &Transport,
-    shared: &SharedRef,
     remote_up: &AtomicBool,
     stop: &AtomicBool,
-    ticker: &mut Ticker,
 ) -> bool {
     let mut waited = Instant::now();
     while !remote_up.load(Ordering::SeqCst) {
@@ -475,9 +528,6 @@ fn wait_for_service_side(
                 liveliness_key(&opts.loop_name, Side::Service)
             );
             waited = Instant::now();
-        }
-        if ticker.due() {
-            write_report(opts, shared);
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -511,7 +561,8 @@ fn put_state(
         sh.report.counters.dropped_no_remote += 1;
     } else {
         sh.report.counters.states_forwarded += 1;
-        sh.plant_to_zenoh
+        sh.hops
+            .plant_to_zenoh
             .record(at.saturating_sub(s.header.timestamp_ns));
     }
 }
@@ -587,10 +638,10 @@ fn plant_downlink(
             let slot = *sh.slot(msg.header.step);
             if slot.valid && slot.step == msg.header.step {
                 let away = at.saturating_sub(slot.at_ns);
-                sh.away.record(away);
+                sh.hops.away.record(away);
                 if let Some(r) = remote {
-                    sh.remote.record(r);
-                    sh.network.record(away.saturating_sub(r));
+                    sh.hops.remote.record(r);
+                    sh.hops.network.record(away.saturating_sub(r));
                 }
                 if at > slot.deadline_ns {
                     sh.report.counters.late += 1;
@@ -630,9 +681,6 @@ fn service_side(
     let (_subscribers, down) = start_state_path(opts, session, shared, stop, &newest)?;
     let inputs = local.input_subscriber(None)?;
     let listener = local.input_listener()?;
-    let mut ticker = Ticker {
-        next: Instant::now(),
-    };
     let mut token = None;
     let mut waited = Instant::now();
     while !(local.stop_requested() || stop.load(Ordering::SeqCst)) {
@@ -665,9 +713,6 @@ fn service_side(
             for b in &kept {
                 let _ = gain_pub.put(b.clone()).wait();
             }
-        }
-        if ticker.due() {
-            write_report(opts, shared);
         }
         if !any {
             let _ = listener.wait_until(now_ns() + 200_000);
@@ -800,7 +845,7 @@ fn put_input(
         sh.report.counters.late += 1;
     }
     if let Some(t) = turnaround {
-        sh.turnaround.record(t);
+        sh.hops.turnaround.record(t);
     }
 }
 
@@ -873,5 +918,45 @@ fn service_downlink(
                 sh.report.counters.dropped_malformed += 1;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shared() -> SharedRef {
+        Arc::new(Mutex::new(Shared {
+            report: BridgeReport::default(),
+            ring: vec![Slot::default(); RING],
+            hops: Hops::default(),
+        }))
+    }
+
+    #[test]
+    fn the_reporter_counts_every_sample_across_its_drains() {
+        let sh = shared();
+        let mut r = Reporter::new();
+        for ns in [100_000, 200_000, 300_000] {
+            lock(&sh).hops.away.record(ns);
+        }
+        lock(&sh).report.counters.inputs_forwarded = 3;
+        let first = r.drain(&sh);
+        assert_eq!(first.hops.away_ns.count, 3);
+        assert_eq!(first.counters.inputs_forwarded, 3);
+        // The lock holder's histograms are fresh after a drain ...
+        assert!(lock(&sh).hops.away.is_empty());
+        for ns in [400_000, 500_000] {
+            lock(&sh).hops.away.record(ns);
+            lock(&sh).hops.turnaround.record(ns / 10);
+        }
+        // ... and the report keeps the run's whole record.
+        let second = r.drain(&sh);
+        assert_eq!(second.hops.away_ns.count, 5);
+        assert_eq!(second.hops.turnaround_ns.count, 2);
+        assert!(second.hops.away_ns.max >= 500_000);
+        assert!((second.hops.away_ns.p50 as f64 - 300_000.0).abs() < 1_000.0);
+        // A drain with nothing new changes nothing.
+        assert_eq!(r.drain(&sh).hops.away_ns, second.hops.away_ns);
     }
 }
