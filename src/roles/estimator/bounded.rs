@@ -78,6 +78,55 @@ pub struct BoundedCore {
     /// `learned`, or `default` (learning found no noise to learn from).
     #[serde(default)]
     noise_source: String,
+    /// How far behind the plant this estimator is (not saved: a resumed
+    /// estimator measures it again).
+    #[serde(skip)]
+    lag: Lag,
+}
+
+/// How late the estimator is against the plant's ticks, in the plant's
+/// own clock: `offset` is the least `local clock - state timestamp` seen
+/// (the clocks' difference plus the quickest delivery, so it also holds
+/// across a bridge, where the plant's clock is another host's), `tick` the
+/// timestamp and period of the state being decided on. A state without a
+/// timestamp (an offline replay, a unit test) says nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Lag {
+    offset: Option<i64>,
+    tick: Option<(u64, u64)>,
+}
+
+impl Lag {
+    /// The state stamped `ts` by a plant ticking every `period` is being
+    /// decided on at local time `now`.
+    pub fn note(&mut self, ts: u64, period: u64, now: u64) {
+        if ts == 0 || period == 0 {
+            self.tick = None;
+            return;
+        }
+        let d = now as i64 - ts as i64;
+        self.offset = Some(self.offset.map_or(d, |o| o.min(d)));
+        self.tick = Some((ts, period));
+    }
+
+    /// A new plant session: its clock may be another's.
+    pub fn reset(&mut self) {
+        *self = Lag::default();
+    }
+
+    /// Whole periods the plant has ticked since the state being decided
+    /// on, beyond the quickest delivery, at local time `now` (a tenth of a
+    /// period of margin for the gain's own way to the controller).
+    pub fn periods_behind(&self, now: u64) -> u64 {
+        let (Some(offset), Some((ts, period))) = (self.offset, self.tick) else {
+            return 0;
+        };
+        let age = now as i64 - ts as i64 - offset;
+        if age <= 0 {
+            return 0;
+        }
+        (age as u64 + period / 10) / period
+    }
 }
 
 impl BoundedCore {
@@ -111,6 +160,7 @@ impl BoundedCore {
             last: None,
             noise_states: None,
             noise_source: "configured".into(),
+            lag: Lag::default(),
         };
         let g = core.wire(core.learner.current(), start);
         (core, g)
@@ -352,7 +402,22 @@ impl BoundedCore {
         match self.learner.observe_dithered(t, &xa, id, &dither, &xb) {
             Decision::Keep => (PairUse::Fitted, None),
             Decision::Apply(new) => {
-                let apply = step + 1 + self.switch_delay;
+                // `switch_delay` steps after the state that decided it, or
+                // (an estimator running late: descheduled, or a slow fit)
+                // the first step the controller can still have it for, so
+                // the gain applies on the schedule it carries.
+                let planned = step + 1 + self.switch_delay;
+                let apply = planned.max(step + 2 + self.lag.periods_behind(now_ns()));
+                if apply > planned {
+                    log(
+                        "estimator",
+                        &format!(
+                            "running {} step(s) behind the plant at step {}: the gain decided there applies from step {apply}, not {planned}",
+                            apply - planned,
+                            step + 1
+                        ),
+                    );
+                }
                 if self.learner.is_done() {
                     self.final_scheduled = Some(apply);
                 }
@@ -584,6 +649,7 @@ impl EstimatorCore for BoundedCore {
         if msg.session != self.session {
             c.plant_restarts += 1;
             self.last = None;
+            self.lag.reset();
             let g = self.on_new_session(msg.session, s + self.lead);
             log(
                 "estimator",
@@ -595,6 +661,8 @@ impl EstimatorCore for BoundedCore {
             );
             send.push(g);
         }
+        self.lag
+            .note(msg.header.timestamp_ns, msg.period_ns, now_ns());
         self.note_for_noise(msg, p);
         let mut pair = None;
         match arrival(self.last.as_ref().map(|l| l.step), s) {
@@ -768,6 +836,33 @@ impl EstimatorCore for BoundedCore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_late_estimator_counts_the_plants_ticks_it_is_behind_in_the_plants_own_clock() {
+        const MS: u64 = 1_000_000;
+        // The plant's clock is another host's: 5 000 s ahead of ours.
+        let ahead = 5_000_000 * MS;
+        let mut lag = Lag::default();
+        assert_eq!(lag.periods_behind(10 * MS), 0, "nothing seen yet");
+        // Delivered in 40 us (the quickest), then one 200 us late.
+        lag.note(ahead + 10 * MS, MS, 10 * MS + 40_000);
+        lag.note(ahead + 11 * MS, MS, 11 * MS + 240_000);
+        // Decided on at once: not behind.
+        assert_eq!(lag.periods_behind(11 * MS + 300_000), 0);
+        // A state 1.05 ms older than its quickest delivery: one tick past.
+        lag.note(ahead + 12 * MS, MS, 12 * MS + 40_000);
+        assert_eq!(lag.periods_behind(13 * MS + 90_000), 1);
+        // Within a tenth of a period of a tick counts as past it.
+        assert_eq!(lag.periods_behind(14 * MS), 2);
+        assert_eq!(lag.periods_behind(15 * MS + 40_000 + 500_000), 3);
+        // A state without a timestamp (replay, tests) says nothing.
+        lag.note(0, MS, 20 * MS);
+        assert_eq!(lag.periods_behind(30 * MS), 0);
+        // Another session, another clock: the offset is measured again.
+        lag.reset();
+        lag.note(7 * MS, MS, 9 * MS);
+        assert_eq!(lag.periods_behind(9 * MS + 500_000), 0);
+    }
     use crate::math::norm2 as norm;
     use crate::sim::SimPlant;
     use crate::system::System;
@@ -898,6 +993,47 @@ mod tests {
             // for 2 more steps: still far from the paper's 1e10.
             assert!(peak < 1e7, "seed {seed}: peak {peak:.3e}");
         }
+    }
+
+    #[test]
+    fn a_core_running_behind_the_plant_schedules_its_gains_where_they_can_still_apply() {
+        // Every state is decided on 3.5 ticks after the quickest delivery
+        // (a descheduled estimator): each gain applies from the first step
+        // the controller can still have it for, not `switch_delay` (2)
+        // steps after its state, and the run still learns.
+        const MS: u64 = 1_000_000;
+        let sys = System::paper();
+        let (mut core, g0) = core(4);
+        let mut plant = SimPlant::new(&sys);
+        let mut rng = ChaCha8Rng::seed_from_u64(104);
+        let mut sent = vec![g0];
+        let mut x = vec![0.0; 3];
+        let now = now_ns();
+        core.lag.note(now, MS, now); // the quickest delivery
+        let mut decided = 0;
+        for step in 0..400u64 {
+            let (u, id) =
+                crate::roles::estimator::wire::controller_rule(&sent, step, core.session, &x, 3);
+            let next = plant.step_input(&u, &mut rng).unwrap();
+            let now = now_ns();
+            core.lag.note(now - 3 * MS - MS / 2, MS, now);
+            let (_, send) = core.on_pair(step, &x, id, false, &next);
+            for g in &send {
+                decided += 1;
+                assert!(
+                    g.apply_from >= step + 2 + 3,
+                    "decided at pair {step}, 3 ticks behind: applies from {}",
+                    g.apply_from
+                );
+            }
+            sent.extend(send);
+            x = next;
+            if core.final_scheduled.is_some_and(|s| step > s + 20) {
+                break;
+            }
+        }
+        assert!(decided >= 2, "{decided} decisions");
+        assert_eq!(core.learner().phase(), Phase::Learned);
     }
 
     #[test]
