@@ -7,7 +7,8 @@
 //! `cargo bench --bench bridge --features zenoh` (about 3 minutes: 10 s
 //! of steps per rate and row;
 //! `-- --rates 200,500` to choose the rates, `-- --wait event` the wait
-//! strategy, default adaptive). Results: BENCHMARKS.md, "Across a bridge pair".
+//! strategy, default adaptive, `-- --zenoh-config FILE` a zenoh
+//! configuration for the bridges and bare zenoh alike). Results: BENCHMARKS.md, "Across a bridge pair".
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -52,6 +53,17 @@ fn run(args: &[String]) -> Option<Value> {
         .output()
         .ok()?;
     serde_json::from_slice(&out.stdout).ok()
+}
+
+/// `--zenoh-config FILE` of the bench: given to both bridged runs and to
+/// both zenoh-ping sides (the same session configuration everywhere).
+static ZENOH_CONFIG: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+
+fn zenoh_config_args() -> Vec<String> {
+    match ZENOH_CONFIG.get() {
+        Some(Some(f)) => vec!["--zenoh-config".into(), f.clone()],
+        _ => Vec::new(),
+    }
 }
 
 fn common(rate: u32, wait: &str, tag: &str) -> Vec<String> {
@@ -99,6 +111,8 @@ fn bridged(rate: u32, wait: &str, port: u16) -> Option<Row> {
         "--connect".into(),
         format!("tcp/127.0.0.1:{port}"),
     ]);
+    a.extend(zenoh_config_args());
+    b.extend(zenoh_config_args());
     let service = std::thread::spawn(move || run(&b));
     let plant = run(&a)?;
     let _ = service.join();
@@ -116,6 +130,7 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
         // The bridges' priority under `--rt` (the default where permitted).
         .args(["--rt-priority", "81"])
         .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+        .args(zenoh_config_args())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -124,6 +139,7 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
         .args(["zenoh-ping", "--side", "ping", "--loop", &key])
         .args(["--rt-priority", "81"])
         .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+        .args(zenoh_config_args())
         .args([
             "--count",
             &count.to_string(),
@@ -162,6 +178,7 @@ fn main() {
         .filter_map(|s| s.parse().ok())
         .collect();
     let wait = get("--wait").unwrap_or_else(|| "adaptive".into());
+    let _ = ZENOH_CONFIG.set(get("--zenoh-config"));
     println!(
         "# live loop, one iceoryx2 domain vs two domains joined by a zenoh bridge pair over 127.0.0.1 TCP (wait {wait})"
     );

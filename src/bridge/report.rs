@@ -74,6 +74,10 @@ pub struct BridgeReport {
     /// Its real-time setup: what was applied or refused (`None`: not asked).
     #[serde(default)]
     pub realtime: Option<String>,
+    /// The zenoh session's transport: the built-in one (zenoh's
+    /// low-latency unicast transport, QoS off), or the file's.
+    #[serde(default)]
+    pub zenoh_transport: String,
 }
 
 impl BridgeReport {
@@ -113,6 +117,9 @@ impl BridgeReport {
         }
         if let Some(rt) = &self.realtime {
             s.push_str(&format!("  real time: {rt}\n"));
+        }
+        if !self.zenoh_transport.is_empty() {
+            s.push_str(&format!("  zenoh transport: {}\n", self.zenoh_transport));
         }
         s
     }

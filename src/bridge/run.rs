@@ -189,6 +189,14 @@ pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, Bridge
                 "16".into(),
             )?;
         }
+        // zenoh's low-latency unicast transport (no batching, no priority
+        // queues; it needs QoS off): measured faster on the 1 kHz loop
+        // (BENCHMARKS.md, "The zenoh transport"). Both sides must agree:
+        // a --zenoh-config file replaces these defaults, so it says
+        // `transport: { unicast: { lowlatency: true, qos: { enabled: false } } }`
+        // on both hosts, or on neither.
+        set(&mut config, "transport/unicast/lowlatency", "true".into())?;
+        set(&mut config, "transport/unicast/qos/enabled", "false".into())?;
     } else if opts.multicast_scouting {
         set(&mut config, "scouting/multicast/enabled", "true".into())?;
     }
@@ -202,6 +210,14 @@ pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, Bridge
         }
     }
     Ok(config)
+}
+
+/// What [`zenoh_config`] chose for the transport, for the report.
+fn zenoh_transport(opts: &BridgeOptions) -> String {
+    match &opts.zenoh_config {
+        Some(f) => format!("as configured in {}", f.display()),
+        None => "built in: zenoh's low-latency unicast transport, QoS off".into(),
+    }
 }
 
 /// Runs the bridge until SIGTERM or SIGINT; returns its final report
@@ -235,6 +251,7 @@ pub fn run_bridge(opts: &BridgeOptions) -> Result<BridgeReport, BridgeError> {
             zenoh_id: session.zid().to_string(),
             status: "running".into(),
             realtime,
+            zenoh_transport: zenoh_transport(opts),
             ..BridgeReport::default()
         },
         ring: vec![Slot::default(); RING],
