@@ -191,10 +191,11 @@ pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, Bridge
         }
         // zenoh's low-latency unicast transport (no batching, no priority
         // queues; it needs QoS off): measured faster on the 1 kHz loop
-        // (BENCHMARKS.md, "The zenoh transport"). Both sides must agree:
-        // a --zenoh-config file replaces these defaults, so it says
+        // (BENCHMARKS.md, "The zenoh transport"). zenoh uses it only if
+        // both sides ask for it (else its normal transport): a
+        // --zenoh-config file replaces these defaults, so it says
         // `transport: { unicast: { lowlatency: true, qos: { enabled: false } } }`
-        // on both hosts, or on neither.
+        // on both hosts for the same speed.
         set(&mut config, "transport/unicast/lowlatency", "true".into())?;
         set(&mut config, "transport/unicast/qos/enabled", "false".into())?;
     } else if opts.multicast_scouting {
@@ -216,7 +217,7 @@ pub(super) fn zenoh_config(opts: &BridgeOptions) -> Result<zenoh::Config, Bridge
 fn zenoh_transport(opts: &BridgeOptions) -> String {
     match &opts.zenoh_config {
         Some(f) => format!("as configured in {}", f.display()),
-        None => "built in: zenoh's low-latency unicast transport, QoS off".into(),
+        None => "built in: zenoh's low-latency unicast transport, QoS off (zenoh falls back to its normal transport if the other side does not ask for it too)".into(),
     }
 }
 
