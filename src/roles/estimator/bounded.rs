@@ -1018,7 +1018,7 @@ mod tests {
             let now = now_ns();
             core.lag.note(now - 3 * MS - MS / 2, MS, now);
             let (_, send) = core.on_pair(step, &x, id, false, &next);
-            for g in &send {
+            if let Some(g) = &send {
                 decided += 1;
                 assert!(
                     g.apply_from >= step + 2 + 3,
