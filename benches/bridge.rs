@@ -55,17 +55,6 @@ fn run(args: &[String]) -> Option<Value> {
     serde_json::from_slice(&out.stdout).ok()
 }
 
-/// `--zenoh-config FILE` of the bench: given to both bridged runs and to
-/// both zenoh-ping sides (the same session configuration everywhere).
-static ZENOH_CONFIG: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
-
-fn zenoh_config_args() -> Vec<String> {
-    match ZENOH_CONFIG.get() {
-        Some(Some(f)) => vec!["--zenoh-config".into(), f.clone()],
-        _ => Vec::new(),
-    }
-}
-
 fn common(rate: u32, wait: &str, tag: &str) -> Vec<String> {
     // 10 s of steps at every rate (10 000 at 1 kHz, the run).
     let settle = (10 * rate).max(2500);
@@ -91,7 +80,9 @@ fn one_domain(rate: u32, wait: &str) -> Option<Row> {
     row(&v, None)
 }
 
-fn bridged(rate: u32, wait: &str, port: u16) -> Option<Row> {
+/// `zenoh`: the bench's `--zenoh-config FILE` as arguments (empty: the
+/// built-in configuration), given to both bridges.
+fn bridged(rate: u32, wait: &str, port: u16, zenoh: &[String]) -> Option<Row> {
     let id = std::process::id();
     let mut a = common(rate, wait, "two");
     a.extend([
@@ -111,8 +102,8 @@ fn bridged(rate: u32, wait: &str, port: u16) -> Option<Row> {
         "--connect".into(),
         format!("tcp/127.0.0.1:{port}"),
     ]);
-    a.extend(zenoh_config_args());
-    b.extend(zenoh_config_args());
+    a.extend_from_slice(zenoh);
+    b.extend_from_slice(zenoh);
     let service = std::thread::spawn(move || run(&b));
     let plant = run(&a)?;
     let _ = service.join();
@@ -122,7 +113,8 @@ fn bridged(rate: u32, wait: &str, port: u16) -> Option<Row> {
 /// Bare zenoh's round trip with the bridge's settings (`stabilizer
 /// zenoh-ping`, two processes over the same loopback TCP), paced at
 /// `rate` (0: back to back): (p50, p99, fraction over 1 ms).
-fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
+/// `zenoh`: as for [`bridged`], given to both zenoh-ping sides.
+fn bare_zenoh(rate: u32, count: usize, port: u16, zenoh: &[String]) -> Option<(u64, u64, f64)> {
     let bin = bin_dir().join("stabilizer");
     let key = format!("zp{}-{rate}", std::process::id());
     let mut pong = Command::new(&bin)
@@ -130,7 +122,7 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
         // The bridges' priority under `--rt` (the default where permitted).
         .args(["--rt-priority", "81"])
         .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
-        .args(zenoh_config_args())
+        .args(zenoh)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -139,7 +131,7 @@ fn bare_zenoh(rate: u32, count: usize, port: u16) -> Option<(u64, u64, f64)> {
         .args(["zenoh-ping", "--side", "ping", "--loop", &key])
         .args(["--rt-priority", "81"])
         .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
-        .args(zenoh_config_args())
+        .args(zenoh)
         .args([
             "--count",
             &count.to_string(),
@@ -178,7 +170,10 @@ fn main() {
         .filter_map(|s| s.parse().ok())
         .collect();
     let wait = get("--wait").unwrap_or_else(|| "adaptive".into());
-    let _ = ZENOH_CONFIG.set(get("--zenoh-config"));
+    // The same session configuration for the bridges and bare zenoh.
+    let zenoh: Vec<String> = get("--zenoh-config")
+        .map(|f| vec!["--zenoh-config".into(), f])
+        .unwrap_or_default();
     println!(
         "# live loop, one iceoryx2 domain vs two domains joined by a zenoh bridge pair over 127.0.0.1 TCP (wait {wait})"
     );
@@ -189,15 +184,15 @@ fn main() {
     let mut best = (None, None);
     let mut zenoh_rows = Vec::new();
     let base_port = 27000 + (std::process::id() % 1000) as u16 * 16;
-    let b2b = bare_zenoh(0, 3000, base_port + 15);
+    let b2b = bare_zenoh(0, 3000, base_port + 15, &zenoh);
     for (i, &rate) in rates.iter().enumerate() {
         let one = one_domain(rate, &wait);
         let port = base_port + i as u16;
-        let two = bridged(rate, &wait, port);
+        let two = bridged(rate, &wait, port, &zenoh);
         // Bare zenoh paced at the same rate, as many round trips as the
         // bridged run had steps, right after it.
         let steps = two.as_ref().map_or(3000, |r| r.steps as usize);
-        let zen = bare_zenoh(rate, steps, base_port + 8 + i as u16);
+        let zen = bare_zenoh(rate, steps, base_port + 8 + i as u16, &zenoh);
         zenoh_rows.push((
             rate,
             one.as_ref().map(|r| r.p50),

@@ -837,32 +837,6 @@ impl EstimatorCore for BoundedCore {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_late_estimator_counts_the_plants_ticks_it_is_behind_in_the_plants_own_clock() {
-        const MS: u64 = 1_000_000;
-        // The plant's clock is another host's: 5 000 s ahead of ours.
-        let ahead = 5_000_000 * MS;
-        let mut lag = Lag::default();
-        assert_eq!(lag.periods_behind(10 * MS), 0, "nothing seen yet");
-        // Delivered in 40 us (the quickest), then one 200 us late.
-        lag.note(ahead + 10 * MS, MS, 10 * MS + 40_000);
-        lag.note(ahead + 11 * MS, MS, 11 * MS + 240_000);
-        // Decided on at once: not behind.
-        assert_eq!(lag.periods_behind(11 * MS + 300_000), 0);
-        // A state 1.05 ms older than its quickest delivery: one tick past.
-        lag.note(ahead + 12 * MS, MS, 12 * MS + 40_000);
-        assert_eq!(lag.periods_behind(13 * MS + 90_000), 1);
-        // Within a tenth of a period of a tick counts as past it.
-        assert_eq!(lag.periods_behind(14 * MS), 2);
-        assert_eq!(lag.periods_behind(15 * MS + 40_000 + 500_000), 3);
-        // A state without a timestamp (replay, tests) says nothing.
-        lag.note(0, MS, 20 * MS);
-        assert_eq!(lag.periods_behind(30 * MS), 0);
-        // Another session, another clock: the offset is measured again.
-        lag.reset();
-        lag.note(7 * MS, MS, 9 * MS);
-        assert_eq!(lag.periods_behind(9 * MS + 500_000), 0);
-    }
     use crate::math::norm2 as norm;
     use crate::sim::SimPlant;
     use crate::system::System;
@@ -993,6 +967,33 @@ mod tests {
             // for 2 more steps: still far from the paper's 1e10.
             assert!(peak < 1e7, "seed {seed}: peak {peak:.3e}");
         }
+    }
+
+    #[test]
+    fn a_late_estimator_counts_the_plants_ticks_it_is_behind_in_the_plants_own_clock() {
+        const MS: u64 = 1_000_000;
+        // The plant's clock is another host's: 5 000 s ahead of ours.
+        let ahead = 5_000_000 * MS;
+        let mut lag = Lag::default();
+        assert_eq!(lag.periods_behind(10 * MS), 0, "nothing seen yet");
+        // Delivered in 40 us (the quickest), then one 200 us late.
+        lag.note(ahead + 10 * MS, MS, 10 * MS + 40_000);
+        lag.note(ahead + 11 * MS, MS, 11 * MS + 240_000);
+        // Decided on at once: not behind.
+        assert_eq!(lag.periods_behind(11 * MS + 300_000), 0);
+        // A state 1.05 ms older than its quickest delivery: one tick past.
+        lag.note(ahead + 12 * MS, MS, 12 * MS + 40_000);
+        assert_eq!(lag.periods_behind(13 * MS + 90_000), 1);
+        // Within a tenth of a period of a tick counts as past it.
+        assert_eq!(lag.periods_behind(14 * MS), 2);
+        assert_eq!(lag.periods_behind(15 * MS + 40_000 + 500_000), 3);
+        // A state without a timestamp (replay, tests) says nothing.
+        lag.note(0, MS, 20 * MS);
+        assert_eq!(lag.periods_behind(30 * MS), 0);
+        // Another session, another clock: the offset is measured again.
+        lag.reset();
+        lag.note(7 * MS, MS, 9 * MS);
+        assert_eq!(lag.periods_behind(9 * MS + 500_000), 0);
     }
 
     #[test]
