@@ -196,16 +196,25 @@ impl MonitorCore {
         self.stopped && self.status.is_some_and(|s| s.ended == 1)
     }
 
-    /// The rows ready now, in step order: those with their telemetry, and
-    /// those that waited [`ROW_PATIENCE`] flushes (`all`: every row).
+    /// The rows ready now, in step order: a row is ready with its
+    /// telemetry, or once it waited [`ROW_PATIENCE`] flushes without it
+    /// (`all`: every row). Rows go out in step order across flushes too: a
+    /// ready row waits behind an earlier one still waiting for its
+    /// telemetry (a late step's telemetry can come after the next step's),
+    /// so a feed never goes back in time.
     pub fn flush(&mut self, all: bool) -> Vec<Row> {
         let mut out = Vec::new();
         let mut keep = BTreeMap::new();
+        let mut blocked = false;
         for (s, mut row) in std::mem::take(&mut self.rows) {
-            if all || row.latency_us.is_some() || row.waited >= ROW_PATIENCE {
+            let ready = all || row.latency_us.is_some() || row.waited >= ROW_PATIENCE;
+            if ready && !blocked {
                 out.push(row);
             } else {
-                row.waited += 1;
+                if !ready {
+                    row.waited += 1;
+                }
+                blocked = true;
                 keep.insert(s, row);
             }
         }
@@ -420,10 +429,34 @@ mod tests {
         c.on_state(&state(3, &[1.0, 0.0], 1));
         assert_eq!(c.counts.states_missed_by_monitor, 2);
         c.on_telemetry(&telemetry(3, 2_000_000, TELEMETRY_LATE));
-        assert_eq!(c.flush(false).len(), 1, "step 3 has its telemetry");
+        // Step 3 has its telemetry but waits behind step 0, which waits
+        // for its own: the feed keeps step order.
+        assert!(c.flush(false).is_empty(), "step 3 waits behind step 0");
         assert!(c.flush(false).is_empty());
-        assert_eq!(c.flush(false).len(), 1, "step 0 went out without it");
+        let rows = c.flush(false);
+        let steps: Vec<u64> = rows.iter().map(|r| r.step).collect();
+        assert_eq!(steps, [0, 3], "step 0 went out without it, then step 3");
+        assert_eq!(rows[0].latency_us, None);
         assert_eq!(c.counts.deadline_misses, 1);
+    }
+
+    #[test]
+    fn a_late_steps_telemetry_after_the_next_ones_keeps_the_rows_in_step_order() {
+        // Seen under a busy loop: step 441 was late, its telemetry came
+        // after step 442's, and the feed sent 442 first.
+        let mut c = MonitorCore::new();
+        for s in 0..4 {
+            c.on_state(&state(s, &[1.0, 0.0], 1));
+        }
+        c.on_telemetry(&telemetry(0, 10_000, TELEMETRY_ON_TIME));
+        c.on_telemetry(&telemetry(2, 10_000, TELEMETRY_ON_TIME));
+        let first: Vec<u64> = c.flush(false).iter().map(|r| r.step).collect();
+        assert_eq!(first, [0], "step 2 waits behind step 1");
+        c.on_telemetry(&telemetry(1, 1_500_000, TELEMETRY_LATE));
+        c.on_telemetry(&telemetry(3, 10_000, TELEMETRY_ON_TIME));
+        let next: Vec<u64> = c.flush(false).iter().map(|r| r.step).collect();
+        assert_eq!(next, [1, 2, 3]);
+        assert_eq!(c.counts.rows_sent, 4);
     }
 
     #[test]
